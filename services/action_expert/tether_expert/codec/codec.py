@@ -425,6 +425,7 @@ class EmbodimentCodec:
         report.position_error_m, report.rotation_error_rad = worst_p, worst_r
         report.unconverged_waypoints = unconverged
         self.last_decode = report
-        if any(unconverged):
+        if (max(worst_p) > s.warn_position_m or max(worst_r) > s.warn_rotation_rad):
             logger.warning("ee decode %s: IK did not converge on %s of %d waypoints per arm "
-                           "(worst position error %s m)", self.platform, unconverged, h, worst_p)
+                           "(worst errors %s m, %s rad)", self.platform, unconverged, h, worst_p,
+                           worst_r)

@@ -34,6 +34,10 @@ class IkSettings:
     # Cap on one Newton step (rad or m, inf-norm): a wrong-branch jump of several rad between
     # two waypoints 33 ms apart is worse than a slower convergence.
     max_step: float = 0.4
+    # The codec logs a warning only above these residuals; below them an unconverged solve is
+    # a tolerance artefact (micrometres), not a reachability problem.
+    warn_position_m: float = 1e-3
+    warn_rotation_rad: float = 1e-2
 
 
 @dataclass
