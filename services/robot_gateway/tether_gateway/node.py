@@ -1,0 +1,171 @@
+"""GatewayNode: serves any RobotGateway over Zenoh with the typed Bus.
+
+Keys (schemas/topics.yaml): publishes `state` at the control rate and `camera/<name>` frames,
+subscribes `command`, answers `describe` (and `episode/reset`, `episode/status` when the gateway
+implements EpisodeControl), and declares the `gateway` liveliness token once everything is up.
+A bad command is logged with its key, counted in `stats.commands_rejected` and never applied;
+the process keeps running.
+"""
+
+from __future__ import annotations
+
+import io
+import logging
+import threading
+import time
+from dataclasses import dataclass
+
+from PIL import Image as PILImage
+from tether_bus import Bus, ReplyError
+from tether_schemas import (
+    EmbodimentDescription, EpisodeStatus, ErrorCode, Image, ImageEncoding, JointCommand,
+    JointState, ResetRequest,
+)
+from tether_schemas.topics import key
+
+from tether_gateway.description import check_description
+from tether_gateway.errors import CommandRejected, UnknownTaskError
+from tether_gateway.gateway import CameraFrame, EpisodeControl, RobotGateway
+
+log = logging.getLogger("tether.gateway")
+
+
+@dataclass
+class NodeStats:
+    states_published: int = 0
+    commands_applied: int = 0
+    commands_rejected: int = 0
+    commands_clamped: int = 0
+    frames_published: int = 0
+    late_ticks: int = 0       # state ticks that started more than one period late
+
+
+def encode_jpeg(rgb, quality: int) -> bytes:
+    buf = io.BytesIO()
+    PILImage.fromarray(rgb, mode="RGB").save(buf, format="JPEG", quality=quality)
+    return buf.getvalue()
+
+
+class GatewayNode:
+    """Owns the gateway's lifecycle while serving it; `stop()` leaves the robot holding."""
+
+    def __init__(self, gateway: RobotGateway, bus: Bus) -> None:
+        self.gateway = gateway
+        self.bus = bus
+        self.robot = gateway.config.robot_id
+        self.stats = NodeStats()
+        self._desc: EmbodimentDescription | None = None
+        self._stop = threading.Event()
+        self._state_thread: threading.Thread | None = None
+        self._cam_pubs: dict = {}
+
+    # -- lifecycle -----------------------------------------------------------------------
+    def start(self) -> None:
+        cfg = self.gateway.config
+        if cfg.cameras:
+            self.gateway.set_frame_sink(self._on_frame)
+        self.gateway.start()
+        desc = self.gateway.describe()
+        check_description(desc)
+        self._desc = desc
+        r = self.robot
+        self._state_pub = self.bus.publisher("state", JointState, robot=r)
+        if cfg.cameras:
+            for cam in desc.cameras:
+                self._cam_pubs[cam.name] = self.bus.publisher("camera", Image, robot=r,
+                                                              camera=cam.name)
+        self._cmd_key = key("command", robot=r)
+        self.bus.subscribe("command", JointCommand, self._on_command, robot=r)
+        self.bus.queryable("describe", EmbodimentDescription, EmbodimentDescription,
+                           self._on_describe, allow_empty=True, robot=r)
+        if isinstance(self.gateway, EpisodeControl):
+            self.bus.queryable("episode_reset", ResetRequest, EpisodeStatus, self._on_reset,
+                               robot=r)
+            self.bus.queryable("episode_status", ResetRequest, EpisodeStatus,
+                               self._on_status, allow_empty=True, robot=r)
+        self._state_thread = threading.Thread(target=self._state_loop, name="state-pub",
+                                              daemon=True)
+        self._state_thread.start()
+        self.bus.liveliness_token("gateway", r)
+        log.info("gateway %s ready: %s, %d joints, cameras %s, state at %.0f Hz", r,
+                 desc.platform, len(desc.joints), sorted(self._cam_pubs), cfg.control_rate_hz)
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._state_thread is not None:
+            self._state_thread.join(timeout=2.0)
+        self.gateway.set_frame_sink(None)
+        self.gateway.stop()
+        self.bus.close()
+        s = self.stats
+        log.info("gateway %s stopped: %d states, %d commands (%d rejected, %d clamped), "
+                 "%d frames, %d late ticks", self.robot, s.states_published, s.commands_applied,
+                 s.commands_rejected, s.commands_clamped, s.frames_published, s.late_ticks)
+
+    # -- state at the control rate -------------------------------------------------------
+    def _state_loop(self) -> None:
+        period = 1.0 / self.gateway.config.control_rate_hz
+        next_t = time.perf_counter()
+        while not self._stop.is_set():
+            try:
+                s = self.gateway.read_state()
+                msg = JointState(position=s.position.tolist(), velocity=s.velocity.tolist(),
+                                 effort=s.effort.tolist())
+                if self.stats.states_published % 500 == 0:
+                    # Names in every message would triple its size; every 500th lets a late
+                    # joiner check the joint order without a describe query.
+                    msg.names.extend(j.name for j in self._desc.joints)
+                self._state_pub.put(msg)
+                self.stats.states_published += 1
+            except Exception:  # a failed read must not silence the robot's heartbeat
+                log.exception("state publish on %s failed", self.robot)
+            next_t += period
+            delay = next_t - time.perf_counter()
+            if delay > 0:
+                time.sleep(delay)
+            elif delay < -period:
+                # More than one period behind (the host was busy): resync instead of bursting.
+                self.stats.late_ticks += 1
+                next_t = time.perf_counter()
+
+    # -- handlers ------------------------------------------------------------------------
+    def _on_command(self, cmd: JointCommand) -> None:
+        try:
+            applied = self.gateway.command(cmd.position)
+        except CommandRejected as e:
+            self.stats.commands_rejected += 1
+            log.error("rejected command on %s (tick %d): %s (rejected so far: %d)",
+                      self._cmd_key, cmd.tick, e.reason, self.stats.commands_rejected)
+            return
+        self.stats.commands_applied += 1
+        if any(a != p for a, p in zip(applied, cmd.position)):
+            self.stats.commands_clamped += 1
+            if self.stats.commands_clamped % 500 == 1:
+                log.warning("command on %s clamped to joint limits (%d clamped so far)",
+                            self._cmd_key, self.stats.commands_clamped)
+
+    def _on_describe(self, _req: EmbodimentDescription) -> EmbodimentDescription:
+        out = EmbodimentDescription()
+        out.CopyFrom(self._desc)
+        return out
+
+    def _on_reset(self, req: ResetRequest) -> EpisodeStatus:
+        try:
+            return self.gateway.reset_episode(req.seed, req.task)
+        except UnknownTaskError as e:
+            raise ReplyError(ErrorCode.ERROR_CODE_INVALID_ARGUMENT, str(e)) from None
+
+    def _on_status(self, _req: ResetRequest) -> EpisodeStatus:
+        return self.gateway.episode_status()
+
+    def _on_frame(self, frame: CameraFrame) -> None:
+        pub = self._cam_pubs.get(frame.camera)
+        if pub is None:
+            return
+        h, w = frame.rgb.shape[:2]
+        msg = Image(camera=frame.camera, encoding=ImageEncoding.IMAGE_ENCODING_JPEG, width=w,
+                    height=h, data=encode_jpeg(frame.rgb, self.gateway.config.jpeg_quality),
+                    joint_position=frame.joint_position.tolist())
+        # Bus.put stamps at publish time: render instant + JPEG encoding (about 1 ms).
+        pub.put(msg)
+        self.stats.frames_published += 1
