@@ -1,0 +1,3 @@
+from tether_cli.main import main
+
+raise SystemExit(main())

@@ -1,0 +1,56 @@
+"""`tether` command line: one entry point, one module per subcommand (tether_cli.commands).
+
+Command modules import nothing heavy at module level so that `tether --help` stays instant.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import os
+import sys
+
+# (name, module in tether_cli.commands, one-line help)
+COMMANDS: list[tuple[str, str, str]] = [
+    ("demo", "demo", "run the main demo (sim robot + smoother + policy), print a summary"),
+    ("test", "test", "run every test: schema freshness, Rust tests, Python tests"),
+    ("schemas", "schemas", "regenerate (or --check) generated schema code and golden vectors"),
+    ("bench", "bench", "benchmarks: print a table and, as the last line, one JSON object"),
+    ("sim", "sim", "run a MuJoCo sim gateway (python -m tether_sim)"),
+    ("smoother", "smoother", "run the Rust trajectory smoother"),
+    ("chunks", "chunks", "scripted chunk source (sinusoid / scripted pick), not the policy"),
+]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="tether",
+        description="tether: deploy Vision-Language-Action policies over Zenoh",
+        epilog="Logging level: TETHER_LOG=debug|info|warning (default info).")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+    for name, module, help_ in COMMANDS:
+        mod = importlib.import_module(f"tether_cli.commands.{module}")
+        sp = sub.add_parser(name, help=help_, description=(mod.__doc__ or help_).strip())
+        mod.add_arguments(sp)
+        sp.set_defaults(_run=mod.run)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    logging.basicConfig(level=os.environ.get("TETHER_LOG", "info").upper(),
+                        format="%(asctime)s %(levelname).1s %(name)s: %(message)s",
+                        datefmt="%H:%M:%S")
+    parser = build_parser()
+    args, rest = parser.parse_known_args(argv)
+    if not getattr(args, "_run", None):
+        parser.print_help()
+        return 0
+    if rest and not getattr(args, "_passthrough", False):
+        parser.error(f"unrecognized arguments: {' '.join(rest)}")
+    args._rest = rest
+    return int(args._run(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
