@@ -1,0 +1,50 @@
+"""Action-expert (DiT) configuration and presets."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from tether_vlm.configs import ConfigError, preset
+
+
+@dataclass(frozen=True)
+class ExpertConfig:
+    name: str
+    depth: int                 # N blocks
+    hidden: int                # D_act
+    heads: int
+    d_vlm: int                 # width of the VLM features it cross-attends to
+    ffn_hidden: int            # SwiGLU inner width
+    chunk_len: int = 32        # H actions per chunk (about 1.07 s at 30 Hz)
+    head_dim: int = 64
+    cape_dims: int = 32        # per head: camera-pose rotary (CaPE) part ...
+    n_query_tokens: int = 8    # learnable query tokens (outputs dropped)
+    token_dim: int = 40        # per-end-effector token: 29 arm dims + 11 reserved
+    max_ee: int = 2
+    rope_theta: float = 100.0  # temporal RoPE base; chunk indices are < 100
+    # Metres -> CaPE units: keeps the non-orthogonal 4x4 pose blocks well scaled.
+    cape_translation_scale: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.heads * self.head_dim != self.hidden:
+            raise ConfigError(f"heads*head_dim = {self.heads * self.head_dim} != hidden {self.hidden}")
+        rope = self.head_dim - self.cape_dims
+        if self.cape_dims % 4 or rope % 2 or rope < 0:
+            raise ConfigError("cape_dims must be a multiple of 4 and leave an even RoPE part")
+        if self.token_dim < 29:
+            raise ConfigError("token_dim must hold an arm block (29 dims)")
+
+    @property
+    def rope_dims(self) -> int:
+        return self.head_dim - self.cape_dims
+
+
+EXPERT_PRESETS: dict[str, ExpertConfig] = {
+    "tiny": ExpertConfig(name="tiny", depth=4, hidden=128, heads=2, d_vlm=128, ffn_hidden=384),
+    "full": ExpertConfig(name="full", depth=10, hidden=768, heads=12, d_vlm=2560, ffn_hidden=2048,
+                         n_query_tokens=16),
+}
+
+
+def expert_preset(name: str) -> ExpertConfig:
+    return preset(EXPERT_PRESETS, name, "expert")

@@ -1,0 +1,87 @@
+"""VLM encoder configuration and named presets (`tiny`, `full`, and their context variants)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from tether_vlm.configs import ConfigError, preset
+
+
+@dataclass(frozen=True)
+class VlmConfig:
+    """Sizes of the Qwen3.5 backbone plus tether's image and history settings.
+
+    `hidden` is D_vlm, the width of every feature the encoder returns.
+    """
+
+    name: str
+    # Text (language model) tower.
+    hidden: int
+    layers: int
+    heads: int
+    kv_heads: int
+    head_dim: int
+    intermediate: int
+    vocab_size: int
+    # Qwen3.5 alternates Gated-DeltaNet ("linear_attention") and "full_attention" layers.
+    full_attention_interval: int
+    linear_key_heads: int
+    linear_value_heads: int
+    linear_head_dim: int
+    mrope_section: tuple[int, ...]
+    # Vision tower.
+    vision_depth: int
+    vision_hidden: int
+    vision_intermediate: int
+    vision_heads: int
+    vision_position_embeddings: int
+    patch_size: int = 16
+    spatial_merge: int = 2
+    # Every view is resized to image_size x image_size: a fixed token count per view keeps
+    # the expert's cross-attention shapes (and latency) constant.
+    image_size: int = 160
+    # In-context adaptation (MODEL.md section 5). 0 = the context-free variant.
+    context_chunks: int = 0
+    context_steps: int = 16          # K: executed actions per context chunk
+    context_action_tokens: int = 4   # K': tokens the action MLP emits per chunk
+    rope_theta: float = 10_000_000.0
+
+    def __post_init__(self) -> None:
+        if self.image_size % (self.patch_size * self.spatial_merge):
+            raise ConfigError(f"image_size {self.image_size} must be a multiple of "
+                              f"patch_size*spatial_merge = {self.patch_size * self.spatial_merge}")
+        if self.context_chunks < 0 or self.context_steps < 1 or self.context_action_tokens < 1:
+            raise ConfigError("context_chunks >= 0, context_steps >= 1, context_action_tokens >= 1")
+        if 2 * sum(self.mrope_section) != int(self.head_dim * 0.25):
+            raise ConfigError(f"mrope_section {self.mrope_section} must sum to head_dim*0.25/2 = "
+                              f"{int(self.head_dim * 0.25) // 2}")
+
+    @property
+    def tokens_per_view(self) -> int:
+        g = self.image_size // (self.patch_size * self.spatial_merge)
+        return g * g
+
+
+_TINY = VlmConfig(
+    name="tiny", hidden=128, layers=2, heads=4, kv_heads=2, head_dim=32, intermediate=256,
+    vocab_size=278, full_attention_interval=2, linear_key_heads=2, linear_value_heads=4,
+    linear_head_dim=32, mrope_section=(2, 1, 1), vision_depth=2, vision_hidden=128,
+    vision_intermediate=256, vision_heads=4, vision_position_embeddings=256, image_size=160)
+
+# Qwen3.5-4B text/vision sizes (D_vlm = 2560). A checkpoint's own config.json wins over these.
+_FULL = VlmConfig(
+    name="full", hidden=2560, layers=32, heads=16, kv_heads=4, head_dim=256, intermediate=9216,
+    vocab_size=248320, full_attention_interval=4, linear_key_heads=16, linear_value_heads=32,
+    linear_head_dim=128, mrope_section=(11, 11, 10), vision_depth=24, vision_hidden=1024,
+    vision_intermediate=4096, vision_heads=16, vision_position_embeddings=2304, image_size=448)
+
+VLM_PRESETS: dict[str, VlmConfig] = {
+    "tiny": _TINY,
+    "tiny-context": VlmConfig(**{**_TINY.__dict__, "name": "tiny-context", "context_chunks": 2}),
+    "full": _FULL,
+    "full-context": VlmConfig(**{**_FULL.__dict__, "name": "full-context", "context_chunks": 4}),
+}
+
+
+def vlm_preset(name: str) -> VlmConfig:
+    return preset(VLM_PRESETS, name, "VLM")

@@ -1,0 +1,227 @@
+"""The VLM half of the policy: a Qwen3.5 backbone plus the in-context history tokens.
+
+Input: current views, the structured prompt, optional execution history (MODEL.md sections
+1, 4, 5). Output: last-layer hidden states split into visual tokens of the current views (with
+camera index and patch coordinates) and language tokens (prompt text + history tokens).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from tether_vlm.config import VlmConfig
+from tether_vlm.images import patch_coords, to_patches
+from tether_vlm.prompt import Prompt, prompt_text
+from tether_vlm.tokenizer import Tokenizer
+
+log = logging.getLogger("tether.vlm")
+
+CANONICAL_DIM = 80
+
+
+@dataclass(frozen=True)
+class History:
+    """One executed context chunk h = (o_h, s_h, a_h), state/actions in normalised units."""
+
+    images: tuple[np.ndarray, ...]  # uint8 HxWx3 frames seen at the chunk's start
+    state: np.ndarray               # float32 [80]
+    actions: np.ndarray             # float32 [K, 80] (any K >= 1; resampled to context_steps)
+
+
+@dataclass(frozen=True)
+class VlmOutput:
+    visual_tokens: np.ndarray        # float32 [N_vis, D]
+    visual_camera_index: np.ndarray  # int32 [N_vis]
+    visual_patch_coords: np.ndarray  # float32 [N_vis, 2]
+    language_tokens: np.ndarray      # float32 [N_lang, D]
+
+
+def qwen_config(cfg: VlmConfig, tok: Tokenizer):
+    """transformers Qwen3_5Config for our sizes; special ids come from the tokenizer."""
+    from transformers import Qwen3_5Config
+
+    n = cfg.full_attention_interval
+    layer_types = ["full_attention" if (i + 1) % n == 0 else "linear_attention"
+                   for i in range(cfg.layers)]
+    s = tok.special
+    return Qwen3_5Config(
+        text_config=dict(
+            vocab_size=max(cfg.vocab_size, tok.vocab_size), hidden_size=cfg.hidden,
+            intermediate_size=cfg.intermediate, num_hidden_layers=cfg.layers,
+            num_attention_heads=cfg.heads, num_key_value_heads=cfg.kv_heads,
+            head_dim=cfg.head_dim, linear_num_key_heads=cfg.linear_key_heads,
+            linear_num_value_heads=cfg.linear_value_heads,
+            linear_key_head_dim=cfg.linear_head_dim, linear_value_head_dim=cfg.linear_head_dim,
+            layer_types=layer_types, max_position_embeddings=32768, pad_token_id=s.pad,
+            rope_parameters=dict(rope_type="default", rope_theta=cfg.rope_theta,
+                                 partial_rotary_factor=0.25,
+                                 mrope_section=list(cfg.mrope_section), mrope_interleaved=True)),
+        vision_config=dict(
+            depth=cfg.vision_depth, hidden_size=cfg.vision_hidden,
+            intermediate_size=cfg.vision_intermediate, num_heads=cfg.vision_heads,
+            out_hidden_size=cfg.hidden, num_position_embeddings=cfg.vision_position_embeddings,
+            patch_size=cfg.patch_size, spatial_merge_size=cfg.spatial_merge,
+            temporal_patch_size=2),
+        image_token_id=s.image_pad, video_token_id=s.video_pad,
+        vision_start_token_id=s.vision_start, vision_end_token_id=s.vision_end)
+
+
+class HistoryTokens(nn.Module):
+    """t_h^s = MLP_s(s_h) + e_h ;  t_h^{a,0..K'-1} = reshape(MLP_a(flatten(a_h))) + e_h + e_slot."""
+
+    def __init__(self, cfg: VlmConfig) -> None:
+        super().__init__()
+        d, k, kp = cfg.hidden, cfg.context_steps, cfg.context_action_tokens
+        self.k, self.kp, self.d = k, kp, d
+        self.state_mlp = nn.Sequential(nn.Linear(CANONICAL_DIM, d), nn.SiLU(), nn.Linear(d, d))
+        self.action_mlp = nn.Sequential(nn.Linear(k * CANONICAL_DIM, d), nn.SiLU(),
+                                        nn.Linear(d, kp * d))
+        self.chunk_emb = nn.Embedding(max(cfg.context_chunks, 1), d)
+        self.slot_emb = nn.Embedding(kp, d)
+
+    def forward(self, states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """states [C, 80], actions [C, K, 80] -> tokens [C * (1 + K'), D], chunk-major."""
+        c = states.shape[0]
+        e_h = self.chunk_emb(torch.arange(c, device=states.device))[:, None]        # [C,1,D]
+        ts = self.state_mlp(states)[:, None] + e_h                                   # [C,1,D]
+        ta = self.action_mlp(actions.reshape(c, -1)).reshape(c, self.kp, self.d)
+        ta = ta + e_h + self.slot_emb.weight[None]
+        return torch.cat([ts, ta], 1).reshape(c * (1 + self.kp), self.d)
+
+
+class VlmEncoder(nn.Module):
+    """Qwen3.5 backbone (transformers) + history MLPs. `encode` is the whole request path."""
+
+    def __init__(self, cfg: VlmConfig, tokenizer: Tokenizer | None = None) -> None:
+        super().__init__()
+        from transformers import Qwen3_5Model
+
+        self.cfg = cfg
+        self.tokenizer = tokenizer or Tokenizer.byte_level()
+        self.backbone = Qwen3_5Model(qwen_config(cfg, self.tokenizer))
+        self.history = HistoryTokens(cfg) if cfg.context_chunks > 0 else None
+        self._coords = patch_coords(cfg.image_size, cfg.patch_size, cfg.spatial_merge)
+
+    # -- weights --------------------------------------------------------------------------
+    def load_hf_backbone(self, directory: Path) -> None:
+        """Load Qwen3.5 weights from a local HF checkpoint dir (*.safetensors, sharded or not).
+        `model.visual.*` / `model.language_model.*` map onto the backbone; lm_head is unused."""
+        from safetensors import safe_open
+
+        files = sorted(Path(directory).glob("*.safetensors"))
+        if not files:
+            raise FileNotFoundError(f"{directory}: no *.safetensors files")
+        state: dict[str, torch.Tensor] = {}
+        for f in files:
+            with safe_open(str(f), framework="pt") as h:
+                for k in h.keys():
+                    name = k.removeprefix("model.")
+                    if name.startswith(("visual.", "language_model.")):
+                        state[name] = h.get_tensor(k)
+        missing, unexpected = self.backbone.load_state_dict(state, strict=False)
+        if unexpected or missing:
+            raise ValueError(f"{directory}: {len(missing)} missing / {len(unexpected)} unexpected "
+                             f"backbone tensors (first: {(missing or unexpected)[:3]})")
+        log.info("loaded %d backbone tensors from %s", len(state), directory)
+
+    # -- request path ---------------------------------------------------------------------
+    def _pad_history(self, history: list[History]) -> list[History]:
+        """Keep the most recent context_chunks entries; at episode start the missing ones are
+        zero placeholders (black frame, zero state and actions) so the sequence layout is the
+        one the model was trained with."""
+        c = self.cfg.context_chunks
+        hist = list(history)[-c:]
+        if len(hist) < c:
+            s = self.cfg.image_size
+            blank = History(images=(np.zeros((s, s, 3), np.uint8),),
+                            state=np.zeros(CANONICAL_DIM, np.float32),
+                            actions=np.zeros((self.cfg.context_steps, CANONICAL_DIM), np.float32))
+            hist = [blank] * (c - len(hist)) + hist
+        return hist
+
+    def _fit_actions(self, a: np.ndarray) -> np.ndarray:
+        """Executed chunks may be shorter or longer than K: keep the last K, pad with the last
+        executed action (never zeros: zero is a real value in normalised space)."""
+        a = np.asarray(a, np.float32).reshape(-1, CANONICAL_DIM)
+        k = self.cfg.context_steps
+        if len(a) == 0:
+            return np.zeros((k, CANONICAL_DIM), np.float32)
+        a = a[-k:]
+        if len(a) < k:
+            a = np.concatenate([a, np.repeat(a[-1:], k - len(a), 0)], 0)
+        return a
+
+    @torch.inference_mode()
+    def encode(self, images: list[np.ndarray], prompt: Prompt,
+               history: list[History] | None = None) -> VlmOutput:
+        cfg, sp = self.cfg, self.tokenizer.special
+        if not images:
+            raise ValueError("at least one camera view is needed")
+        hist = self._pad_history(history or []) if self.history is not None else []
+        hist_images = [im for h in hist for im in h.images]
+        all_images = hist_images + list(images)
+        n_tok = cfg.tokens_per_view
+        device = next(self.parameters()).device
+
+        text = prompt_text(prompt, history_images=len(hist_images), current_images=len(images))
+        ids: list[int] = [sp.im_start] + self.tokenizer.encode("user\n")
+        types: list[int] = [0] * len(ids)
+        for _ in all_images:
+            ids += [sp.vision_start] + [sp.image_pad] * n_tok + [sp.vision_end]
+            types += [0] + [1] * n_tok + [0]
+        body = self.tokenizer.encode(text)
+        ids += body
+        types += [0] * len(body)
+        n_hist_tok = len(hist) * (1 + cfg.context_action_tokens)
+        hist_start = len(ids)
+        # History tokens sit at text positions (pad id as a placeholder; their embeddings are
+        # replaced below); "unified" mode appends them to the VLM input sequence.
+        ids += [sp.pad] * n_hist_tok
+        types += [0] * n_hist_tok
+        tail = [sp.im_end] + self.tokenizer.encode("\n") + [sp.im_start] + \
+            self.tokenizer.encode("assistant\n")
+        ids += tail
+        types += [0] * len(tail)
+
+        input_ids = torch.tensor([ids], device=device)
+        mm_types = torch.tensor([types], device=device)
+        pixels, grid = to_patches(all_images, cfg.image_size, cfg.patch_size, cfg.spatial_merge)
+        emb = self.backbone.get_input_embeddings()(input_ids)
+        if n_hist_tok:
+            states = torch.from_numpy(np.stack([np.asarray(h.state, np.float32) for h in hist]))
+            acts = torch.from_numpy(np.stack([self._fit_actions(h.actions) for h in hist]))
+            emb = emb.clone()
+            emb[0, hist_start:hist_start + n_hist_tok] = self.history(
+                states.to(device), acts.to(device)).to(emb.dtype)
+        out = self.backbone(input_ids=input_ids, inputs_embeds=emb, mm_token_type_ids=mm_types,
+                            pixel_values=pixels.to(device, emb.dtype),
+                            image_grid_thw=grid.to(device))
+        h = out.last_hidden_state[0].float()
+
+        is_img = mm_types[0] == 1
+        img_pos = torch.nonzero(is_img).squeeze(1)
+        cur = img_pos[len(hist_images) * n_tok:]          # current views only
+        lang = h[~is_img]
+        vis = h[cur]
+        n_views = len(images)
+        return VlmOutput(
+            visual_tokens=vis.cpu().numpy(),
+            visual_camera_index=np.repeat(np.arange(n_views, dtype=np.int32), n_tok),
+            visual_patch_coords=np.tile(self._coords, (n_views, 1)),
+            language_tokens=lang.cpu().numpy())
+
+
+def build_encoder(cfg: VlmConfig, *, seed: int = 0, tokenizer_dir: Path | None = None,
+                  device: str | torch.device = "cpu") -> VlmEncoder:
+    """Deterministic random init from `seed` (the same seed gives the same weights)."""
+    tok = Tokenizer.from_dir(tokenizer_dir) if tokenizer_dir else None
+    torch.manual_seed(seed)
+    with torch.device(device):
+        enc = VlmEncoder(cfg, tok)
+    return enc.eval()
