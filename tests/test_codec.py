@@ -415,10 +415,31 @@ def _mutated(fn):
     (lambda d: setattr(d, "base_frame", "tool_flange"), "base_frame: frame 'tool_flange'"),
     (lambda d: setattr(d.cameras[0].mount.fixed_in_base.rotation, "w", 0.0), "unit quaternion"),
     (lambda d: setattr(d.cameras[1].mount.attached, "link", "hand"), "attached.link: frame 'hand'"),
+    (lambda d: d.cameras[0].ClearField("mount"), "calibrated but has no mount"),
 ])
 def test_description_errors_name_the_problem(mutate, message):
     with pytest.raises(CodecError, match=message):
         EmbodimentCodec(_mutated(mutate))
+
+
+def test_ee_mode_needs_an_ee_frame():
+    desc = E.ur5e_description()
+    desc.arms[0].ee_frame = ""
+    codec = EmbodimentCodec(desc)
+    assert not codec.mask[7:16].any() and not codec.action_mask[7:16].any()
+    codec.decode_chunk(np.zeros((2, 80)), np.zeros(6), mode="joint")
+    with pytest.raises(CodecError, match="no ee_frame"):
+        codec.decode_chunk(np.zeros((2, 80)), np.zeros(6), mode="ee")
+
+
+def test_uncalibrated_cameras_may_omit_extrinsics():
+    desc = E.ur5e_description(calibrated=False)
+    desc.cameras[0].ClearField("mount")
+    desc.cameras[1].mount.attached.ClearField("link_to_camera")
+    codec = EmbodimentCodec(desc)
+    assert not codec.calibrated()
+    np.testing.assert_array_equal(codec.reference_camera_poses(np.zeros(6))[0], np.eye(4))
+    np.testing.assert_array_equal(codec.camera_poses(np.zeros(6))["front"], np.eye(4))
 
 
 def test_base_frame_may_be_a_fixed_model_body():

@@ -144,19 +144,27 @@ class EmbodimentCodec:
             kind = c.mount.WhichOneof("mount")
             cam = _Camera(name=c.name, calibrated=bool(c.calibrated))
             if kind == "fixed_in_base":
-                cam.t_base_cam = pose_to_matrix(c.mount.fixed_in_base, context=f"{ctx} fixed_in_base")
+                cam.t_base_cam = self._mount_pose(c.mount.fixed_in_base, cam, f"{ctx} fixed_in_base")
             elif kind == "attached":
                 link = c.mount.attached.link
                 cam.link = link
                 cam.link_fid = self.kin.frame_id(link, field=f"{ctx} attached.link")
-                cam.t_link_cam = pose_to_matrix(c.mount.attached.link_to_camera,
-                                                context=f"{ctx} attached.link_to_camera")
+                cam.t_link_cam = self._mount_pose(c.mount.attached.link_to_camera, cam,
+                                                  f"{ctx} attached.link_to_camera")
             elif c.calibrated:
                 raise CodecError(f"{ctx}: calibrated but has no mount (extrinsics)")
             else:
                 cam.t_base_cam = np.eye(4)  # unknown extrinsics; only ever used as identity
             cams[c.name] = cam
         return cams
+
+    @staticmethod
+    def _mount_pose(p: common_pb2.Pose, cam: _Camera, context: str) -> np.ndarray:
+        # An uncalibrated camera may leave its pose unset: its extrinsics never enter a delta,
+        # so identity is a harmless placeholder there.
+        if not cam.calibrated and not p.HasField("rotation"):
+            return np.eye(4)
+        return pose_to_matrix(p, context=context)
 
     def _parse_arms(self, desc: robot_pb2.EmbodimentDescription) -> list[_Arm]:
         if not desc.arms:
@@ -227,7 +235,9 @@ class EmbodimentCodec:
         return [a.reference_camera for a in self._arms]
 
     def mask_for(self, mode: str) -> np.ndarray:
-        """Action dims that `mode` reads (decode) / writes (encode_actions)."""
+        """Action dims that encode_actions writes in `mode`; decode_chunk rejects NaN/inf in
+        these (in "ee" mode the joint slots are not used by IK, but a NaN there still means a
+        broken chunk)."""
         self._check_mode(mode)
         if mode == "ee":
             return self.action_mask.copy()
@@ -394,9 +404,9 @@ class EmbodimentCodec:
         return out
 
     def _decode_ee(self, c: np.ndarray, q_obs: np.ndarray, cam_poses, out: np.ndarray) -> None:
-        missing = [a.index for a in self._arms if a.ee_fid is None]
+        missing = [a.index for a in self._arms if a.ee_fid is None or len(a.joints) == 0]
         if missing:
-            raise CodecError(f"ee-mode decode: arms {missing} have no ee_frame")
+            raise CodecError(f"ee-mode decode: arms {missing} have no ee_frame or no arm_joints")
         ee_obs, cams = self._ee_and_cams(q_obs)
         refs = self._resolve_cam_poses(cam_poses, cams)
         h = c.shape[0]
