@@ -1,0 +1,1 @@
+"""tether_recorder: MCAP recording, episode reading, replay and Rerun viewing."""
