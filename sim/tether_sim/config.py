@@ -34,6 +34,10 @@ class SimConfig(GatewayConfig):
             hint = f"; did you mean {close[0]!r}?" if close else ""
             raise ConfigError(f"{self.embodiment} has no task {self.task!r}{hint} "
                               f"(known: {list(TASKS[self.embodiment])})")
+        if not 250.0 <= self.control_rate_hz <= 2000.0:
+            # The physics step is 1/control_rate; the servo gains are stable in this range.
+            raise ConfigError(f"control_rate_hz={self.control_rate_hz} outside [250, 2000] "
+                              "for the simulator")
         if self.seed < 0:
             raise ConfigError(f"seed={self.seed} must be >= 0")
         for name in ("image_width", "image_height"):

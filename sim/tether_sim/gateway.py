@@ -51,6 +51,9 @@ def disable_fancy_flags(scene: mujoco.MjvScene) -> None:
 
 
 class MujocoGateway(RobotGateway, EpisodeControl):
+    # One state per physics step, published from the physics thread (see RobotGateway).
+    pushes_state = True
+
     def __init__(self, config: SimConfig) -> None:
         if not isinstance(config, SimConfig):
             raise ConfigError(f"MujocoGateway needs a SimConfig, not {type(config).__name__}")
@@ -66,7 +69,7 @@ class MujocoGateway(RobotGateway, EpisodeControl):
         self._seed = 0
         self._episode = 0
         self.slips = 0                       # times physics fell behind by > MAX_LAG_S
-        self.render_ms: list[float] = []     # per-tick render time (last 100)
+        self.render_ms: list[float] = []     # render time per frame, recent ticks
 
     # -- lifecycle -----------------------------------------------------------------------
     def start(self) -> None:
@@ -77,6 +80,8 @@ class MujocoGateway(RobotGateway, EpisodeControl):
         scene = build_scene(cfg.embodiment)
         self._scene = scene
         self._model = scene.model
+        # One physics step per control tick: each step publishes one JointState.
+        self._model.opt.timestep = 1.0 / cfg.control_rate_hz
         self._data = mujoco.MjData(scene.model)
         self._desc = describe_scene(scene, width=cfg.image_width, height=cfg.image_height,
                                     camera_rate_hz=cfg.camera_rate_hz,
@@ -84,9 +89,6 @@ class MujocoGateway(RobotGateway, EpisodeControl):
                                     policy_rate_hz=cfg.policy_rate_hz, with_cameras=cfg.cameras)
         self._set_limits(self._desc)
         self._reset_locked(cfg.seed, cfg.task or scene.default_task)
-        if abs(1.0 / self._model.opt.timestep - cfg.control_rate_hz) > 1e-6:
-            log.warning("physics runs at %.0f Hz, state is published at %.0f Hz",
-                        1.0 / self._model.opt.timestep, cfg.control_rate_hz)
         self._stop.clear()
         self._threads = [threading.Thread(target=self._physics_loop, name="physics", daemon=True)]
         if cfg.cameras:
@@ -110,7 +112,9 @@ class MujocoGateway(RobotGateway, EpisodeControl):
             t.join(timeout=2.0)
         self._threads.clear()
         self._scene = None
-        log.info("simulation stopped (%d real-time slips)", self.slips)
+        render = f"{np.median(self.render_ms):.1f} ms" if self.render_ms else "n/a"
+        log.info("simulation stopped: %d real-time slips, median render %s per frame",
+                 self.slips, render)
 
     # -- contract ------------------------------------------------------------------------
     def describe(self) -> EmbodimentDescription:
@@ -182,6 +186,10 @@ class MujocoGateway(RobotGateway, EpisodeControl):
                 d.ctrl[:] = self._ctrl
                 mujoco.mj_step(m, d)
                 self._snapshot()
+            try:
+                self._emit_state(self._sample)
+            except Exception:  # a publishing failure must not stop the simulated robot
+                log.exception("state sink failed at t=%.3f s", d.time)
             steps += 1
             if steps % 500 == 0:
                 counts = np.array([w.number for w in d.warning])
@@ -220,6 +228,7 @@ class MujocoGateway(RobotGateway, EpisodeControl):
                     rd.qpos[:] = self._data.qpos
                     rd.time = self._data.time
                     joints = self._sample.position
+                busy = 0.0   # rendering only (kinematics + scene + GL), not JPEG/publish
                 t0 = time.perf_counter()
                 mujoco.mj_kinematics(m, rd)
                 mujoco.mj_camlight(m, rd)
@@ -227,9 +236,11 @@ class MujocoGateway(RobotGateway, EpisodeControl):
                 for name in names:
                     renderer.update_scene(rd, camera=name, scene_option=opt)
                     rgb = renderer.render()
+                    busy += time.perf_counter() - t0
                     self._emit_frame(CameraFrame(camera=name, stamp_ns=stamp, rgb=rgb,
                                                  joint_position=joints))
-                self.render_ms = (self.render_ms + [1e3 * (time.perf_counter() - t0)])[-100:]
+                    t0 = time.perf_counter()
+                self.render_ms = (self.render_ms + [1e3 * busy / len(names)])[-300:]
                 next_t += period
                 delay = next_t - time.perf_counter()
                 if delay > 0:

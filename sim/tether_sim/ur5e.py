@@ -34,6 +34,10 @@ HOME_ARM = (0.0, -1.9, 2.1, -1.77, -1.5708, 0.0)   # gripper above the table, po
 HOME_GRIPPER = 0.04                  # m per finger, open (0 = closed)
 ARM_LIMITS = (3.0, 10.0, 100.0)      # rad/s, rad/s^2, rad/s^3 (UR5e: 180 deg/s max)
 GRIPPER_LIMITS = (0.1, 1.0, 10.0)    # m/s, m/s^2, m/s^3
+_BLUE, _GREY, _DARK = (0.49, 0.68, 0.8, 1), (0.82, 0.82, 0.82, 1), (0.15, 0.15, 0.15, 1)
+COLLISION_RGBA = {"base_col": _DARK, "shoulder_col": _BLUE, "upperarm_col": _GREY,
+                  "forearm_col": _GREY, "wrist1_col": _BLUE, "wrist2_col": _BLUE,
+                  "wrist3_col": _DARK}
 CUBE_HALF = 0.025
 COLOURS = {"red": (0.9, 0.1, 0.1, 1), "green": (0.1, 0.8, 0.2, 1), "blue": (0.1, 0.3, 0.9, 1)}
 BIN_CENTER = (0.45, 0.35)
@@ -99,8 +103,8 @@ def _scene_dressing(spec: mujoco.MjSpec) -> None:
         b.add_freejoint(name=f"{c}_cube_joint")
         add_box(b, f"{c}_cube", (0, 0, 0), (CUBE_HALF,) * 3, rgba, mass=0.05,
                 friction=[1.0, 0.005, 0.0001], condim=4)
-    front = spec.worldbody.add_camera(name="front", pos=[1.35, 0.0, 0.55], fovy=55)
-    front.quat = look_at_quat(front.pos, (0.45, 0.0, 0.0))
+    front = spec.worldbody.add_camera(name="front", pos=[1.3, 0.0, 0.75], fovy=60)
+    front.quat = look_at_quat(front.pos, (0.3, 0.0, 0.12))
 
 
 def build() -> SimScene:
@@ -124,6 +128,16 @@ def build() -> SimScene:
 
     for body in spec.body("base").find_all(mujoco.mjtObj.mjOBJ_BODY):
         body.gravcomp = 1.0
+    for geom in spec.body("base").find_all(mujoco.mjtObj.mjOBJ_GEOM):
+        if geom.type != mujoco.mjtGeom.mjGEOM_MESH or geom.name.startswith(GRIPPER_PREFIX):
+            continue
+        if geom.group == 1:
+            # The arm's visual meshes have 130k faces (12 ms/frame on llvmpipe); its collision
+            # meshes (8k faces, drawn in UR colours) keep two cameras inside the 33 ms budget.
+            # Group 4 is not drawn; physics ignores groups.
+            geom.group = 4
+        elif geom.name in COLLISION_RGBA:
+            geom.rgba = COLLISION_RGBA[geom.name]
     joints: list[SimJoint] = []
     for jn in ARM_JOINTS:
         kp, kv, tmax = GAINS[jn]

@@ -43,16 +43,27 @@ class CameraFrame:
 
 
 FrameSink = Callable[[CameraFrame], None]
+StateSink = Callable[[JointSample], None]
 
 
 class RobotGateway(ABC):
-    """One robot: describe it, read its joints, command setpoints, stream camera frames."""
+    """One robot: describe it, read its joints, command setpoints, stream camera frames.
+
+    State reaches the node in one of two ways. Polled (default): the node reads `read_state`
+    at the control rate on its own clock. Pushed (`pushes_state = True`): the platform's own
+    control cycle (a simulator step, a hardware bus cycle) calls `_emit_state` once per tick,
+    which publishes every measured sample exactly once and keeps the rate when the host is
+    busy, because the cycle that catches up also publishes.
+    """
+
+    pushes_state: bool = False
 
     def __init__(self, config: GatewayConfig) -> None:
         self.config = config
         self._limits_lo: np.ndarray | None = None
         self._limits_hi: np.ndarray | None = None
         self._frame_sink: FrameSink | None = None
+        self._state_sink: StateSink | None = None
         self._cmd_lock = threading.Lock()
 
     # -- implemented by each platform ----------------------------------------------------
@@ -85,6 +96,15 @@ class RobotGateway(ABC):
         sink = self._frame_sink
         if sink is not None:
             sink(frame)
+
+    def set_state_sink(self, sink: StateSink | None) -> None:
+        """Where pushed state samples go (only used when `pushes_state`)."""
+        self._state_sink = sink
+
+    def _emit_state(self, sample: JointSample) -> None:
+        sink = self._state_sink
+        if sink is not None:
+            sink(sample)
 
     def _set_limits(self, desc: EmbodimentDescription) -> None:
         self._limits_lo = np.array([j.min_position for j in desc.joints], dtype=np.float64)

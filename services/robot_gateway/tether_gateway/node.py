@@ -25,7 +25,7 @@ from tether_schemas.topics import key
 
 from tether_gateway.description import check_description
 from tether_gateway.errors import CommandRejected, UnknownTaskError
-from tether_gateway.gateway import CameraFrame, EpisodeControl, RobotGateway
+from tether_gateway.gateway import CameraFrame, EpisodeControl, JointSample, RobotGateway
 
 log = logging.getLogger("tether.gateway")
 
@@ -37,7 +37,7 @@ class NodeStats:
     commands_rejected: int = 0
     commands_clamped: int = 0
     frames_published: int = 0
-    late_ticks: int = 0       # state ticks that started more than one period late
+    late_ticks: int = 0       # polled state ticks that started more than one period late
 
 
 def encode_jpeg(rgb, quality: int) -> bytes:
@@ -70,6 +70,7 @@ class GatewayNode:
         self._desc = desc
         r = self.robot
         self._state_pub = self.bus.publisher("state", JointState, robot=r)
+        self._names = [j.name for j in desc.joints]
         if cfg.cameras:
             for cam in desc.cameras:
                 self._cam_pubs[cam.name] = self.bus.publisher("camera", Image, robot=r,
@@ -83,9 +84,12 @@ class GatewayNode:
                                robot=r)
             self.bus.queryable("episode_status", ResetRequest, EpisodeStatus,
                                self._on_status, allow_empty=True, robot=r)
-        self._state_thread = threading.Thread(target=self._state_loop, name="state-pub",
-                                              daemon=True)
-        self._state_thread.start()
+        if self.gateway.pushes_state:
+            self.gateway.set_state_sink(self._publish_state)
+        else:
+            self._state_thread = threading.Thread(target=self._state_loop, name="state-pub",
+                                                  daemon=True)
+            self._state_thread.start()
         self.bus.liveliness_token("gateway", r)
         log.info("gateway %s ready: %s, %d joints, cameras %s, state at %.0f Hz", r,
                  desc.platform, len(desc.joints), sorted(self._cam_pubs), cfg.control_rate_hz)
@@ -95,6 +99,7 @@ class GatewayNode:
         if self._state_thread is not None:
             self._state_thread.join(timeout=2.0)
         self.gateway.set_frame_sink(None)
+        self.gateway.set_state_sink(None)
         self.gateway.stop()
         self.bus.close()
         s = self.stats
@@ -103,20 +108,24 @@ class GatewayNode:
                  s.commands_rejected, s.commands_clamped, s.frames_published, s.late_ticks)
 
     # -- state at the control rate -------------------------------------------------------
+    def _publish_state(self, s: JointSample) -> None:
+        if self._stop.is_set():
+            return
+        msg = JointState(position=s.position.tolist(), velocity=s.velocity.tolist(),
+                         effort=s.effort.tolist())
+        if self.stats.states_published % 500 == 0:
+            # Names in every message would triple its size; every 500th lets a late joiner
+            # check the joint order without a describe query.
+            msg.names.extend(self._names)
+        self._state_pub.put(msg)
+        self.stats.states_published += 1
+
     def _state_loop(self) -> None:
         period = 1.0 / self.gateway.config.control_rate_hz
         next_t = time.perf_counter()
         while not self._stop.is_set():
             try:
-                s = self.gateway.read_state()
-                msg = JointState(position=s.position.tolist(), velocity=s.velocity.tolist(),
-                                 effort=s.effort.tolist())
-                if self.stats.states_published % 500 == 0:
-                    # Names in every message would triple its size; every 500th lets a late
-                    # joiner check the joint order without a describe query.
-                    msg.names.extend(j.name for j in self._desc.joints)
-                self._state_pub.put(msg)
-                self.stats.states_published += 1
+                self._publish_state(self.gateway.read_state())
             except Exception:  # a failed read must not silence the robot's heartbeat
                 log.exception("state publish on %s failed", self.robot)
             next_t += period

@@ -1,0 +1,132 @@
+"""Shared test helpers: free loopback ports, managed subprocesses, loopback Zenoh sessions.
+
+Every process a test starts is terminated in teardown (SIGTERM, then SIGKILL); every Zenoh
+session uses explicit tcp/127.0.0.1 endpoints and never multicasts (TransportConfig forces it).
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parent.parent
+PYTHON = sys.executable
+
+
+def find_free_port() -> int:
+    """A TCP port on 127.0.0.1 that was free a moment ago (bind to port 0 and release)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def loopback_endpoint(port: int | None = None) -> str:
+    return f"tcp/127.0.0.1:{port or find_free_port()}"
+
+
+@pytest.fixture
+def free_port() -> int:
+    return find_free_port()
+
+
+class ManagedProcess:
+    """A subprocess whose stdout+stderr go to a log file; `stop()` never leaves an orphan."""
+
+    def __init__(self, name: str, argv: list[str], log_path: Path, env: dict | None = None,
+                 cwd: Path = REPO) -> None:
+        self.name, self.argv, self.log_path = name, argv, log_path
+        self._log = open(log_path, "wb")
+        full_env = {**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})}
+        self.proc = subprocess.Popen(argv, stdout=self._log, stderr=subprocess.STDOUT,
+                                     env=full_env, cwd=cwd, start_new_session=True)
+
+    @property
+    def pid(self) -> int:
+        return self.proc.pid
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def log_text(self) -> str:
+        self._log.flush()
+        return self.log_path.read_text(errors="replace")
+
+    def wait_for_log(self, needle: str, timeout_s: float) -> bool:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if needle in self.log_text():
+                return True
+            time.sleep(0.05)
+        return False
+
+    def stop(self, timeout_s: float = 5.0) -> int | None:
+        """SIGTERM, wait, then SIGKILL; returns the exit code (None if it had to be killed)."""
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout=timeout_s)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(timeout=timeout_s)
+                self._log.close()
+                return None
+        self._log.close()
+        return self.proc.returncode
+
+
+class Launcher:
+    """Starts ManagedProcesses and stops all of them (in reverse order) on `close()`."""
+
+    def __init__(self, log_dir: Path) -> None:
+        self.log_dir = log_dir
+        self.procs: list[ManagedProcess] = []
+
+    def __call__(self, name: str, argv: list[str], env: dict | None = None) -> ManagedProcess:
+        p = ManagedProcess(name, argv, self.log_dir / f"{name}-{len(self.procs)}.log", env)
+        self.procs.append(p)
+        return p
+
+    def python_module(self, name: str, module: str, *args: str,
+                      env: dict | None = None) -> ManagedProcess:
+        return self(name, [PYTHON, "-m", module, *args], env)
+
+    def close(self) -> None:
+        for p in reversed(self.procs):
+            p.stop()
+        self.procs.clear()
+
+
+@pytest.fixture
+def launch(tmp_path):
+    """Function-scoped launcher: `launch(name, argv)` / `launch.python_module(name, mod, ...)`."""
+    launcher = Launcher(tmp_path)
+    yield launcher
+    launcher.close()
+
+
+@pytest.fixture(scope="module")
+def launch_module(tmp_path_factory):
+    """Module-scoped launcher for processes shared by several tests (one start per module)."""
+    launcher = Launcher(tmp_path_factory.mktemp("procs"))
+    yield launcher
+    launcher.close()
+
+
+def open_bus(connect: str, name: str = "test"):
+    """A typed Bus in peer mode connected to one loopback endpoint (caller closes it)."""
+    from tether_bus import Bus, TransportConfig, open_session
+
+    session = open_session(TransportConfig(mode="peer", connect=(connect,)))
+    return Bus(session, name=name)
+
+
+def close_bus(bus) -> None:
+    bus.close()
+    bus.session.close()
