@@ -201,3 +201,54 @@ def test_success_predicate(scene) -> None:
         for _ in range(100):   # and it stays true while the object settles
             mujoco.mj_step(m, d)
         assert task.success(m, d), f"{name}: success lost while the object rests in the target"
+
+
+# -- configuration and lifecycle -----------------------------------------------------------
+def test_config_rejects_unknown_keys_with_a_hint() -> None:
+    from tether_gateway import ConfigError
+    from tether_sim.config import SimConfig, preset
+
+    with pytest.raises(ConfigError, match="did you mean 'embodiment'"):
+        SimConfig.from_dict({"robot_id": "aloha0", "embodyment": "aloha"})
+    with pytest.raises(ConfigError, match="did you mean 'ur5e'"):
+        SimConfig(embodiment="ur5")
+    with pytest.raises(ConfigError, match="did you mean 'pick_red_cube'"):
+        SimConfig(embodiment="ur5e", task="pick_rde_cube")
+    assert preset("ur5e").replace(seed=3).seed == 3
+    with pytest.raises(Exception):
+        preset("aloha").seed = 1   # frozen
+
+
+def test_gateway_lifecycle_in_process() -> None:
+    from tether_gateway import CommandRejected, NotStartedError
+    from tether_sim.config import SimConfig
+    from tether_sim.gateway import MujocoGateway
+
+    gw = MujocoGateway(SimConfig(robot_id="ur5e9", embodiment="ur5e", cameras=False))
+    with pytest.raises(NotStartedError):   # construction is cheap: nothing acquired yet
+        gw.command(np.zeros(7))
+    gw.start()
+    try:
+        desc = gw.describe()
+        assert len(desc.cameras) == 0 and all(not a.reference_camera for a in desc.arms)
+        with pytest.raises(CommandRejected, match="non-finite"):
+            gw.command([float("nan")] * len(desc.joints))
+        with pytest.raises(CommandRejected, match="joints"):
+            gw.command([0.0] * (len(desc.joints) + 1))
+        hi = np.array([j.max_position for j in desc.joints])
+        assert (gw.command(hi + 1.0) == hi).all()
+    finally:
+        gw.stop()
+        gw.stop()   # idempotent
+
+
+def test_cli_help() -> None:
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-m", "tether_sim", "--help"], capture_output=True,
+                         text=True, timeout=60)
+    assert out.returncode == 0
+    for flag in ("--robot-id", "--embodiment", "--task", "--seed", "--no-cameras", "--duration",
+                 "--mode", "--connect", "--listen", "--config"):
+        assert flag in out.stdout
