@@ -123,7 +123,7 @@ def load_config(directory: Path) -> PolicyConfig:
 def load_checkpoint(directory: Path, *, expert: bool = True, vlm: bool = False,
                     device: str = "cpu") -> Policy:
     """Load the parts asked for; missing or mismatched tensors fail loudly (strict)."""
-    from tether_vlm.model import build_encoder
+    from tether_vlm.model import load_encoder_weights
 
     d = Path(directory)
     cfg = load_config(d)
@@ -140,38 +140,8 @@ def load_checkpoint(directory: Path, *, expert: bool = True, vlm: bool = False,
         net.eval()
     enc = None
     if vlm:
-        enc = load_vlm(d, cfg.vlm, device=device)
+        enc = load_encoder_weights(d, cfg.vlm, device=device)
     return Policy(cfg, net, stats, enc)
-
-
-def load_vlm(directory: Path, cfg: VlmConfig, *, device: str = "cpu"):
-    from tether_vlm.model import VlmEncoder
-
-    tok_dir = Path(directory) / "tokenizer"
-    from tether_vlm.tokenizer import Tokenizer
-
-    tok = Tokenizer.from_dir(tok_dir) if tok_dir.is_dir() else None
-    with torch.device("meta"):
-        enc = VlmEncoder(cfg, tok)
-    state = load_file(str(Path(directory) / "vlm.safetensors"), device=device)
-    enc.load_state_dict(state, strict=True, assign=True)
-    # Non-persistent buffers (rotary inv_freq) stay on meta after assign: rebuild them.
-    _rebuild_buffers(enc, cfg, tok, device)
-    return enc.eval()
-
-
-def _rebuild_buffers(enc, cfg: VlmConfig, tok, device: str) -> None:
-    from tether_vlm.model import VlmEncoder
-
-    fresh = None
-    for name, buf in list(enc.named_buffers()):
-        if buf.is_meta:
-            if fresh is None:
-                torch.manual_seed(0)
-                fresh = dict(VlmEncoder(cfg, tok).named_buffers())
-            mod_name, _, attr = name.rpartition(".")
-            mod = enc.get_submodule(mod_name)
-            setattr(mod, attr, fresh[name].to(device))
 
 
 def main(argv: list[str] | None = None) -> int:

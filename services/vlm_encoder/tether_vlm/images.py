@@ -46,3 +46,51 @@ def patch_coords(size: int, patch: int, merge: int) -> np.ndarray:
     c = (np.arange(n, dtype=np.float32) + 0.5) / n
     v, u = np.meshgrid(c, c, indexing="ij")
     return np.stack([u.ravel(), v.ravel()], axis=1)
+
+
+class ImageDecodeError(ValueError):
+    """An Image message does not hold a decodable frame."""
+
+
+def decode_image(msg, *, field: str = "image") -> np.ndarray:
+    """tether.v1.Image (JPEG, PNG, RGB8, MONO8) -> uint8 HxWx3."""
+    import io
+
+    from PIL import Image as PILImage
+    from tether_schemas.v1.robot_pb2 import ImageEncoding
+
+    enc = msg.encoding
+    if enc in (ImageEncoding.IMAGE_ENCODING_JPEG, ImageEncoding.IMAGE_ENCODING_PNG):
+        try:
+            with PILImage.open(io.BytesIO(msg.data)) as im:
+                return np.asarray(im.convert("RGB"))
+        except Exception as e:  # Pillow raises many types for corrupt data
+            raise ImageDecodeError(f"{field} ({msg.camera!r}): cannot decode "
+                                   f"{ImageEncoding.Name(enc)}: {e}") from None
+    if enc in (ImageEncoding.IMAGE_ENCODING_RGB8, ImageEncoding.IMAGE_ENCODING_MONO8):
+        ch = 3 if enc == ImageEncoding.IMAGE_ENCODING_RGB8 else 1
+        n = msg.width * msg.height * ch
+        if n == 0 or len(msg.data) != n:
+            raise ImageDecodeError(f"{field} ({msg.camera!r}): {len(msg.data)} bytes for "
+                                   f"{msg.width}x{msg.height}x{ch}")
+        a = np.frombuffer(msg.data, np.uint8).reshape(msg.height, msg.width, ch)
+        return np.repeat(a, 3, 2) if ch == 1 else a
+    raise ImageDecodeError(f"{field} ({msg.camera!r}): unsupported encoding {enc}")
+
+
+def resize_rgb(a: np.ndarray, size: int) -> np.ndarray:
+    """uint8 HxWx3 -> size x size (Pillow bicubic); a no-op at the right size."""
+    if a.shape[:2] == (size, size):
+        return a
+    from PIL import Image as PILImage
+
+    return np.asarray(PILImage.fromarray(a).resize((size, size), PILImage.BICUBIC))
+
+
+def rgb8_message(a: np.ndarray, camera: str = ""):
+    """uint8 HxWx3 -> tether.v1.Image (RGB8, raw)."""
+    from tether_schemas.v1.robot_pb2 import Image, ImageEncoding
+
+    a = np.ascontiguousarray(a, np.uint8)
+    return Image(camera=camera, encoding=ImageEncoding.IMAGE_ENCODING_RGB8, width=a.shape[1],
+                 height=a.shape[0], data=a.tobytes())

@@ -225,3 +225,41 @@ def build_encoder(cfg: VlmConfig, *, seed: int = 0, tokenizer_dir: Path | None =
     with torch.device(device):
         enc = VlmEncoder(cfg, tok)
     return enc.eval()
+
+
+def vlm_config_from_checkpoint(directory: Path) -> VlmConfig:
+    """The `vlm` section of a tether policy checkpoint's config.json."""
+    import json
+
+    from tether_vlm.configs import from_dict
+
+    path = Path(directory) / "config.json"
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: no such file (is {directory} a tether checkpoint?)")
+    data = json.loads(path.read_text())
+    if "vlm" not in data:
+        raise ValueError(f"{path}: no 'vlm' section")
+    return from_dict(VlmConfig, data["vlm"], where=f"{path}:vlm")
+
+
+def load_encoder_weights(directory: Path, cfg: VlmConfig, *, device: str = "cpu") -> VlmEncoder:
+    """VlmEncoder from `directory`/vlm.safetensors (strict), without a throw-away random init:
+    built on the meta device, weights assigned, then the few computed buffers rebuilt."""
+    from safetensors.torch import load_file
+
+    d = Path(directory)
+    tok = Tokenizer.from_dir(d / "tokenizer") if (d / "tokenizer").is_dir() else None
+    with torch.device("meta"):
+        enc = VlmEncoder(cfg, tok)
+    enc.load_state_dict(load_file(str(d / "vlm.safetensors"), device=device), strict=True,
+                        assign=True)
+    # Non-persistent buffers (rotary inv_freq) are not in the file: recompute them from the
+    # owning module's config.
+    for name, mod in enc.named_modules():
+        metas = [b for b, t in mod.named_buffers(recurse=False) if t.is_meta]
+        if metas:
+            with torch.device(device):
+                fresh = type(mod)(mod.config)
+            for b in metas:
+                setattr(mod, b, getattr(fresh, b))
+    return enc.eval()

@@ -1,0 +1,112 @@
+"""The vlm_encoder process: serves tether/vlm/<model>/encode (VlmEncodeRequest -> VlmFeatures)."""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+from tether_bus import Bus, ReplyError
+from tether_schemas import ErrorCode
+from tether_schemas.tensors import TensorError, from_tensor, to_tensor
+from tether_schemas.v1.policy_pb2 import VlmEncodeRequest, VlmFeatures
+
+from tether_vlm.config import VlmConfig
+from tether_vlm.images import ImageDecodeError, decode_image
+from tether_vlm.model import CANONICAL_DIM, History, VlmEncoder
+from tether_vlm.prompt import Prompt
+
+log = logging.getLogger("tether.vlm")
+INVALID = ErrorCode.ERROR_CODE_INVALID_ARGUMENT
+
+
+def parse_history(req: VlmEncodeRequest) -> list[History]:
+    out = []
+    for i, h in enumerate(req.history):
+        where = f"history[{i}]"
+        try:
+            state = np.asarray(from_tensor(h.state, field=f"{where}.state"), np.float32)
+            acts = np.asarray(from_tensor(h.actions, field=f"{where}.actions"), np.float32)
+        except TensorError as e:
+            raise ReplyError(INVALID, str(e)) from None
+        if state.shape != (CANONICAL_DIM,):
+            raise ReplyError(INVALID, f"{where}.state: shape {list(state.shape)}, expected [80]")
+        if acts.ndim != 2 or acts.shape[1] != CANONICAL_DIM or len(acts) == 0:
+            raise ReplyError(INVALID, f"{where}.actions: shape {list(acts.shape)}, expected [K, 80]")
+        if not (np.isfinite(state).all() and np.isfinite(acts).all()):
+            raise ReplyError(INVALID, f"{where}: NaN/inf in state or actions")
+        try:
+            imgs = tuple(decode_image(m, field=f"{where}.images[{j}]")
+                         for j, m in enumerate(h.images))
+        except ImageDecodeError as e:
+            raise ReplyError(INVALID, str(e)) from None
+        out.append(History(images=imgs, state=state, actions=acts))
+    return out
+
+
+class VlmService:
+    """Cheap to construct; `start` declares the queryable and the liveliness token."""
+
+    def __init__(self, encoder: VlmEncoder, model_id: str) -> None:
+        self.encoder = encoder
+        self.model_id = model_id
+        self._lock = threading.Lock()  # one forward pass at a time (2 CPU cores / one GPU)
+        self._bus: Bus | None = None
+        self.served = 0
+
+    def handle(self, req: VlmEncodeRequest) -> VlmFeatures:
+        if not req.images:
+            raise ReplyError(ErrorCode.ERROR_CODE_MISSING_CAMERA, "VlmEncodeRequest.images is empty")
+        try:
+            images = [decode_image(m, field=f"images[{i}]") for i, m in enumerate(req.images)]
+        except ImageDecodeError as e:
+            raise ReplyError(INVALID, str(e)) from None
+        history = parse_history(req)
+        t0 = time.perf_counter()
+        with self._lock:
+            out = self.encoder.encode(images, Prompt.from_proto(req.prompt), history)
+        ms = (time.perf_counter() - t0) * 1e3
+        self.served += 1
+        log.debug("encoded %d views + %d history in %.1f ms", len(images), len(history), ms)
+        reply = VlmFeatures(
+            visual_tokens=to_tensor(out.visual_tokens.astype(np.float32)),
+            visual_camera_index=to_tensor(out.visual_camera_index.astype(np.int32)),
+            visual_patch_coords=to_tensor(out.visual_patch_coords.astype(np.float32)),
+            language_tokens=to_tensor(out.language_tokens.astype(np.float32)),
+            model_id=self.model_id, encode_ms=ms)
+        reply.header.trace_id = req.header.trace_id
+        reply.header.robot_id = req.header.robot_id
+        return reply
+
+    def start(self, bus: Bus) -> None:
+        self._bus = bus
+        bus.queryable("encode", VlmEncodeRequest, VlmFeatures, self.handle, model=self.model_id)
+        bus.liveliness_token("vlm_encoder")
+        log.info("vlm_encoder %s ready (D_vlm=%d, %d tokens/view)", self.model_id,
+                 self.encoder.cfg.hidden, self.encoder.cfg.tokens_per_view)
+
+    def stop(self) -> None:
+        if self._bus is not None:
+            self._bus.close()
+            self._bus = None
+
+
+def load_encoder(model: str, checkpoint: Path | None, hf_backbone: Path | None, seed: int,
+                 device: str) -> tuple[VlmEncoder, VlmConfig]:
+    from tether_vlm.config import vlm_preset
+    from tether_vlm.model import build_encoder
+
+    if checkpoint is not None:
+        from tether_vlm.model import load_encoder_weights, vlm_config_from_checkpoint
+
+        cfg = vlm_config_from_checkpoint(checkpoint)
+        enc = load_encoder_weights(checkpoint, cfg, device=device)
+    else:
+        cfg = vlm_preset(model)
+        enc = build_encoder(cfg, seed=seed, device=device,
+                            tokenizer_dir=hf_backbone if hf_backbone else None)
+    if hf_backbone is not None:
+        enc.load_hf_backbone(hf_backbone)
+    return enc, cfg
