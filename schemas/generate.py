@@ -62,10 +62,13 @@ def generate(out: Path, cargo_target: str | None) -> None:
     env = dict(os.environ)
     if cargo_target:
         env["CARGO_TARGET_DIR"] = cargo_target
-    subprocess.run(
-        ["cargo", "run", "--quiet", "--release", "-p", "tether-schemagen", "--",
-         str(out / DESCRIPTOR), str(out / RS_OUT)],
-        cwd=ROOT.parent, env=env, check=True)
+    # Build the whole workspace (a no-op after ./tether's own build): `cargo run -p` would
+    # resolve features for one package only and rebuild half of the dependencies.
+    subprocess.run(["cargo", "build", "--quiet", "--release", "--workspace"],
+                   cwd=ROOT.parent, env=env, check=True)
+    target = Path(env.get("CARGO_TARGET_DIR") or ROOT.parent / "target")
+    subprocess.run([str(target / "release" / "tether-schemagen"), str(out / DESCRIPTOR),
+                    str(out / RS_OUT)], check=True)
 
 
 def _diff(a: Path, b: Path) -> list[str]:
