@@ -1,0 +1,196 @@
+//! The smoother's control logic without any I/O: one `tick` per control period (clock,
+//! chunk store, watchdog, ruckig streaming, setpoint check, RTC schedule) and `offer` for
+//! every arriving chunk. The binary wires it to the bus; tests drive it directly.
+
+use crate::chunk::{ChunkStore, Offer};
+use crate::clock::{Histogram, PolicyClock};
+use crate::config::{ConfigError, SmootherConfig};
+use crate::limits::{validate_chunk, LimitError, Limits, SetpointChecker};
+use crate::scheduler::{RequestSpec, Scheduler};
+use crate::stream::{Goal, Streamer};
+use crate::watchdog::{Mode, Watchdog};
+use tether_schemas::v1::{self, SmootherState};
+use thiserror::Error;
+
+#[derive(Debug, Error)]
+pub enum CoreError {
+    #[error(transparent)]
+    Invalid(#[from] LimitError),
+    #[error("chunk (step {step}): {source}")]
+    Infeasible { step: u64, source: ConfigError },
+    #[error("chunk (step {step}): dt {dt} does not match the policy step {policy_dt}")]
+    DtMismatch { step: u64, dt: f64, policy_dt: f64 },
+}
+
+/// Velocity (unit/s) under which the arm counts as at rest for the safe stop.
+const REST_TOL: f64 = 1e-4;
+/// How far ahead (policy steps) the streamer aims along the chunk, arriving on time.
+const LOOKAHEAD_STEPS: f64 = 1.0;
+
+pub struct Core {
+    cfg: SmootherConfig,
+    pub limits: Limits,
+    policy_dt: f64,
+    pub clock: PolicyClock,
+    pub store: ChunkStore,
+    pub sched: Scheduler,
+    pub stream: Streamer,
+    pub checker: SetpointChecker,
+    pub watchdog: Watchdog,
+    pub ruckig_us: Histogram,
+    pub received: u64,
+    pub rejected: u64,
+    pub last_error: String,
+    stopping: bool,
+    stopped: bool,
+    first_chunk_checked: bool,
+    tpos: Vec<f64>,
+    tvel: Vec<f64>,
+}
+
+impl Core {
+    pub fn new(cfg: SmootherConfig, limits: Limits, policy_rate_hz: f64, q0: &[f64]) -> Self {
+        let control_dt = 1.0 / cfg.control_rate_hz;
+        let n = limits.dof();
+        let stream = Streamer::new(limits.clone(), control_dt, q0);
+        let watchdog = Watchdog::new(&stream.pos);
+        Core {
+            sched: Scheduler::new(&cfg),
+            clock: PolicyClock::new(cfg.control_rate_hz, policy_rate_hz),
+            checker: SetpointChecker::new(limits.clone(), control_dt),
+            policy_dt: 1.0 / policy_rate_hz,
+            store: ChunkStore::default(),
+            stream,
+            watchdog,
+            ruckig_us: Histogram::default(),
+            received: 0,
+            rejected: 0,
+            last_error: String::new(),
+            stopping: false,
+            stopped: false,
+            first_chunk_checked: false,
+            tpos: vec![0.0; n],
+            tvel: vec![0.0; n],
+            limits,
+            cfg,
+        }
+    }
+
+    pub fn policy_step(&self) -> u64 {
+        self.clock.step()
+    }
+
+    pub fn state(&self) -> SmootherState {
+        if self.stopped {
+            SmootherState::Stopped
+        } else if self.watchdog.mode == Mode::Running && !self.stopping {
+            SmootherState::Running
+        } else {
+            SmootherState::Holding
+        }
+    }
+
+    /// A chunk arrived. `sent_step` is the step its request was sent at (None for scripted
+    /// chunks). Invalid chunks are counted and never executed.
+    pub fn offer(&mut self, msg: &v1::ActionChunk, sent_step: Option<u64>) -> Result<Offer, CoreError> {
+        let t = self.clock.step();
+        self.received += 1;
+        if let Some(s) = sent_step {
+            self.sched.on_answer(s, t, true);
+        }
+        let r = self.accept(msg, t);
+        if let Err(e) = &r {
+            self.rejected += 1;
+            self.last_error = e.to_string();
+            tracing::error!(rejected = self.rejected, "rejected {e}");
+        }
+        r
+    }
+
+    fn accept(&mut self, msg: &v1::ActionChunk, t: u64) -> Result<Offer, CoreError> {
+        let mut chunk = validate_chunk(msg, &self.limits)?;
+        if (chunk.dt - self.policy_dt).abs() > 0.01 * self.policy_dt {
+            return Err(CoreError::DtMismatch { step: chunk.step, dt: chunk.dt, policy_dt: self.policy_dt });
+        }
+        let s = self.cfg.execution_horizon as u64;
+        if self.sched.is_sync() {
+            // Synchronous baseline: the arm held still while waiting, so the chunk starts now
+            // at its first action, and only s actions are executed.
+            chunk.step = t;
+            chunk.truncate(s as usize);
+        } else if !self.first_chunk_checked {
+            self.cfg
+                .check_horizon(chunk.horizon, self.cfg.d_init)
+                .map_err(|source| CoreError::Infeasible { step: chunk.step, source })?;
+            self.first_chunk_checked = true;
+        }
+        let offer = self.store.offer(chunk, t, if self.sched.is_sync() { 0 } else { s });
+        match &offer {
+            Offer::Stale { index, limit } => {
+                self.last_error = format!("stale chunk dropped: t - k = {index} >= H - s = {limit}");
+                tracing::warn!(policy_step = t, chunk_step = msg.step, index, limit, "stale chunk dropped");
+            }
+            Offer::OutOfOrder { step, current } => {
+                tracing::warn!(policy_step = t, step, current, "out-of-order chunk dropped");
+            }
+            Offer::Switched { index } => {
+                tracing::debug!(policy_step = t, chunk_step = msg.step, index, "switched chunk");
+            }
+            Offer::Pending => {}
+        }
+        Ok(offer)
+    }
+
+    /// The request sent at `sent_step` failed (timeout, remote error).
+    pub fn request_failed(&mut self, sent_step: u64, error: String) {
+        let t = self.clock.step();
+        self.sched.on_answer(sent_step, t, false);
+        tracing::warn!(policy_step = t, sent_step, "policy request failed: {error}");
+        self.last_error = error;
+    }
+
+    /// Start the safe stop: decelerate within limits, then report STOPPED.
+    pub fn begin_stop(&mut self) {
+        self.stopping = true;
+    }
+
+    pub fn is_stopped(&self) -> bool {
+        self.stopped
+    }
+
+    /// One control period. Returns a request to send when one is due (policy source only).
+    pub fn tick(&mut self, want_requests: bool) -> Option<RequestSpec> {
+        let t = self.clock.step();
+        let tau = self.clock.tau();
+        self.store.advance(t);
+        let goal = if self.stopping {
+            Goal::Brake
+        } else {
+            match self.watchdog.update(&self.store, t) {
+                Mode::Running => match self.store.current() {
+                    Some(c) => {
+                        c.target(tau + LOOKAHEAD_STEPS, &mut self.tpos, &mut self.tvel);
+                        Goal::Track { pos: &self.tpos, vel: &self.tvel, arrive_in: LOOKAHEAD_STEPS * self.policy_dt }
+                    }
+                    None => Goal::Hold { pos: &self.watchdog.hold },
+                },
+                Mode::Holding => Goal::Hold { pos: &self.watchdog.hold },
+            }
+        };
+        if let Err(e) = self.stream.step(goal) {
+            self.last_error = e.to_string();
+            tracing::error!(policy_step = t, "{e}");
+        }
+        self.ruckig_us.record(self.stream.last_update_us);
+        if self.checker.check(&self.stream.pos) > 0 {
+            tracing::error!(policy_step = t, "limit violation: {}", self.checker.last_violation);
+        }
+        if self.stopping && self.stream.is_at_rest(REST_TOL) {
+            self.stopped = true;
+        }
+        let req = (want_requests && !self.stopping && self.sched.due(t, &self.store))
+            .then(|| self.sched.make_request(t, &self.store));
+        self.clock.advance();
+        req
+    }
+}
