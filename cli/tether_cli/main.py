@@ -20,6 +20,8 @@ COMMANDS: list[tuple[str, str, str]] = [
     ("sim", "sim", "run a MuJoCo sim gateway (python -m tether_sim)"),
     ("smoother", "smoother", "run the Rust trajectory smoother"),
     ("chunks", "chunks", "scripted chunk source (sinusoid / scripted pick), not the policy"),
+    ("up", "up", "start a deployment file's services for one host, supervise, stop safely"),
+    ("ps", "ps", "show the services started by `tether up`"),
 ]
 
 
