@@ -8,7 +8,10 @@ pub mod config;
 pub mod core;
 pub mod delay;
 pub mod limits;
+pub mod node;
+pub mod observation;
 pub mod scheduler;
+pub mod status;
 pub mod stream;
 pub mod watchdog;
 

@@ -1,0 +1,77 @@
+//! Observation assembly for policy requests: the latest JointState and the latest frame of
+//! every camera of the description (written by bus callbacks, read by the request worker),
+//! packed with the description, prompt and RTC fields into an InferenceRequest.
+
+use crate::config::SmootherConfig;
+use crate::limits::CANONICAL_DIM;
+use crate::scheduler::RequestSpec;
+use std::collections::BTreeMap;
+use std::sync::Mutex;
+use tether_schemas::{tensor, v1};
+
+#[derive(Default)]
+pub struct Latest {
+    state: Mutex<Option<v1::JointState>>,
+    images: Mutex<BTreeMap<String, v1::Image>>,
+}
+
+impl Latest {
+    pub fn set_state(&self, s: v1::JointState) {
+        if let Ok(mut g) = self.state.lock() {
+            *g = Some(s);
+        }
+    }
+
+    pub fn set_image(&self, img: v1::Image) {
+        if let Ok(mut g) = self.images.lock() {
+            g.insert(img.camera.clone(), img);
+        }
+    }
+
+    pub fn state(&self) -> Option<v1::JointState> {
+        self.state.lock().ok().and_then(|g| g.clone())
+    }
+
+    /// Latest frames in the description's camera order (cameras without a frame yet are
+    /// left out; the server reports a missing camera).
+    pub fn images(&self, desc: &v1::EmbodimentDescription) -> Vec<v1::Image> {
+        let g = match self.images.lock() {
+            Ok(g) => g,
+            Err(_) => return vec![],
+        };
+        desc.cameras.iter().filter_map(|c| g.get(&c.name).cloned()).collect()
+    }
+}
+
+pub fn build_request(
+    spec: &RequestSpec,
+    cfg: &SmootherConfig,
+    desc: &v1::EmbodimentDescription,
+    latest: &Latest,
+) -> v1::InferenceRequest {
+    let rtc = v1::RtcFields {
+        method: cfg.method.rtc_method() as i32,
+        schedule: v1::RtcSchedule::Exp as i32,
+        prefix: Some(tensor::f32_tensor(&[spec.prefix_rows as u32, CANONICAL_DIM], &spec.prefix)),
+        prefix_start_step: spec.prefix_start_step,
+        delay_steps: spec.delay_steps,
+        execution_horizon: spec.execution_horizon,
+        beta: 0.0,
+    };
+    v1::InferenceRequest {
+        header: None,
+        embodiment: Some(desc.clone()),
+        observation: Some(v1::Observation { state: latest.state(), images: latest.images(desc) }),
+        step: spec.step,
+        prompt: Some(v1::PromptFields {
+            embodiment: desc.platform.clone(),
+            instruction: cfg.instruction.clone(),
+            speed: 0,
+            fps: desc.policy_rate_hz.round() as u32,
+            camera_view_direction: desc.cameras.first().map(|c| c.view_direction.clone()).unwrap_or_default(),
+        }),
+        history: vec![],
+        rtc: Some(rtc),
+        timeout_ms: cfg.policy_timeout_ms,
+    }
+}
