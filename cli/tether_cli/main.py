@@ -20,8 +20,10 @@ COMMANDS: list[tuple[str, str, str]] = [
     ("sim", "sim", "run a MuJoCo sim gateway (python -m tether_sim)"),
     ("smoother", "smoother", "run the Rust trajectory smoother"),
     ("chunks", "chunks", "scripted chunk source (sinusoid / scripted pick), not the policy"),
+    ("record", "record", "record a robot's keys to MCAP (protobuf schemas, crash-safe)"),
     ("up", "up", "start a deployment file's services for one host, supervise, stop safely"),
     ("ps", "ps", "show the services started by `tether up`"),
+    ("certs", "certs", "create a development CA + router and client TLS certificates"),
 ]
 
 
