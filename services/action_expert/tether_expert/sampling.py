@@ -62,7 +62,7 @@ class PolicyInputs:
     """One observation, in the expert's terms. Poses are T_base_cam, OpenCV camera frame."""
 
     state: np.ndarray                # float [80] canonical
-    mask: np.ndarray                 # bool [80]
+    mask: np.ndarray                 # bool [80] action dims the embodiment populates
     ee_types: tuple[int, ...]        # END_EFFECTOR_TYPE per populated arm block, in order
     calibrated: bool
     visual_tokens: np.ndarray        # [N_vis, D_vlm]
@@ -71,7 +71,8 @@ class PolicyInputs:
     language_tokens: np.ndarray      # [N_lang, D_vlm]
     camera_poses: np.ndarray         # [N_cam, 4, 4]
     reference_poses: np.ndarray      # [N_ee, 4, 4]
-    blocks: tuple[int, ...] = field(default=())  # filled from mask when empty
+    state_mask: np.ndarray | None = None  # bool [80] state dims; None = `mask`
+    blocks: tuple[int, ...] = field(default=())  # filled from the masks when empty
 
 
 def soft_mask(h: int, d: int, s: int, schedule: str = "exp") -> np.ndarray:
@@ -106,12 +107,14 @@ def align_prefix(prefix: np.ndarray, prefix_start_step: int, chunk_step: int, h:
 def build_context(inp: PolicyInputs, stats: NormStats, token_dim: int,
                   dtype: torch.dtype = torch.float32) -> tuple[ExpertContext, list[int]]:
     mask = np.asarray(inp.mask, bool).reshape(-1)
+    smask = mask if inp.state_mask is None else np.asarray(inp.state_mask, bool).reshape(-1)
     state = np.asarray(inp.state, np.float64).reshape(-1)
-    if mask.shape != (CANONICAL_DIM,) or state.shape != (CANONICAL_DIM,):
-        raise SamplingError(f"state and mask must have 80 dims, got {state.shape} / {mask.shape}")
-    if not np.isfinite(state[mask]).all():
+    if mask.shape != (CANONICAL_DIM,) or state.shape != (CANONICAL_DIM,) or \
+            smask.shape != (CANONICAL_DIM,):
+        raise SamplingError(f"state and masks must have 80 dims, got {state.shape} / {mask.shape}")
+    if not np.isfinite(state[smask]).all():
         raise SamplingError("state has NaN/inf at populated dims")
-    blocks = list(inp.blocks) or arm_blocks(mask)
+    blocks = list(inp.blocks) or arm_blocks(mask | smask)
     if not blocks:
         raise SamplingError("mask populates no arm block")
     if len(inp.ee_types) != len(blocks):
@@ -119,15 +122,16 @@ def build_context(inp: PolicyInputs, stats: NormStats, token_dim: int,
     refs = np.asarray(inp.reference_poses, np.float64)
     if refs.shape != (len(blocks), 4, 4):
         raise SamplingError(f"reference_poses must be [{len(blocks)}, 4, 4], got {list(refs.shape)}")
-    state_n = np.where(mask, stats.normalize(np.where(mask, state, 0.0)), 0.0)
+    state_n = np.where(smask, stats.normalize(np.where(smask, state, 0.0)), 0.0)
 
     def t(x, dt=dtype):
-        return torch.as_tensor(np.asarray(x), dtype=dt)[None]
+        return torch.as_tensor(np.array(x), dtype=dt)[None]  # copy: inputs may be read-only
 
     maskf = mask.astype(np.float32)
     ctx = ExpertContext(
         state=pack(t(state_n), blocks, token_dim),
         token_mask=pack(t(maskf), blocks, token_dim),
+        state_mask=pack(t(smask.astype(np.float32)), blocks, token_dim),
         ee_types=t(np.asarray(inp.ee_types, np.int64), torch.long),
         calibrated=torch.tensor([int(bool(inp.calibrated))]),
         visual=t(inp.visual_tokens), visual_coords=t(inp.visual_patch_coords),

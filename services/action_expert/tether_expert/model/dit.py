@@ -43,6 +43,7 @@ class ExpertContext:
     camera_poses: torch.Tensor   # [B, N_cam, 4, 4]
     reference_poses: torch.Tensor  # [B, N_ee, 4, 4]
     language: torch.Tensor       # [B, N_lang, D_vlm]
+    state_mask: torch.Tensor | None = None      # [B, N_ee, 40]; None = token_mask
     visual_valid: torch.Tensor | None = None    # [B, N_vis] bool (padding in a batch)
     language_valid: torch.Tensor | None = None  # [B, N_lang] bool
 
@@ -195,7 +196,8 @@ class ActionExpert(nn.Module):
                     else blk.prepare_kv(language, k_lang, ctx.language_valid)
                     for blk in self.blocks]
 
-        state = ctx.state * ctx.token_mask
+        # State and action masks differ (6D rotation in the state, rotation vector in actions).
+        state = ctx.state * (ctx.token_mask if ctx.state_mask is None else ctx.state_mask)
         static = torch.cat([self.queries[None].expand(b, -1, -1).to(dtype),
                             self.state_mlp(state) + self.pos_emb.weight[0]], 1)
         ee_type = torch.cat([torch.zeros(b, cfg.n_query_tokens, dtype=torch.long, device=dev),

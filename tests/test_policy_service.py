@@ -1,0 +1,178 @@
+"""The policy service end to end over loopback Zenoh: vlm_encoder + action_expert processes,
+a real tiny checkpoint, the real embodiment codec (ALOHA bimanual, UR5e single arm)."""
+
+from __future__ import annotations
+
+import io
+import subprocess
+import time
+
+import numpy as np
+import pytest
+
+from conftest import PYTHON, REPO, close_bus, open_bus
+from embodiments import aloha_description, random_q, ur5e_description
+from tether_bus import RemoteError
+from tether_schemas import ErrorCode
+from tether_schemas.tensors import from_tensor, to_tensor
+from tether_schemas.v1.policy_pb2 import ActionChunk, InferenceRequest, RtcMethod
+from tether_schemas.v1.robot_pb2 import Image, ImageEncoding
+
+H = 32
+
+
+def _jpeg(a: np.ndarray, camera: str) -> Image:
+    from PIL import Image as PILImage
+
+    buf = io.BytesIO()
+    PILImage.fromarray(a).save(buf, format="JPEG", quality=85)
+    return Image(camera=camera, encoding=ImageEncoding.IMAGE_ENCODING_JPEG, width=a.shape[1],
+                 height=a.shape[0], data=buf.getvalue())
+
+
+def make_request(desc, rng, step: int = 0) -> InferenceRequest:
+    req = InferenceRequest(embodiment=desc, step=step, timeout_ms=20000)
+    req.observation.state.position.extend(random_q(desc, rng).tolist())
+    for c in desc.cameras:
+        req.observation.images.append(
+            _jpeg(rng.integers(0, 256, (240, 320, 3), dtype=np.uint8), c.name))
+    req.prompt.embodiment = desc.platform
+    req.prompt.instruction = "Pick up the cube."
+    req.prompt.fps = 30
+    req.header.trace_id = "cd" * 16
+    return req
+
+
+@pytest.fixture(scope="module")
+def system(launch_module, tmp_path_factory):
+    from conftest import find_free_port
+
+    ck = tmp_path_factory.mktemp("ck") / "tiny"
+    subprocess.run([PYTHON, "-m", "tether_expert.checkpoint", "--init", "tiny", "--out", str(ck),
+                    "--seed", "0"], check=True, cwd=REPO, capture_output=True,
+                   env={"HF_HUB_OFFLINE": "1", "PATH": "/usr/bin:/bin"})
+    # A chain as in deployment: client -> expert (front door) -> VLM encoder. Peers do not
+    # forward for each other, so each hop is an explicit connect to a listener.
+    vlm_ep = f"tcp/127.0.0.1:{find_free_port()}"
+    ep = f"tcp/127.0.0.1:{find_free_port()}"
+    env = {"HF_HUB_OFFLINE": "1"}
+    vlm = launch_module.python_module("vlm", "tether_vlm", "--model", "tiny", "--checkpoint",
+                                      str(ck), "--listen", vlm_ep, env=env)
+    expert = launch_module.python_module("expert", "tether_expert", "--model", "tiny",
+                                         "--checkpoint", str(ck), "--vlm-model", "tiny",
+                                         "--connect", vlm_ep, "--listen", ep, env=env)
+    assert vlm.wait_for_log("ready", 60), vlm.log_text()
+    assert expert.wait_for_log("ready", 60), expert.log_text()
+    bus = open_bus(ep)
+    yield bus, vlm, expert
+    close_bus(bus)
+
+
+def infer(bus, req, timeout_s: float = 30.0) -> ActionChunk:
+    last = None
+    for _ in range(20):  # routes to a freshly declared queryable may need a moment
+        try:
+            return bus.query("infer", req, ActionChunk, timeout_s=timeout_s, model="tiny")
+        except RemoteError:
+            raise
+        except Exception as e:  # QueryTimeout while routes settle
+            last = e
+            time.sleep(0.2)
+    raise AssertionError(f"no answer: {last}")
+
+
+@pytest.mark.parametrize("which", ["aloha", "ur5e"])
+def test_infer_chunk(system, which):
+    bus, _, expert = system
+    desc = aloha_description() if which == "aloha" else ur5e_description()
+    rng = np.random.default_rng(0)
+    req = make_request(desc, rng, step=42)
+    chunk = infer(bus, req)
+    canon, mask = from_tensor(chunk.canonical), from_tensor(chunk.mask)
+    wp = from_tensor(chunk.waypoints)
+    assert canon.shape == (H, 80) and canon.dtype == np.float32
+    assert mask.dtype == bool and mask.shape == (80,) and mask.any()
+    assert (canon[:, ~mask] == 0).all()
+    assert wp.shape == (H, len(desc.joints)) and wp.dtype == np.float64
+    lo = np.array([j.min_position for j in desc.joints])
+    hi = np.array([j.max_position for j in desc.joints])
+    assert (wp >= lo - 1e-9).all() and (wp <= hi + 1e-9).all()
+    assert chunk.step == 42 and chunk.dt == pytest.approx(1.0 / desc.policy_rate_hz)
+    assert chunk.header.trace_id == "cd" * 16 and chunk.model_id == "tiny"
+    t = chunk.timings
+    assert t.total_ms > 0 and t.encode_ms > 0 and t.sample_ms > 0 and t.codec_ms > 0
+    assert t.total_ms >= t.encode_ms + t.sample_ms
+
+
+@pytest.mark.parametrize("method", [RtcMethod.RTC_METHOD_SOFT_VJP,
+                                    RtcMethod.RTC_METHOD_SOFT_IDENTITY,
+                                    RtcMethod.RTC_METHOD_HARD_MASK])
+def test_infer_with_rtc_continues_previous_chunk(system, method):
+    bus, _, _ = system
+    desc = aloha_description()
+    rng = np.random.default_rng(1)
+    first = infer(bus, make_request(desc, rng, step=100))
+    old = from_tensor(first.canonical)
+    mask = from_tensor(first.mask)
+    req = make_request(desc, rng, step=105)
+    req.rtc.method = method
+    req.rtc.prefix.CopyFrom(to_tensor(np.ascontiguousarray(old[5:])))
+    req.rtc.prefix_start_step = 105
+    req.rtc.delay_steps = 4
+    req.rtc.execution_horizon = 10
+    new = infer(bus, req)
+    assert new.rtc_method == method
+    c = from_tensor(new.canonical)
+    # Identity stats: normalised == canonical, so the tolerance is in normalised units.
+    assert np.abs(c[:4] - old[5:9])[:, mask].max() < 0.1
+
+
+def _expect_error(bus, req, code, match: str):
+    with pytest.raises(RemoteError, match=match) as e:
+        bus.query("infer", req, ActionChunk, timeout_s=30, model="tiny")
+    assert e.value.error.code == code, e.value.error.message
+
+
+def test_bad_requests_get_errors_and_service_keeps_serving(system):
+    bus, _, expert = system
+    desc = aloha_description()
+    rng = np.random.default_rng(2)
+    infer(bus, make_request(desc, rng))  # routes up
+
+    req = make_request(desc, rng)
+    del req.observation.images[1]
+    _expect_error(bus, req, ErrorCode.ERROR_CODE_MISSING_CAMERA, "lacks cameras")
+
+    req = make_request(desc, rng)
+    del req.observation.state.position[-1]
+    _expect_error(bus, req, ErrorCode.ERROR_CODE_INVALID_ARGUMENT, "joints")
+
+    req = make_request(desc, rng)
+    req.observation.state.position[3] = float("nan")
+    _expect_error(bus, req, ErrorCode.ERROR_CODE_INVALID_ARGUMENT, "NaN")
+
+    req = make_request(desc, rng)
+    req.embodiment.platform = "robot_unknown"
+    _expect_error(bus, req, ErrorCode.ERROR_CODE_UNKNOWN_EMBODIMENT, "robot_unknown")
+
+    req = make_request(desc, rng)
+    req.rtc.method = RtcMethod.RTC_METHOD_SOFT_VJP
+    req.rtc.prefix.CopyFrom(to_tensor(np.zeros((5, 79), np.float32)))
+    _expect_error(bus, req, ErrorCode.ERROR_CODE_INVALID_ARGUMENT, "rtc.prefix")
+
+    req = make_request(desc, rng)
+    req.observation.images[0].data = b"\xff\xd8broken"
+    _expect_error(bus, req, ErrorCode.ERROR_CODE_INVALID_ARGUMENT, "cannot decode")
+
+    assert from_tensor(infer(bus, make_request(desc, rng)).canonical).shape == (H, 80)
+    assert expert.alive()
+
+
+def test_vlm_down_gives_unavailable_and_sigterm_is_clean(system):
+    bus, vlm, expert = system
+    assert vlm.stop(timeout_s=10) == 0, vlm.log_text()
+    req = make_request(aloha_description(), np.random.default_rng(3))
+    with pytest.raises(RemoteError) as e:
+        bus.query("infer", req, ActionChunk, timeout_s=30, model="tiny")
+    assert e.value.error.code == ErrorCode.ERROR_CODE_UNAVAILABLE
+    assert expert.stop(timeout_s=10) == 0, expert.log_text()
