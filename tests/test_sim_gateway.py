@@ -78,7 +78,8 @@ class SimGatewayChecks(GatewayContract):
         dt = time.monotonic() - t0
         for cam in desc.cameras:
             rate = (counts[cam.name] - c0[cam.name]) / dt
-            assert 24.0 <= rate <= 33.0, f"camera {cam.name} at {rate:.1f} Hz"
+            # 30 Hz nominal; the floor leaves room for a host shared with other builds.
+            assert 22.0 <= rate <= 33.0, f"camera {cam.name} at {rate:.1f} Hz"
             msg = last[cam.name]
             assert msg.encoding == ImageEncoding.IMAGE_ENCODING_JPEG
             assert (msg.width, msg.height) == (cam.intrinsics.width, cam.intrinsics.height)

@@ -123,7 +123,7 @@ def build() -> SimScene:
             ee_type=(EndEffectorType.END_EFFECTOR_TYPE_DUAL_ARM_LEFT if side == "left"
                      else EndEffectorType.END_EFFECTOR_TYPE_DUAL_ARM_RIGHT),
             arm_joints=[p + jn for jn in ARM_JOINTS], gripper_joint=p + "left_finger",
-            ee_frame=p + "gripper_link", reference_camera=f"{side}_wrist"))
+            ee_frame=p + "gripper_link", reference_camera="top"))
     for k in list(spec.keys):
         spec.delete(k)   # the file's keyframe no longer matches our actuator list
     model = spec.compile()

@@ -195,6 +195,7 @@ def describe_scene(scene: SimScene, *, width: int, height: int, camera_rate_hz: 
                                    max_position=float(scene.upper[i]),
                                    max_velocity=j.max_velocity,
                                    max_acceleration=j.max_acceleration, max_jerk=j.max_jerk))
+    # Arms refer to the fixed camera: deltas in a frame that does not move with the action.
     d.arms.extend(scene.arms)
     if with_cameras:
         d.cameras.extend(camera_info(scene, c, width, height, camera_rate_hz)

@@ -159,7 +159,7 @@ def build() -> SimScene:
     model = spec.compile()
     arm = ArmSlot(arm_index=0, ee_type=EndEffectorType.END_EFFECTOR_TYPE_SINGLE_ARM,
                   arm_joints=list(ARM_JOINTS), gripper_joint=finger, ee_frame="right_hand",
-                  reference_camera="wrist")
+                  reference_camera="front")
     tasks = {t.name: t for t in (PickCube(None), *(PickCube(c) for c in sorted(COLOURS)))}
     return SimScene(
         model=model, platform="robot_ur5e", model_uri=MODEL_URI, joints=tuple(joints),
