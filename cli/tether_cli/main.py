@@ -24,6 +24,7 @@ COMMANDS: list[tuple[str, str, str]] = [
     ("up", "up", "start a deployment file's services for one host, supervise, stop safely"),
     ("ps", "ps", "show the services started by `tether up`"),
     ("certs", "certs", "create a development CA + router and client TLS certificates"),
+    ("link", "link", "simulated WiFi link (TCP relay with delay, jitter, loss, bandwidth, cuts)"),
 ]
 
 
