@@ -127,6 +127,9 @@ class EmbodimentCodec:
         # The description is authoritative (the gateway clamps to it); a wider range than the
         # model file is suspicious but not fatal.
         for i, name in enumerate(self.joint_names):
+            if not self.kin.in_model[i]:
+                logger.info("joint %s is not in %s; kinematics ignore it", name, self.model_path)
+                continue
             jid = model.getJointId(name)
             qi = model.joints[jid].idx_q
             m_lo, m_hi = model.lowerPositionLimit[qi], model.upperPositionLimit[qi]
@@ -184,6 +187,10 @@ class EmbodimentCodec:
                 raise CodecError(f"{ctx}: {len(slot.arm_joints)} arm_joints, at most "
                                  f"{L.MAX_ARM_JOINTS} canonical joint slots")
             joints = [self.kin.native_index(n, field=f"{ctx}.arm_joints") for n in slot.arm_joints]
+            absent = [n for n, j in zip(slot.arm_joints, joints) if not self.kin.in_model[j]]
+            if absent:
+                raise CodecError(f"{ctx}.arm_joints: {absent} are not in the robot model "
+                                 f"{desc.model_uri}; arm joints drive the end effector")
             gripper = (self.kin.native_index(slot.gripper_joint, field=f"{ctx}.gripper_joint")
                        if slot.gripper_joint else None)
             for j in joints + ([gripper] if gripper is not None else []):

@@ -56,13 +56,17 @@ class Kinematics:
         self.model = model
         self.data = model.createData()
         self.joint_names = list(joint_names)
-        self._q_index = np.empty(len(joint_names), dtype=np.int64)
-        self._v_index = np.empty(len(joint_names), dtype=np.int64)
+        # Joints the model file lacks (e.g. a gripper the gateway attached to a bare arm file)
+        # cannot affect any frame of the model, so they are carried but ignored by FK/IK.
+        self.in_model = np.array([model.existJointName(n) for n in joint_names], dtype=bool)
+        if not self.in_model.any():
+            raise CodecError(f"none of the description's joints {joint_names} is in the robot "
+                             f"model (model joints: {list(model.names)[1:]})")
+        self._q_index = np.full(len(joint_names), -1, dtype=np.int64)
+        self._v_index = np.full(len(joint_names), -1, dtype=np.int64)
         for i, name in enumerate(joint_names):
-            if not model.existJointName(name):
-                raise CodecError(
-                    f"joint {name!r} of the description is not in the robot model "
-                    f"(model joints: {list(model.names)[1:]})")
+            if not self.in_model[i]:
+                continue
             jmodel = model.joints[model.getJointId(name)]
             if jmodel.nq != 1 or jmodel.nv != 1:
                 raise CodecError(f"joint {name!r}: only 1-DoF joints are supported "
@@ -109,7 +113,7 @@ class Kinematics:
     # ---- forward kinematics ----------------------------------------------------------------
     def _full(self, q: np.ndarray) -> np.ndarray:
         qf = self._q_full.copy()
-        qf[self._q_index] = q
+        qf[self._q_index[self.in_model]] = np.asarray(q)[self.in_model]
         return qf
 
     def forward(self, q: np.ndarray, frame_ids: list[int]) -> list[np.ndarray]:
@@ -137,6 +141,9 @@ class Kinematics:
         target_inv = pin.SE3(t_world_target).inverse()
         q = np.array(q_start, dtype=np.float64)
         qf = self._full(q)
+        missing = [self.joint_names[j] for j in joints if not self.in_model[j]]
+        if missing:
+            raise CodecError(f"IK joints {missing} are not in the robot model")
         q_idx = self._q_index[joints]
         v_idx = self._v_index[joints]
         lo, hi = lower[joints], upper[joints]
