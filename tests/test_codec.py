@@ -401,7 +401,7 @@ def _mutated(fn):
 
 
 @pytest.mark.parametrize("mutate,message", [
-    (lambda d: setattr(d.joints[2], "name", "elbow"), "joint 'elbow' of the description"),
+    (lambda d: setattr(d.joints[2], "name", "elbow"), "arm_joints: joint 'elbow_joint' is not among"),
     (lambda d: setattr(d.arms[0], "ee_frame", "tool0"), r"arms\[arm_index=0\].ee_frame: frame 'tool0'"),
     (lambda d: setattr(d.arms[0], "reference_camera", "top"), "reference_camera 'top'"),
     (lambda d: setattr(d.arms[0], "gripper_joint", "finger"), "gripper_joint: joint 'finger'"),
