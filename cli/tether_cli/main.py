@@ -21,6 +21,7 @@ COMMANDS: list[tuple[str, str, str]] = [
     ("smoother", "smoother", "run the Rust trajectory smoother"),
     ("chunks", "chunks", "scripted chunk source (sinusoid / scripted pick), not the policy"),
     ("record", "record", "record a robot's keys to MCAP (protobuf schemas, crash-safe)"),
+    ("view", "view", "Rerun view of a recording or a live robot (--save out.rrd)"),
     ("up", "up", "start a deployment file's services for one host, supervise, stop safely"),
     ("ps", "ps", "show the services started by `tether up`"),
     ("certs", "certs", "create a development CA + router and client TLS certificates"),
