@@ -4,10 +4,13 @@
 decoded camera frames, predicted chunks (canonical, waypoints, step) and the task/instruction.
 Files cut off mid-write (a crashed recorder) read up to their last complete chunk.
 
-Times are int64 ns: state, command and camera frames use the header stamp (the robot host's
-clock); chunks and requests use the recorder's receive time (`log_time`), which is when the
-chunk reached the robot side. Episode boundaries come from the EpisodeStatus messages on
-`tether/<robot>/episode/status`; without any, the whole file is one episode.
+Times are int64 ns header stamps (the publisher's clock: the robot host for everything a
+recording holds, since the smoother re-publishes chunks robot-side when it accepts them).
+Receive order is not send order (requests travel at a lower priority than chunks), so the
+request->chunk delay is computed from stamps, not from arrival at the recorder.
+Episode boundaries come from the EpisodeStatus messages on `tether/<robot>/episode/status`
+(stamped when the recorder polled them, so within one poll interval of the reset); without
+any, the whole file is one episode.
 """
 
 from __future__ import annotations
@@ -137,7 +140,8 @@ def read_recording(path: str | Path) -> Recording:
                 try:
                     decoded = decoders.decode(ch.schema_id, r.data)
                 except DecodeError as e:
-                    log.warning("undecodable message on %s at %d: %s", ch.topic, r.log_time, e)
+                    log.warning("undecodable message on %s at %d: %s", ch.topic, r.log_time,
+                                e)
                     continue
                 if decoded is not None:
                     rec.messages.append(RecordedMessage(ch.topic, decoded[0], r.log_time,
@@ -160,7 +164,7 @@ class CameraStream:
 class Chunks:
     """Chunks the smoother accepted, in arrival order (padded with NaN to the longest H)."""
 
-    time_ns: np.ndarray            # int64 [C] arrival (recorder receive time)
+    time_ns: np.ndarray            # int64 [C] accepted (the re-published chunk's stamp)
     step: np.ndarray               # uint64 [C] policy step k of action 0
     dt: np.ndarray                 # float64 [C] policy step duration, s
     canonical: np.ndarray          # float32 [C, H, 80]
@@ -269,14 +273,14 @@ def _chunks(chunk_msgs: list[RecordedMessage], requests: dict[int, int]) -> Chun
         except TensorError as e:
             log.warning("skipping chunk of step %d on %s: %s", c.step, m.topic, e)
             continue
-        t.append(m.log_time_ns)
+        t.append(m.publish_time_ns)
         steps.append(c.step)
         dts.append(c.dt)
         canon.append(canonical.reshape(canonical.shape[0], -1))
         wps.append(waypoints.reshape(waypoints.shape[0], -1))
         rt = requests.get(c.step, -1)
         req_t.append(rt)
-        delay.append((m.log_time_ns - rt) / 1e6 if rt >= 0 else np.nan)
+        delay.append((m.publish_time_ns - rt) / 1e6 if rt >= 0 else np.nan)
     return Chunks(time_ns=np.array(t, np.int64), step=np.array(steps, np.uint64),
                   dt=np.array(dts, np.float64), canonical=_pad_stack(canon, np.float32, (80,)),
                   waypoints=_pad_stack(wps, np.float64, (0,)),
@@ -307,13 +311,12 @@ def open_episodes(path: str | Path, *, decode_images: bool = True) -> list[Episo
 
     requests: dict[int, int] = {}
     for m in rec.of("InferenceRequest"):
-        requests.setdefault(m.message.step, m.log_time_ns)
+        requests.setdefault(m.message.step, m.publish_time_ns)
 
     episodes = []
     for i, (start, end, st) in enumerate(segments):
-        def within(ms: list[RecordedMessage], use_log: bool = False) -> list[RecordedMessage]:
-            return [m for m in ms
-                    if start <= (m.log_time_ns if use_log else m.publish_time_ns) < end]
+        def within(ms: list[RecordedMessage]) -> list[RecordedMessage]:
+            return [m for m in ms if start <= m.publish_time_ns < end]
 
         states = within(rec.of("JointState"))
         n_joints = len(names) or (len(states[0].message.position) if states else 0)
@@ -328,8 +331,8 @@ def open_episodes(path: str | Path, *, decode_images: bool = True) -> list[Episo
             cameras[cname] = CameraStream(cname, np.array([m.publish_time_ns for m in ms],
                                                           np.int64), frames,
                                           tuple(m.message.data for m in ms))
-        chunk_msgs = within(rec.of("ActionChunk", "/chunk"), use_log=True) or within(
-            rec.of("ActionChunk", "/scripted_chunk"), use_log=True)
+        chunk_msgs = (within(rec.of("ActionChunk", "/chunk"))
+                      or within(rec.of("ActionChunk", "/scripted_chunk")))
         status = within(rec.of("SmootherStatus"))
         episodes.append(Episode(
             index=i, episode=st.episode if st else 0, task=st.task if st else "",

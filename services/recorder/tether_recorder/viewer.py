@@ -74,11 +74,11 @@ class RerunLogger:
                 f"{[c.name for c in msg.cameras]}, model {msg.model_uri}"), static=True)
             return
         if kind == "InferenceRequest":
-            self._requests[msg.step] = m.log_time_ns
+            self._requests[msg.step] = m.publish_time_ns
             return
-        # Chunks and requests are timed by arrival; everything else by its header stamp.
-        t = m.log_time_ns if kind in ("ActionChunk",) else m.publish_time_ns
-        rec.set_time(TIMELINE, timestamp=_ts(t))
+        # Header stamps (the robot host's clock): arrival order at the recorder is not send
+        # order, since requests travel at a lower priority than chunks.
+        rec.set_time(TIMELINE, timestamp=_ts(m.publish_time_ns))
         if kind == "JointState":
             self._n_state += 1
             if self._n_state % self._decimate:
@@ -123,7 +123,7 @@ class RerunLogger:
             log.warning("chunk of step %d not drawn: %s", msg.step, e)
             return
         wp = wp.reshape(wp.shape[0], -1)
-        t0 = (m.log_time_ns - (self.t_start or m.log_time_ns)) / 1e9
+        t0 = (m.publish_time_ns - (self.t_start or m.publish_time_ns)) / 1e9
         dt = msg.dt if msg.dt > 0 else 1 / 30
         x = t0 + dt * np.arange(wp.shape[0])
         strips = [np.stack([x, wp[:, j]], axis=1) for j in range(wp.shape[1])]
@@ -131,7 +131,7 @@ class RerunLogger:
         self.rec.log("chunks/trajectory", rr.LineStrips2D(strips, labels=names))
         self.rec.log("chunks/step", rr.Scalars(float(msg.step)))
         sent = self._requests.get(msg.step)
-        delay = (m.log_time_ns - sent) / 1e6 if sent is not None else float("nan")
+        delay = (m.publish_time_ns - sent) / 1e6 if sent is not None else float("nan")
         if sent is not None:
             self.rec.log("chunks/delay_ms", rr.Scalars(delay))
         self.rec.log("chunks/arrival", rr.TextLog(

@@ -1,0 +1,246 @@
+"""Recorder, reader, viewer and replay gateway, on a real MuJoCo gateway over loopback Zenoh.
+
+One module-scoped run: the ALOHA sim gateway, a recorder process, a test publisher of real
+messages standing in for the smoother (commands, request copies, accepted chunks, status), and
+a second recorder killed with SIGKILL mid-run (a real crash). The tests then read the files
+with the plain `mcap` library through the embedded schemas only, with the reader API, through
+`tether view --save`, and replay the recording through the gateway contract suite.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import PYTHON, REPO, loopback_endpoint
+from gateway_contract import GatewayContract, GatewayUnderTest, wait_until
+from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+
+pytestmark = pytest.mark.timeout(180)
+
+ROBOT = "rec0"
+N_JOINTS = 14
+H, D = 50, 80
+PUBLISH_S = 4.0
+EXPECTED_TOPICS = {f"tether/{ROBOT}/{k}" for k in (
+    "state", "command", "request", "chunk", "status", "describe", "episode/status",
+    "camera/top", "camera/left_wrist", "camera/right_wrist")}
+
+
+def _publish_stack_traffic(endpoints: tuple[str, ...], seconds: float) -> list[int]:
+    """What the smoother would publish robot-side: commands, request copies, accepted chunks
+    and status. Returns the chunk steps published."""
+    from tether_bus import Bus, TransportConfig, open_session
+    from tether_schemas import (
+        ActionChunk, EmbodimentDescription, InferenceRequest, JointCommand, JointState,
+        SmootherState, SmootherStatus,
+    )
+    from tether_schemas.tensors import to_tensor
+
+    session = open_session(TransportConfig(mode="peer", connect=endpoints))
+    bus = Bus(session, name="test-smoother", robot_id=ROBOT)
+    latest: dict[str, JointState] = {}
+    bus.subscribe("state", JointState, lambda m: latest.__setitem__("q", m), robot=ROBOT)
+    desc = bus.query("describe", None, EmbodimentDescription, timeout_s=10.0, robot=ROBOT)
+    cmd = bus.publisher("command", JointCommand, robot=ROBOT)
+    req = bus.publisher("request", InferenceRequest, robot=ROBOT)
+    chunk = bus.publisher("chunk", ActionChunk, robot=ROBOT)
+    status = bus.publisher("status", SmootherStatus, robot=ROBOT)
+    time.sleep(0.5)   # let the recorders' subscriptions reach us
+    steps: list[int] = []
+    mask = np.zeros(D, dtype=bool)
+    mask[:58] = True
+    t_end = time.monotonic() + seconds
+    tick, step = 0, 0
+    try:
+        while time.monotonic() < t_end:
+            q0 = np.array(latest["q"].position) if latest else np.zeros(len(desc.joints))
+            cmd.put(JointCommand(position=q0.tolist(), tick=tick))   # hold where it is
+            tick += 1
+            if tick % 20 == 0:   # a chunk every 0.2 s
+                req.put(InferenceRequest(step=step))
+                time.sleep(0.01)
+                wp = q0[None, :] + 0.01 * np.arange(H)[:, None]
+                canonical = np.full((H, D), float(step), dtype=np.float32)
+                chunk.put(ActionChunk(step=step, dt=1 / 30, canonical=to_tensor(canonical),
+                                      mask=to_tensor(mask), waypoints=to_tensor(wp),
+                                      model_id="test"))
+                status.put(SmootherStatus(state=SmootherState.SMOOTHER_STATE_RUNNING,
+                                          policy_step=step, chunk_step=step,
+                                          last_delay_steps=1.0, delay_estimate_steps=1.5))
+                steps.append(step)
+                step += 6
+            time.sleep(0.01)
+    finally:
+        bus.close()
+        session.close()
+    return steps
+
+
+@pytest.fixture(scope="module")
+def run(launch_module, tmp_path_factory):
+    out = tmp_path_factory.mktemp("rec")
+    sim_ep, rec_ep, crash_ep = loopback_endpoint(), loopback_endpoint(), loopback_endpoint()
+    sim = launch_module.python_module("sim", "tether_sim", "--robot-id", ROBOT, "--embodiment",
+                                      "aloha", "--listen", sim_ep, env={"MUJOCO_GL": "egl"})
+    assert sim.wait_for_log("ready", 90.0), sim.log_text()[-3000:]
+    path, crashed = out / "run.mcap", out / "crashed.mcap"
+    # Peers do not forward between other peers: the recorders listen so that the test
+    # publisher can reach them directly.
+    rec = launch_module.python_module("recorder", "tether_recorder", "--robot-id", ROBOT,
+                                      "--out", str(path), "--connect", sim_ep,
+                                      "--listen", rec_ep)
+    crash = launch_module.python_module("crash-recorder", "tether_cli", "record", "--robot-id",
+                                        ROBOT, "--out", str(crashed), "--connect", sim_ep,
+                                        "--listen", crash_ep, "--compression", "lz4")
+    for p in (rec, crash):
+        assert p.wait_for_log("RECORDING", 30.0), p.log_text()[-3000:]
+    wait_until(lambda: "recorded the description" in rec.log_text(), 15.0, "describe", rec)
+    steps = _publish_stack_traffic((sim_ep, rec_ep, crash_ep), PUBLISH_S)
+    os.kill(crash.pid, signal.SIGKILL)   # a crash: no summary, no footer, maybe a torn chunk
+    crash.proc.wait(timeout=5)
+    assert rec.stop(timeout_s=10.0) == 0, rec.log_text()[-3000:]
+    return dict(path=path, crashed=crashed, steps=steps, sim_ep=sim_ep, out=out)
+
+
+def _classes_from_schema_records(schemas) -> dict[int, type]:
+    """Message classes built only from the FileDescriptorSets embedded in the file."""
+    out = {}
+    for sid, schema in schemas.items():
+        assert schema.encoding == "protobuf"
+        pool = descriptor_pool.DescriptorPool()
+        for fd in descriptor_pb2.FileDescriptorSet.FromString(schema.data).file:
+            pool.Add(fd)
+        out[sid] = message_factory.GetMessageClass(pool.FindMessageTypeByName(schema.name))
+    return out
+
+
+def test_every_message_decodes_through_its_embedded_schema(run) -> None:
+    from mcap.reader import make_reader
+
+    with open(run["path"], "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary is not None and summary.chunk_indexes, "complete file has a summary"
+        assert {c.compression for c in summary.chunk_indexes} == {"zstd"}
+        classes = _classes_from_schema_records(summary.schemas)
+        topics: dict[str, int] = {}
+        for schema, channel, message in reader.iter_messages():
+            assert channel.message_encoding == "protobuf"
+            msg = classes[schema.id]()
+            msg.ParseFromString(message.data)
+            assert msg.DESCRIPTOR.full_name == schema.name
+            topics[channel.topic] = topics.get(channel.topic, 0) + 1
+            if schema.name == "tether.v1.JointState":
+                assert len(msg.position) == N_JOINTS
+        metadata = {m.name for m in reader.iter_metadata()}
+    assert EXPECTED_TOPICS <= set(topics), sorted(topics)
+    assert topics[f"tether/{ROBOT}/state"] > 200 * PUBLISH_S   # 500 Hz nominal, busy host
+    assert topics[f"tether/{ROBOT}/chunk"] == len(run["steps"])
+    assert {"robot", "episode"} <= metadata
+
+
+def test_crashed_recording_reads_up_to_its_last_chunk(run, tmp_path) -> None:
+    from mcap.exceptions import McapError
+    from mcap.records import Message
+    from mcap.stream_reader import StreamReader
+    from tether_recorder.reader import read_recording
+
+    def count_plain(path: Path) -> tuple[int, bool]:
+        n, cut = 0, False
+        with open(path, "rb") as f:
+            try:
+                for r in StreamReader(f).records:
+                    n += isinstance(r, Message)
+            except (McapError, ValueError):
+                cut = True
+        return n, cut
+
+    # 1) the recorder killed with SIGKILL mid-run
+    n_crash, _ = count_plain(run["crashed"])
+    assert n_crash > 500, "a SIGKILLed recorder keeps everything up to its last flush"
+    rec = read_recording(run["crashed"])
+    assert len(rec.of("JointState")) > 300 and rec.of("EmbodimentDescription")
+    # 2) a complete file cut in the middle of a chunk
+    data = run["path"].read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) // 2])
+    n_cut, was_cut = count_plain(cut)
+    n_full, _ = count_plain(run["path"])
+    assert was_cut and 0 < n_cut < n_full
+    rec = read_recording(cut)
+    assert rec.truncated and len(rec.messages) == n_cut
+
+
+def test_reader_api_returns_consistent_arrays(run) -> None:
+    from tether_recorder.reader import open_episodes
+
+    episodes = open_episodes(run["path"])
+    assert len(episodes) == 1
+    ep = episodes[0]
+    assert ep.robot_id == ROBOT and ep.task == "transfer_cube" and ep.instruction
+    assert ep.description is not None and len(ep.joint_names) == N_JOINTS
+    n = ep.time_ns.shape[0]
+    assert n > 200 * PUBLISH_S
+    assert ep.joint_position.shape == ep.joint_velocity.shape == (n, N_JOINTS)
+    assert np.all(np.diff(ep.time_ns) >= 0) and np.isfinite(ep.joint_position).all()
+    assert ep.times[0] >= 0 and ep.times[-1] <= ep.duration_s
+    assert ep.command_position.shape == (ep.command_time_ns.shape[0], N_JOINTS)
+    assert ep.command_time_ns.shape[0] > 100
+    assert set(ep.cameras) == {"top", "left_wrist", "right_wrist"}
+    for cam in ep.cameras.values():
+        f = cam.time_ns.shape[0]
+        assert f > 10 and cam.frames.shape[0] == f and len(cam.jpeg) == f
+        assert cam.frames.ndim == 4 and cam.frames.shape[-1] == 3 and cam.frames.dtype == np.uint8
+    c = ep.chunks
+    assert list(c.step) == run["steps"]
+    assert c.canonical.shape == (len(c), H, D) and c.waypoints.shape == (len(c), H, N_JOINTS)
+    assert np.all(c.canonical[:, 0, 0] == c.step.astype(np.float32))
+    assert np.isfinite(c.delay_ms).all() and (c.delay_ms >= 0).all()
+    assert ep.status_time_ns.shape == ep.delay_steps.shape and (ep.delay_steps == 1.0).all()
+
+
+def test_view_saves_an_rrd_with_every_entity(run, tmp_path) -> None:
+    import rerun as rr
+
+    rrd = tmp_path / "out.rrd"
+    res = subprocess.run([PYTHON, "-m", "tether_cli", "view", str(run["path"]), "--save",
+                          str(rrd)], cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr[-3000:]
+    entities = {c.entity_path for c in rr.chunk.RrdReader(rrd).stream()}
+    for e in ("/camera/top", "/camera/left_wrist", "/chunks/trajectory", "/chunks/step",
+              "/chunks/delay_ms", "/chunks/arrival", "/smoother/delay_steps", "/episode"):
+        assert e in entities, (e, sorted(entities))
+    joints = [e for e in entities if e.startswith("/joints/")]
+    assert sum(e.endswith("/position") for e in joints) == N_JOINTS
+    assert sum(e.endswith("/command") for e in joints) == N_JOINTS
+
+
+class TestReplayGateway(GatewayContract):
+    """The replay gateway serves the recording as robot `replay0` and passes the contract."""
+
+    @pytest.fixture(scope="class")
+    @classmethod
+    def gateway(cls, launch_module, run):
+        endpoint = loopback_endpoint()
+        src = run["out"] / "replay.mcap"
+        shutil.copy(run["path"], src)
+        proc = launch_module.python_module("replay", "tether_recorder.replay", str(src),
+                                           "--robot-id", "replay0", "--listen", endpoint)
+        return GatewayUnderTest(robot_id="replay0", endpoint=endpoint, process=proc)
+
+    def test_replays_recorded_frames_and_description(self, gateway, bus, desc) -> None:
+        from tether_schemas import Image
+
+        assert desc.platform == "robot_aloha" and len(desc.joints) == N_JOINTS
+        assert desc.header.robot_id == "replay0"
+        frames: list = []
+        bus.subscribe("camera", Image, frames.append, robot="replay0", camera="top")
+        wait_until(lambda: len(frames) >= 5, 10.0, "replayed camera frames", gateway.process)
+        assert frames[-1].data[:2] == b"\xff\xd8"   # JPEG
