@@ -244,3 +244,43 @@ class TestReplayGateway(GatewayContract):
         bus.subscribe("camera", Image, frames.append, robot="replay0", camera="top")
         wait_until(lambda: len(frames) >= 5, 10.0, "replayed camera frames", gateway.process)
         assert frames[-1].data[:2] == b"\xff\xd8"   # JPEG
+
+
+def test_record_episode_api_splits_episodes(tmp_path) -> None:
+    """Explicit boundaries (no gateway episode control): two episodes with their own task."""
+    from tether_bus import Bus, TransportConfig, open_session
+    from tether_recorder.reader import open_episodes, read_recording
+    from tether_recorder.recorder import Recorder, RecorderConfig
+    from tether_schemas import JointState
+
+    ep = loopback_endpoint()
+    rec_session = open_session(TransportConfig(mode="peer", listen=(ep,)))
+    pub_session = open_session(TransportConfig(mode="peer", connect=(ep,)))
+    rec_bus, pub_bus = Bus(rec_session, robot_id="api0"), Bus(pub_session, robot_id="api0")
+    path = tmp_path / "api.mcap"
+    recorder = Recorder(RecorderConfig(robot_id="api0", out=str(path), describe_timeout_s=0.5,
+                                       episode_poll_s=0.0), rec_bus)
+    pub = pub_bus.publisher("state", JointState, robot="api0")
+    try:
+        recorder.start()
+        time.sleep(0.5)
+        for task, instruction, value in (("stack", "stack the cubes", 1.0),
+                                         ("pour", "pour the water", 2.0)):
+            recorder.record_episode(task, instruction, seed=7)
+            time.sleep(0.05)
+            for _ in range(50):
+                pub.put(JointState(position=[value, value]))
+                time.sleep(0.004)
+            time.sleep(0.2)
+    finally:
+        recorder.stop()
+        for b, s in ((pub_bus, pub_session), (rec_bus, rec_session)):
+            b.close()
+            s.close()
+    episodes = open_episodes(path)
+    assert [(e.task, e.instruction, e.seed) for e in episodes] == [
+        ("stack", "stack the cubes", 7), ("pour", "pour the water", 7)]
+    for e, value in zip(episodes, (1.0, 2.0)):
+        assert e.joint_position.shape[0] >= 40 and (e.joint_position == value).all()
+    meta = [v for name, v in read_recording(path).metadata if name == "episode"]
+    assert [m["task"] for m in meta] == ["stack", "pour"] and meta[0]["source"] == "api"
