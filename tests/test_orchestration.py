@@ -209,3 +209,36 @@ def test_up_fails_cleanly_when_a_service_never_gets_ready(tmp_path, launch):
     assert "mute not ready within 3 s" in up.log_text()
     pid = _ps(tmp_path / "run")["mute"]["pgid"]
     assert not _members({pid})
+
+
+def test_up_runs_and_restarts_the_real_sim_gateway(tmp_path, launch):
+    """The `gateway` kind end to end: MuJoCo ALOHA gateway behind the in-process router."""
+    pytest.importorskip("mujoco")
+    port = find_free_port()
+    f = tmp_path / "deploy.yaml"
+    f.write_text(BASE.replace("7447", str(port)) + textwrap.indent(textwrap.dedent(f"""\
+      router:
+        kind: router
+        host: local
+        zenoh: {{mode: router, listen: [tcp/127.0.0.1:{port}], connect: []}}
+      gateway:
+        kind: gateway
+        host: local
+        args: [--embodiment, aloha, --robot-id, aloha0, --no-cameras]
+        depends_on: [router]
+        restart: {{policy: on-failure, max_restarts: 2, backoff_s: 0.2}}
+    """), "  "))
+    run_dir = tmp_path / "run"
+    up = launch("up", [PYTHON, "-m", "tether_cli.main", "up", str(f), "--run-dir", str(run_dir),
+                       "--color", "never"])
+    assert up.wait_for_log("all 2 services of host local ready", 120), up.log_text()
+    first = _ps(run_dir)["gateway"]["pid"]
+    os.kill(first, signal.SIGKILL)
+    ps = _wait(lambda: (lambda s: s if s["gateway"]["restarts"] == 1
+                        and s["gateway"]["state"] == "ready" else None)(_ps(run_dir)),
+               120, "the gateway restarted and ready")
+    pgids = {first, ps["gateway"]["pid"], ps["router"]["pid"]}
+    up.proc.send_signal(signal.SIGINT)
+    assert up.proc.wait(timeout=60) == 0, up.log_text()
+    assert "gateway aloha0 stopped" in up.log_text()  # its own clean stop, not a SIGKILL
+    assert not _members(pgids)
