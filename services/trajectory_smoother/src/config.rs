@@ -92,6 +92,10 @@ pub struct SmootherConfig {
     /// Spin (busy-wait) this many microseconds before each tick instead of sleeping
     #[arg(long, default_value_t = 300)]
     pub spin_us: u64,
+    /// How far ahead along the chunk (policy steps) each ruckig plan aims, arriving on time.
+    /// Too short and the jerk limit cannot meet the deadline (lag); too long cuts corners.
+    #[arg(long, default_value_t = 3.0)]
+    pub lookahead_steps: f64,
     /// Retries of the describe query at start (1 s apart)
     #[arg(long, default_value_t = 30)]
     pub describe_retries: u32,
@@ -130,6 +134,9 @@ impl SmootherConfig {
         if self.d_init > self.execution_horizon {
             return bad(format!(
                 "d_init {} > execution_horizon {}: RTC needs d <= s", self.d_init, self.execution_horizon));
+        }
+        if !(self.lookahead_steps.is_finite() && (0.1..=30.0).contains(&self.lookahead_steps)) {
+            return bad(format!("lookahead_steps {} must be in [0.1, 30]", self.lookahead_steps));
         }
         if self.delay_window == 0 {
             return bad("delay_window must be >= 1".into());

@@ -24,8 +24,6 @@ pub enum CoreError {
 
 /// Velocity (unit/s) under which the arm counts as at rest for the safe stop.
 const REST_TOL: f64 = 1e-4;
-/// How far ahead (policy steps) the streamer aims along the chunk, arriving on time.
-const LOOKAHEAD_STEPS: f64 = 1.0;
 
 pub struct Core {
     cfg: SmootherConfig,
@@ -169,8 +167,9 @@ impl Core {
             match self.watchdog.update(&self.store, t) {
                 Mode::Running => match self.store.current() {
                     Some(c) => {
-                        c.target(tau + LOOKAHEAD_STEPS, &mut self.tpos, &mut self.tvel);
-                        Goal::Track { pos: &self.tpos, vel: &self.tvel, arrive_in: LOOKAHEAD_STEPS * self.policy_dt }
+                        let la = self.cfg.lookahead_steps;
+                        c.target(tau + la, &mut self.tpos, &mut self.tvel);
+                        Goal::Track { pos: &self.tpos, vel: &self.tvel, arrive_in: la * self.policy_dt }
                     }
                     None => Goal::Hold { pos: &self.watchdog.hold },
                 },

@@ -1,0 +1,185 @@
+"""Scripted chunk source: publishes ActionChunks on `tether/<robot>/scripted_chunk` for a
+smoother run with `--source scripted` (tests, benchmarks, demonstrations; no policy).
+
+    python -m tether_sim.scripted --robot-id r0 --pattern sinusoid --duration 20 \
+        --connect tcp/127.0.0.1:7447
+
+Chunks carry step k = the smoother's current policy step (read from `tether/<robot>/status`)
+and native waypoints [H, n_joints] at the policy rate that are a function of the absolute
+step, so consecutive chunks agree wherever they overlap. Canonical actions are zeros with an
+all-false mask: this source knows nothing of the canonical space.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import signal
+import sys
+import threading
+import time
+
+import numpy as np
+from tether_bus import Bus, BusError, TransportConfig, add_transport_args, open_session
+from tether_schemas import ActionChunk, EmbodimentDescription, JointState, SmootherStatus
+from tether_schemas.tensors import to_tensor
+
+log = logging.getLogger("tether.scripted")
+PATTERNS = ("sinusoid", "pick")
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="python -m tether_sim.scripted", description=__doc__.split("\n")[0])
+    p.add_argument("--robot-id", required=True)
+    p.add_argument("--pattern", choices=PATTERNS, default="sinusoid")
+    p.add_argument("--duration", type=float, default=None, metavar="S",
+                   help="stop after S seconds (default: until SIGINT/SIGTERM)")
+    p.add_argument("--horizon", type=int, default=30, help="chunk length H in policy steps")
+    p.add_argument("--every", type=int, default=5, help="publish a chunk every N policy steps")
+    p.add_argument("--amplitude", type=float, default=0.25,
+                   help="sinusoid amplitude as a fraction of each joint's half range (capped)")
+    p.add_argument("--period", type=float, default=4.0, help="sinusoid period in s")
+    add_transport_args(p)
+    return p.parse_args(argv)
+
+
+class Sinusoid:
+    """q_j(step) = q0_j + A_j sin(2 pi (step - step0) dt / T + phase_j), with A_j small enough
+    that the velocity and acceleration stay well inside the joint limits."""
+
+    def __init__(self, desc: EmbodimentDescription, q0: np.ndarray, amplitude: float,
+                 period: float) -> None:
+        lo = np.array([j.min_position for j in desc.joints])
+        hi = np.array([j.max_position for j in desc.joints])
+        vmax = np.array([j.max_velocity for j in desc.joints])
+        amax = np.array([j.max_acceleration for j in desc.joints])
+        w = 2 * math.pi / period
+        room = np.minimum(q0 - lo, hi - q0)          # stay inside the limits around q0
+        a = np.minimum.reduce([amplitude * (hi - lo) / 2, 0.9 * room, 0.4 * vmax / w,
+                               0.4 * amax / w ** 2])
+        self.q0, self.a, self.w = q0, np.maximum(a, 0.0), w
+        self.phase = np.linspace(0, math.pi / 2, len(q0))
+        self.lo, self.hi = lo, hi
+        self.step0: int | None = None
+
+    def waypoints(self, k: int, h: int, dt: float) -> np.ndarray:
+        if self.step0 is None:
+            self.step0 = k
+        s = (np.arange(k, k + h) - self.step0)[:, None] * dt
+        # Starting at phase 0 relative to each joint's phase keeps q(step0) = q0; the
+        # amplitude ramps in over one period so the first motion starts gently from rest.
+        ramp = np.clip(s / (2 * math.pi / self.w), 0.0, 1.0)
+        ramp = ramp * ramp * (3 - 2 * ramp)
+        q = self.q0 + self.a * ramp * (np.sin(self.w * s + self.phase) - np.sin(self.phase))
+        return np.clip(q, self.lo, self.hi)
+
+
+class Pick:
+    """Single-arm pick for the UR5e `pick_cube` task (not implemented yet)."""
+
+    def __init__(self, bus: Bus, robot: str, desc: EmbodimentDescription, q0: np.ndarray) -> None:
+        raise NotImplementedError("the pick pattern is not implemented yet; use --pattern sinusoid")
+
+
+class Source:
+    def __init__(self, bus: Bus, robot: str) -> None:
+        self.bus, self.robot = bus, robot
+        self.state: JointState | None = None
+        self.status: SmootherStatus | None = None
+        self._lock = threading.Lock()
+        bus.subscribe("state", JointState, self._on_state, robot=robot)
+        bus.subscribe("status", SmootherStatus, self._on_status, robot=robot)
+        self.pub = bus.publisher("scripted_chunk", ActionChunk, robot=robot)
+
+    def _on_state(self, m: JointState) -> None:
+        with self._lock:
+            self.state = m
+
+    def _on_status(self, m: SmootherStatus) -> None:
+        with self._lock:
+            self.status = m
+
+    def describe(self, retries: int = 60) -> EmbodimentDescription:
+        for attempt in range(retries):
+            try:
+                return self.bus.query("describe", None, EmbodimentDescription, timeout_s=1.0,
+                                      robot=self.robot)
+            except BusError as e:
+                log.info("describe not answered yet (attempt %d): %s", attempt, e)
+                time.sleep(0.5)
+        raise TimeoutError(f"no description from tether/{self.robot}/describe")
+
+    def wait_state(self, timeout_s: float = 20.0) -> np.ndarray:
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < timeout_s:
+            with self._lock:
+                if self.state is not None:
+                    return np.array(self.state.position)
+            time.sleep(0.02)
+        raise TimeoutError("no joint state")
+
+    def smoother_step(self, dt: float) -> int | None:
+        """The smoother's policy step now: its last status, aged by the time since it was
+        stamped (same host, so the stamps are comparable)."""
+        with self._lock:
+            s = self.status
+        if s is None:
+            return None
+        age = max(0.0, time.time_ns() - s.header.stamp_ns) * 1e-9
+        return int(s.policy_step + math.floor(age / dt))
+
+    def publish(self, k: int, wp: np.ndarray, dt: float) -> None:
+        h = wp.shape[0]
+        msg = ActionChunk(step=k, dt=dt, model_id="scripted")
+        msg.waypoints.CopyFrom(to_tensor(np.ascontiguousarray(wp, dtype=np.float64)))
+        msg.canonical.CopyFrom(to_tensor(np.zeros((h, 80), dtype=np.float32)))
+        msg.mask.CopyFrom(to_tensor(np.zeros(80, dtype=bool)))
+        self.pub.put(msg)
+
+
+def run(args: argparse.Namespace, stop: threading.Event) -> int:
+    session = open_session(TransportConfig.from_args(args))
+    bus = Bus(session, name="scripted", robot_id=args.robot_id)
+    try:
+        src = Source(bus, args.robot_id)
+        desc = src.describe()
+        dt = 1.0 / desc.policy_rate_hz
+        q0 = src.wait_state()
+        if args.pattern == "sinusoid":
+            pattern = Sinusoid(desc, q0, args.amplitude, args.period)
+        else:
+            pattern = Pick(bus, args.robot_id, desc, q0)
+        t_end = None if args.duration is None else time.monotonic() + args.duration
+        sent = 0
+        while not stop.is_set() and (t_end is None or time.monotonic() < t_end):
+            k = src.smoother_step(dt)
+            if k is None:
+                time.sleep(0.05)     # smoother not up yet
+                continue
+            src.publish(k, pattern.waypoints(k, args.horizon, dt), dt)
+            sent += 1
+            if sent % 50 == 1:
+                log.info("chunk %d at step %d", sent, k)
+            stop.wait(args.every * dt)
+        log.info("published %d chunks", sent)
+        return 0
+    finally:
+        bus.close()
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    try:
+        return run(args, stop)
+    except TimeoutError as e:
+        log.error("%s", e)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,217 @@
+"""End to end over loopback Zenoh: MuJoCo UR5e gateway + tether-smoother (scripted source) +
+the scripted chunk source, as separate processes. The arm follows the chunks, every recorded
+setpoint respects the joint limits, losing the source makes the arm decelerate and hold, and
+bringing it back resumes motion; SIGTERM stops the smoother cleanly with a final STOPPED.
+
+Needs the release binary ($CARGO_TARGET_DIR/release/tether-smoother; `cargo build --release`).
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import find_free_port, loopback_endpoint
+from tether_schemas import (
+    ActionChunk, EmbodimentDescription, JointCommand, JointState, SmootherState, SmootherStatus,
+)
+from tether_schemas.tensors import from_tensor
+
+TARGET = Path(os.environ.get("CARGO_TARGET_DIR", "/root/.cache/tether/cargo-target"))
+SMOOTHER = TARGET / "release" / "tether-smoother"
+ROBOT = "r0"
+CONTROL_DT = 1.0 / 500.0
+
+pytestmark = pytest.mark.skipif(not SMOOTHER.exists(), reason=f"{SMOOTHER} not built")
+
+
+class Recorder:
+    """Subscribes to command, state, status and accepted chunks; keeps everything in memory."""
+
+    def __init__(self, bus) -> None:
+        self.lock = threading.Lock()
+        self.commands: list[tuple[int, np.ndarray, np.ndarray, float]] = []  # tick, pos, vel, t
+        self.states: list[tuple[float, np.ndarray]] = []               # stamp s, pos
+        self.statuses: list[SmootherStatus] = []
+        self.chunks: list[tuple[SmootherStatus | None, ActionChunk]] = []
+        bus.subscribe("command", JointCommand, self._cmd, robot=ROBOT)
+        bus.subscribe("state", JointState, self._state, robot=ROBOT)
+        bus.subscribe("status", SmootherStatus, self._status, robot=ROBOT)
+        bus.subscribe("chunk", ActionChunk, self._chunk, robot=ROBOT)
+
+    def _cmd(self, m: JointCommand) -> None:
+        with self.lock:
+            self.commands.append((m.tick, np.array(m.position), np.array(m.velocity),
+                                  m.header.stamp_ns * 1e-9))
+
+    def _state(self, m: JointState) -> None:
+        with self.lock:
+            self.states.append((m.header.stamp_ns * 1e-9, np.array(m.position)))
+
+    def _status(self, m: SmootherStatus) -> None:
+        with self.lock:
+            self.statuses.append(m)
+
+    def _chunk(self, m: ActionChunk) -> None:
+        with self.lock:
+            self.chunks.append((self.statuses[-1] if self.statuses else None, m))
+
+    def last_status(self) -> SmootherStatus | None:
+        with self.lock:
+            return self.statuses[-1] if self.statuses else None
+
+    def wait_state(self, state: int, timeout_s: float) -> bool:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            s = self.last_status()
+            if s is not None and s.state == state:
+                return True
+            time.sleep(0.02)
+        return False
+
+
+def check_limits(commands, desc: EmbodimentDescription) -> None:
+    """Finite-difference velocity/acceleration of consecutive setpoints within the limits."""
+    lo = np.array([j.min_position for j in desc.joints])
+    hi = np.array([j.max_position for j in desc.joints])
+    vmax = np.array([j.max_velocity for j in desc.joints])
+    amax = np.array([j.max_acceleration for j in desc.joints])
+    ticks = np.array([c[0] for c in commands])
+    q = np.stack([c[1] for c in commands])
+    assert np.all(q >= lo - 1e-9) and np.all(q <= hi + 1e-9), "setpoint outside position limits"
+    consecutive = np.diff(ticks) == 1
+    v = np.diff(q, axis=0) / CONTROL_DT
+    assert np.all(np.abs(v[consecutive]) <= vmax * (1 + 1e-6) + 1e-9), \
+        f"velocity {np.abs(v[consecutive]).max(axis=0)} > {vmax}"
+    both = consecutive[1:] & consecutive[:-1]
+    a = np.diff(v, axis=0) / CONTROL_DT
+    assert np.all(np.abs(a[both]) <= amax * (1 + 1e-6) + 1e-6), \
+        f"acceleration {np.abs(a[both]).max(axis=0)} > {amax}"
+    assert consecutive.mean() > 0.9, "most setpoints arrived in order"
+
+
+def best_lag_error(t_ref, x_ref, t, x, max_lag_s: float = 0.3) -> float:
+    """Smallest mean absolute error of x(t) against x_ref(t - lag) over |lag| <= max (the
+    step -> wall-time mapping of the reference is only good to a few ms)."""
+    best = np.inf
+    for lag in np.arange(-max_lag_s, max_lag_s, 0.005):
+        ok = (t - lag >= t_ref[0]) & (t - lag <= t_ref[-1])
+        if ok.sum() < 10:
+            continue
+        ref = np.stack([np.interp(t[ok] - lag, t_ref, x_ref[:, j]) for j in range(x.shape[1])], 1)
+        best = min(best, float(np.abs(ref - x[ok]).mean()))
+    return best
+
+
+@pytest.fixture(scope="module")
+def rig(launch_module):
+    sim_ep, sm_ep = loopback_endpoint(), loopback_endpoint(find_free_port())
+    sim = launch_module.python_module(
+        "sim", "tether_sim", "--robot-id", ROBOT, "--embodiment", "ur5e", "--no-cameras",
+        "--listen", sim_ep)
+    assert sim.wait_for_log("ready", 60), sim.log_text()
+    smoother = launch_module("smoother", [
+        str(SMOOTHER), "--robot-id", ROBOT, "--source", "scripted", "--execution-horizon", "5",
+        "--d-init", "2", "--connect", sim_ep, "--listen", sm_ep], env={"RUST_LOG": "info"})
+    assert smoother.wait_for_log("described", 30), smoother.log_text()
+
+    from tether_bus import Bus, TransportConfig, open_session
+    session = open_session(TransportConfig(mode="peer", connect=(sim_ep, sm_ep)))
+    bus = Bus(session, name="test")
+    rec = Recorder(bus)
+    desc = bus.query("describe", None, EmbodimentDescription, timeout_s=5.0, robot=ROBOT)
+
+    def start_source():
+        return launch_module.python_module(
+            "scripted", "tether_sim.scripted", "--robot-id", ROBOT, "--pattern", "sinusoid",
+            "--amplitude", "0.3", "--period", "3", "--connect", sim_ep, "--connect", sm_ep)
+
+    source = start_source()
+    yield dict(bus=bus, rec=rec, desc=desc, smoother=smoother, source=source,
+               start_source=start_source)
+    bus.close()
+    session.close()
+
+
+def test_arm_follows_the_chunks(rig) -> None:
+    rec = rig["rec"]
+    assert rec.wait_state(SmootherState.SMOOTHER_STATE_RUNNING, 30), rig["smoother"].log_text()[-3000:]
+    time.sleep(1.0)   # the source ramps its amplitude in; the start is not the test
+    t0 = time.time()
+    time.sleep(5.0)
+    with rec.lock:
+        states = [s for s in rec.states if s[0] >= t0]
+        commands = [c for c in rec.commands if c[3] >= t0]
+        chunks = list(rec.chunks)
+    assert len(chunks) > 10, "accepted chunks are re-published on tether/<robot>/chunk"
+    # Waypoint track by absolute policy step (newer chunks overwrite older ones).
+    track: dict[int, np.ndarray] = {}
+    for _, c in chunks:
+        wp = from_tensor(c.waypoints)
+        for i in range(wp.shape[0]):
+            track[c.step + i] = wp[i]
+    steps = np.array(sorted(track))
+    x_ref = np.stack([track[k] for k in steps])[:, :6]
+    # The policy clock is driven by control ticks: setpoint `tick` is policy time
+    # tick * policy_rate / control_rate, exactly, however late the tick ran.
+    tau = np.array([c[0] for c in commands]) * CONTROL_DT * rig["desc"].policy_rate_hz
+    xc = np.stack([c[1] for c in commands])[:, :6]
+    ok = (tau >= steps[0]) & (tau <= steps[-1])
+    ref = np.stack([np.interp(tau[ok], steps, x_ref[:, j]) for j in range(6)], 1)
+    err_cmd = float(np.abs(ref - xc[ok]).mean())
+    tc = np.array([c[3] for c in commands])
+    t = np.array([s[0] for s in states])
+    x = np.stack([s[1] for s in states])[:, :6]
+    moved = np.ptp(x, axis=0).max()
+    err_state = best_lag_error(tc, xc, t, x)
+    print(f"mean |error|: setpoints vs waypoints {err_cmd:.4f} rad, measured state vs "
+          f"setpoints {err_state:.4f} rad; loop {rec.last_status().loop}")
+    assert moved > 0.2, f"the arm moved only {moved:.3f} rad"
+    assert err_cmd < 0.01, f"setpoints do not track the waypoints: {err_cmd:.4f} rad"
+    assert err_state < 0.03, f"measured state does not track the setpoints: {err_state:.4f} rad"
+
+
+def test_commanded_trajectory_respects_limits(rig) -> None:
+    rec = rig["rec"]
+    with rec.lock:
+        commands = list(rec.commands)
+    assert len(commands) > 2000
+    check_limits(commands, rig["desc"])
+    s = rec.last_status()
+    assert s.limit_violations == 0 and s.chunks_rejected == 0
+    assert s.loop.rate_hz > 450, s.loop
+
+
+def test_losing_the_source_holds_and_restarting_resumes(rig) -> None:
+    rec = rig["rec"]
+    assert rec.wait_state(SmootherState.SMOOTHER_STATE_RUNNING, 10)
+    n0 = len(rec.commands)
+    assert rig["source"].stop() == 0
+    assert rec.wait_state(SmootherState.SMOOTHER_STATE_HOLDING, 5), "chunk ran out: HOLDING"
+    time.sleep(2.0)
+    with rec.lock:
+        commands = rec.commands[n0:]
+    check_limits(commands, rig["desc"])
+    assert np.abs(commands[-1][2]).max() < 1e-3, f"commanded velocity -> 0: {commands[-1][2]}"
+    last = np.stack([c[1] for c in commands[-100:]])
+    assert np.ptp(last, axis=0).max() < 1e-6, "holding still"
+    rig["source"] = rig["start_source"]()
+    assert rec.wait_state(SmootherState.SMOOTHER_STATE_RUNNING, 20), "resumes when chunks return"
+    time.sleep(1.5)
+    with rec.lock:
+        check_limits(rec.commands[n0:], rig["desc"])
+
+
+def test_sigterm_decelerates_and_reports_stopped(rig) -> None:
+    rec = rig["rec"]
+    n0 = len(rec.commands)
+    assert rig["smoother"].stop(timeout_s=10) == 0, rig["smoother"].log_text()[-2000:]
+    assert rec.wait_state(SmootherState.SMOOTHER_STATE_STOPPED, 3), "final STOPPED status"
+    with rec.lock:
+        commands = rec.commands[n0:]
+    check_limits(commands, rig["desc"])
+    assert np.abs(commands[-1][2]).max() < 1e-3
