@@ -239,8 +239,8 @@ def _format_errors(path: Path, root: yaml.Node | None, err: ValidationError) -> 
 class Deployment:
     """A validated deployment file; `plan(host, profile)` gives the services to run in order."""
 
-    def __init__(self, model: DeploymentModel, path: Path, lines: dict[tuple, int]) -> None:
-        self.model, self.path, self._lines = model, path, lines
+    def __init__(self, model: DeploymentModel, path: Path) -> None:
+        self.model, self.path = model, path
         self.base_dir = path.parent
 
     @property
@@ -410,4 +410,4 @@ def load(path: str | Path, env: dict[str, str] | None = None) -> Deployment:
     except ValidationError as e:
         raise DeploymentError(_format_errors(path, root, e)) from None
     _check_refs(model, path, root)
-    return Deployment(model, path, {})
+    return Deployment(model, path)

@@ -8,7 +8,6 @@ from pathlib import Path
 
 from tether_orchestration.deployment import LivelinessReady, Service, StartedReady
 
-# kind -> (argv prefix, liveliness service name or None for "started")
 _PY = sys.executable
 
 

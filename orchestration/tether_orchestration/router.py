@@ -29,16 +29,15 @@ def main(argv: list[str] | None = None) -> int:
     if args.mode != "router":
         p.error("the router runs in --mode router")
     cfg = TransportConfig.from_args(args)
-    if not cfg.listen:
-        p.error("a router needs at least one --listen endpoint (or listen/endpoints in --config)"
-                if not cfg.config_file else "give --listen (TETHER_ZENOH_LISTEN)")
+    if not cfg.listen and not cfg.config_file:
+        p.error("a router needs a --listen endpoint (or listen/endpoints in --config)")
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     session = open_session(cfg)
     bus = Bus(session, name="router")
     bus.liveliness_token("router", str(session.info.zid()))
-    log.info("router %s listening on %s", session.info.zid(), ", ".join(cfg.listen))
+    log.info("router %s listening on %s", session.info.zid(), ", ".join(cfg.listen) or "(from --config)")
     stop.wait()
     log.info("router stopping")
     bus.close()
