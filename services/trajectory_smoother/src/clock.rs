@@ -136,6 +136,20 @@ impl Pacer {
     }
 }
 
+/// Put the calling thread under SCHED_FIFO at `priority` (1..99) so that rendering and
+/// Python processes on the same cores cannot delay a tick by a whole time slice. Returns the
+/// OS error text when not permitted (no CAP_SYS_NICE / RLIMIT_RTPRIO); the loop then runs at
+/// normal priority.
+pub fn set_realtime(priority: i32) -> Result<(), String> {
+    if priority <= 0 {
+        return Ok(());
+    }
+    let param = libc::sched_param { sched_priority: priority.min(99) };
+    // SAFETY: plain syscall on the calling thread with a valid, initialised sched_param.
+    let rc = unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) };
+    if rc == 0 { Ok(()) } else { Err(std::io::Error::last_os_error().to_string()) }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

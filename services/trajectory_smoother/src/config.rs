@@ -96,6 +96,10 @@ pub struct SmootherConfig {
     /// Too short and the jerk limit cannot meet the deadline (lag); too long cuts corners.
     #[arg(long, default_value_t = 3.0)]
     pub lookahead_steps: f64,
+    /// SCHED_FIFO priority of the control thread (0 = normal scheduling); falls back to
+    /// normal scheduling with a warning when not permitted
+    #[arg(long, default_value_t = 80)]
+    pub rt_priority: i32,
     /// Retries of the describe query at start (1 s apart)
     #[arg(long, default_value_t = 30)]
     pub describe_retries: u32,

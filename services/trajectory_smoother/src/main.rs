@@ -8,7 +8,10 @@ use clap::Parser;
 use tether_smoother::clock::Pacer;
 use tether_smoother::config::Cli;
 
-fn bare_loop(seconds: f64, rate_hz: f64, spin_us: u64) {
+fn bare_loop(seconds: f64, rate_hz: f64, spin_us: u64, rt_priority: i32) {
+    if let Err(e) = tether_smoother::clock::set_realtime(rt_priority) {
+        eprintln!("bare loop: no SCHED_FIFO ({e}); normal scheduling");
+    }
     let mut p = Pacer::new(rate_hz, spin_us);
     let n = (seconds * rate_hz) as u64;
     while p.ticks < n {
@@ -37,7 +40,7 @@ fn main() -> Result<()> {
         .init();
     let cli = Cli::parse();
     if let Some(s) = cli.bare_loop {
-        bare_loop(s, cli.smoother.control_rate_hz, cli.smoother.spin_us);
+        bare_loop(s, cli.smoother.control_rate_hz, cli.smoother.spin_us, cli.smoother.rt_priority);
         return Ok(());
     }
     tether_smoother::node::run(cli.smoother, &cli.transport)

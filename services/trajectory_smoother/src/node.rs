@@ -203,6 +203,10 @@ fn control_loop(
     out: Sender<Outgoing>,
     stop: Arc<AtomicBool>,
 ) -> Result<v1::SmootherStatus> {
+    match crate::clock::set_realtime(cfg.rt_priority) {
+        Ok(()) => tracing::info!(priority = cfg.rt_priority, "control thread scheduling"),
+        Err(e) => tracing::warn!(priority = cfg.rt_priority, "no SCHED_FIFO ({e}); normal scheduling"),
+    }
     let mut pacer = Pacer::new(cfg.control_rate_hz, cfg.spin_us);
     let status_every = ((cfg.control_rate_hz * STATUS_PERIOD_S).round() as u64).max(1);
     let want_requests = cfg.source == Source::Policy;
