@@ -58,10 +58,10 @@ def system(launch_module, tmp_path_factory):
     env = {"HF_HUB_OFFLINE": "1"}
     vlm = launch_module.python_module("vlm", "tether_vlm", "--model", "tiny", "--checkpoint",
                                       str(ck), "--listen", vlm_ep, env=env)
+    assert vlm.wait_for_log("ready", 60), vlm.log_text()
     expert = launch_module.python_module("expert", "tether_expert", "--model", "tiny",
                                          "--checkpoint", str(ck), "--vlm-model", "tiny",
                                          "--connect", vlm_ep, "--listen", ep, env=env)
-    assert vlm.wait_for_log("ready", 60), vlm.log_text()
     assert expert.wait_for_log("ready", 60), expert.log_text()
     bus = open_bus(ep)
     yield bus, vlm, expert
@@ -87,7 +87,11 @@ def test_infer_chunk(system, which):
     desc = aloha_description() if which == "aloha" else ur5e_description()
     rng = np.random.default_rng(0)
     req = make_request(desc, rng, step=42)
-    chunk = infer(bus, req)
+    try:
+        chunk = infer(bus, req)
+    except RemoteError as e:  # show both services' logs: the failure is usually in there
+        raise AssertionError(f"{e}\n--- vlm ---\n{system[1].log_text()[-3000:]}\n--- expert ---\n"
+                             f"{expert.log_text()[-3000:]}") from None
     canon, mask = from_tensor(chunk.canonical), from_tensor(chunk.mask)
     wp = from_tensor(chunk.waypoints)
     assert canon.shape == (H, 80) and canon.dtype == np.float32

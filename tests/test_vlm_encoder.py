@@ -163,11 +163,22 @@ def test_hf_backbone_weights_load(tmp_path, enc):
     torch.manual_seed(123)
     hf = Qwen3_5ForConditionalGeneration(qwen_config(CFG, enc.tokenizer))
     hf.save_pretrained(str(tmp_path))
+    enc.tokenizer.save(tmp_path)
     mine = build_encoder(CFG, seed=0)
     mine.load_hf_backbone(tmp_path)
     ref = hf.model.state_dict()
     for k, v in mine.backbone.state_dict().items():
         torch.testing.assert_close(v, ref[k], rtol=0, atol=0)
+    # Sizes come from the HF config.json; the whole encoder can be built from the dir alone.
+    from tether_vlm.model import config_from_hf
+    from tether_vlm.service import load_encoder
+
+    assert config_from_hf(tmp_path, vlm_preset("full")).hidden == CFG.hidden
+    enc2 = load_encoder("tiny", None, tmp_path, 0, "cpu")
+    rng = np.random.default_rng(8)
+    imgs = views(rng, 2)
+    np.testing.assert_allclose(enc2.encode(imgs, PROMPT).visual_tokens,
+                               mine.encode(imgs, PROMPT).visual_tokens, atol=1e-5)
 
 
 def test_encode_time_tiny(enc):

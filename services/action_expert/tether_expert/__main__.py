@@ -26,6 +26,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--vlm-model", default=None,
                     help="model id of the VLM encoder to query (default: --model)")
     ap.add_argument("--vlm-timeout", type=float, default=5.0, help="s to wait for VLM features")
+    ap.add_argument("--vlm-wait", type=float, default=30.0,
+                    help="s to wait at start for a vlm_encoder liveliness token before "
+                         "announcing readiness")
     ap.add_argument("--action-mode", choices=["joint", "ee"], default="joint",
                     help="decode chunks from joint slots or with IK from ee deltas")
     ap.add_argument("--steps", type=int, default=None,
@@ -69,7 +72,7 @@ def main(argv: list[str] | None = None) -> int:
     session = open_session(transport)
     service = PolicyService(policy, cfg)
     try:
-        service.start(Bus(session, name="action_expert"))
+        service.start(Bus(session, name="action_expert"), vlm_wait_s=args.vlm_wait, stop=stop)
         while not stop.is_set():
             stop.wait(0.5)
     finally:

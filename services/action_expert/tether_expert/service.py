@@ -67,12 +67,33 @@ class PolicyService:
         self.served = 0
 
     # -- lifecycle ------------------------------------------------------------------------
-    def start(self, bus: Bus) -> None:
+    def start(self, bus: Bus, *, vlm_wait_s: float = 0.0, stop: threading.Event | None = None
+              ) -> None:
+        """Declare the queryable; announce liveliness once a VLM encoder is visible (or after
+        `vlm_wait_s`: a front door that cannot reach its encoder is not ready, but requests
+        still get a clear UNAVAILABLE error rather than silence)."""
         self._bus = bus
         bus.queryable("infer", InferenceRequest, ActionChunk, self.handle, model=self.cfg.model_id)
+        deadline = time.monotonic() + vlm_wait_s
+        while not self.vlm_visible():
+            if time.monotonic() >= deadline or (stop is not None and stop.is_set()):
+                if vlm_wait_s > 0:
+                    log.warning("no vlm_encoder liveliness token after %.0f s; serving anyway",
+                                vlm_wait_s)
+                break
+            time.sleep(0.2)
         bus.liveliness_token("action_expert")
         log.info("action_expert %s ready (H=%d, %d steps, VLM %s)", self.cfg.model_id,
                  self.policy.cfg.chunk_len, self.num_steps, self.cfg.vlm_model)
+
+    def vlm_visible(self) -> bool:
+        try:
+            replies = self._bus.session.liveliness().get("tether/alive/vlm_encoder/*",
+                                                         timeout=1.0)
+            return any(r.ok is not None for r in replies)
+        except Exception:  # session closing; treat as not visible
+            log.debug("liveliness query failed", exc_info=True)
+            return False
 
     def stop(self) -> None:
         if self._bus is not None:
@@ -205,13 +226,16 @@ class PolicyService:
             timeout = min(timeout, deadline - time.monotonic())
             if timeout <= 0:
                 raise ReplyError(E.ERROR_CODE_DEADLINE_EXCEEDED, "deadline passed before encoding")
+        t0 = time.monotonic()
         try:
             return self._bus.query("encode", enc, VlmFeatures, timeout_s=timeout,
                                    model=self.cfg.vlm_model)
         except QueryTimeout:
+            waited = time.monotonic() - t0
+            why = (f"did not answer within {timeout:.2f} s" if waited >= 0.9 * timeout
+                   else "is not reachable (no queryable on the key)")
             raise ReplyError(E.ERROR_CODE_UNAVAILABLE,
-                             f"VLM encoder tether/vlm/{self.cfg.vlm_model}/encode did not answer "
-                             f"within {timeout:.2f} s") from None
+                             f"VLM encoder tether/vlm/{self.cfg.vlm_model}/encode {why}") from None
         except RemoteError as e:
             raise ReplyError(e.error.code, f"VLM encoder: {e.error.message}") from None
 

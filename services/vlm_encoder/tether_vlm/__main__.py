@@ -54,7 +54,7 @@ def main(argv: list[str] | None = None) -> int:
 
     torch.set_num_threads(args.threads)
     try:
-        enc, _ = load_encoder(args.model, args.checkpoint, args.hf_backbone, args.seed, args.device)
+        enc = load_encoder(args.model, args.checkpoint, args.hf_backbone, args.seed, args.device)
     except (ConfigError, FileNotFoundError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -26,7 +26,7 @@ def to_patches(images: list[np.ndarray], size: int, patch: int, merge: int
         a = np.asarray(img)
         if a.ndim != 3 or a.shape[2] != 3 or a.dtype != np.uint8:
             raise ValueError(f"image must be uint8 HxWx3, got {a.dtype} {list(a.shape)}")
-        x = torch.from_numpy(np.ascontiguousarray(a)).permute(2, 0, 1)[None].float()
+        x = torch.from_numpy(np.array(a)).permute(2, 0, 1)[None].float()  # copy: may be read-only
         if x.shape[-2:] != (size, size):
             x = F.interpolate(x, size=(size, size), mode="bicubic", align_corners=False,
                               antialias=True)

@@ -111,7 +111,8 @@ class VlmEncoder(nn.Module):
     # -- weights --------------------------------------------------------------------------
     def load_hf_backbone(self, directory: Path) -> None:
         """Load Qwen3.5 weights from a local HF checkpoint dir (*.safetensors, sharded or not).
-        `model.visual.*` / `model.language_model.*` map onto the backbone; lm_head is unused."""
+        `model.visual.*` / `model.language_model.*` map onto the backbone; lm_head is unused.
+        Works on a meta-built encoder too (weights are assigned, nothing is initialised twice)."""
         from safetensors import safe_open
 
         files = sorted(Path(directory).glob("*.safetensors"))
@@ -124,10 +125,11 @@ class VlmEncoder(nn.Module):
                     name = k.removeprefix("model.")
                     if name.startswith(("visual.", "language_model.")):
                         state[name] = h.get_tensor(k)
-        missing, unexpected = self.backbone.load_state_dict(state, strict=False)
+        missing, unexpected = self.backbone.load_state_dict(state, strict=False, assign=True)
         if unexpected or missing:
             raise ValueError(f"{directory}: {len(missing)} missing / {len(unexpected)} unexpected "
                              f"backbone tensors (first: {(missing or unexpected)[:3]})")
+        materialize(self, "cpu")
         log.info("loaded %d backbone tensors from %s", len(state), directory)
 
     # -- request path ---------------------------------------------------------------------
@@ -253,13 +255,55 @@ def load_encoder_weights(directory: Path, cfg: VlmConfig, *, device: str = "cpu"
         enc = VlmEncoder(cfg, tok)
     enc.load_state_dict(load_file(str(d / "vlm.safetensors"), device=device), strict=True,
                         assign=True)
-    # Non-persistent buffers (rotary inv_freq) are not in the file: recompute them from the
-    # owning module's config.
-    for name, mod in enc.named_modules():
+    materialize(enc, device)
+    return enc.eval()
+
+
+def materialize(module: nn.Module, device: str) -> None:
+    """Replace what is still on the meta device after assigning loaded weights: computed
+    buffers (rotary inv_freq, rebuilt from the owning module's config) and modules the file
+    does not cover (history MLPs when only a backbone was loaded: freshly initialised)."""
+    for _, mod in module.named_modules():
         metas = [b for b, t in mod.named_buffers(recurse=False) if t.is_meta]
         if metas:
             with torch.device(device):
                 fresh = type(mod)(mod.config)
             for b in metas:
                 setattr(mod, b, getattr(fresh, b))
-    return enc.eval()
+        if any(p.is_meta for p in mod.parameters(recurse=False)):
+            mod.to_empty(device=device, recurse=False)
+            if hasattr(mod, "reset_parameters"):
+                mod.reset_parameters()
+            else:
+                for p in mod.parameters(recurse=False):
+                    nn.init.normal_(p, std=0.02)
+
+
+def config_from_hf(directory: Path, base: VlmConfig) -> VlmConfig:
+    """Our VlmConfig with the sizes of a local HF Qwen3.5 checkpoint (its config.json wins)."""
+    import dataclasses
+    import json
+
+    c = json.loads((Path(directory) / "config.json").read_text())
+    if c.get("model_type") != "qwen3_5":
+        raise ValueError(f"{directory}/config.json: model_type {c.get('model_type')!r}, "
+                         "expected 'qwen3_5'")
+    t, v = c["text_config"], c["vision_config"]
+    types = t.get("layer_types") or []
+    interval = (types.index("full_attention") + 1) if "full_attention" in types else \
+        t.get("full_attention_interval", 4)
+    rope = t.get("rope_parameters") or {}
+    return dataclasses.replace(
+        base, hidden=t["hidden_size"], layers=t["num_hidden_layers"],
+        heads=t["num_attention_heads"], kv_heads=t["num_key_value_heads"],
+        head_dim=t.get("head_dim", t["hidden_size"] // t["num_attention_heads"]),
+        intermediate=t["intermediate_size"], vocab_size=t["vocab_size"],
+        full_attention_interval=interval, linear_key_heads=t["linear_num_key_heads"],
+        linear_value_heads=t["linear_num_value_heads"],
+        linear_head_dim=t["linear_key_head_dim"],
+        mrope_section=tuple(rope.get("mrope_section", base.mrope_section)),
+        rope_theta=float(rope.get("rope_theta", base.rope_theta)),
+        vision_depth=v["depth"], vision_hidden=v["hidden_size"],
+        vision_intermediate=v["intermediate_size"], vision_heads=v["num_heads"],
+        vision_position_embeddings=v["num_position_embeddings"], patch_size=v["patch_size"],
+        spatial_merge=v["spatial_merge_size"])

@@ -8,12 +8,12 @@ import time
 from pathlib import Path
 
 import numpy as np
+import torch
 from tether_bus import Bus, ReplyError
 from tether_schemas import ErrorCode
 from tether_schemas.tensors import TensorError, from_tensor, to_tensor
 from tether_schemas.v1.policy_pb2 import VlmEncodeRequest, VlmFeatures
 
-from tether_vlm.config import VlmConfig
 from tether_vlm.images import ImageDecodeError, decode_image
 from tether_vlm.model import CANONICAL_DIM, History, VlmEncoder
 from tether_vlm.prompt import Prompt
@@ -94,19 +94,26 @@ class VlmService:
 
 
 def load_encoder(model: str, checkpoint: Path | None, hf_backbone: Path | None, seed: int,
-                 device: str) -> tuple[VlmEncoder, VlmConfig]:
+                 device: str) -> VlmEncoder:
+    """From a tether checkpoint, from a HF Qwen3.5 dir (sizes from its config.json, weights
+    assigned without a random init first), or a seeded random init of a preset."""
     from tether_vlm.config import vlm_preset
-    from tether_vlm.model import build_encoder
+    from tether_vlm.model import (
+        build_encoder, config_from_hf, load_encoder_weights, vlm_config_from_checkpoint,
+    )
+    from tether_vlm.tokenizer import Tokenizer
 
     if checkpoint is not None:
-        from tether_vlm.model import load_encoder_weights, vlm_config_from_checkpoint
-
-        cfg = vlm_config_from_checkpoint(checkpoint)
-        enc = load_encoder_weights(checkpoint, cfg, device=device)
-    else:
-        cfg = vlm_preset(model)
-        enc = build_encoder(cfg, seed=seed, device=device,
-                            tokenizer_dir=hf_backbone if hf_backbone else None)
+        enc = load_encoder_weights(checkpoint, vlm_config_from_checkpoint(checkpoint),
+                                   device=device)
+        if hf_backbone is not None:
+            enc.load_hf_backbone(hf_backbone)
+        return enc
     if hf_backbone is not None:
+        cfg = config_from_hf(hf_backbone, vlm_preset(model))
+        torch.manual_seed(seed)
+        with torch.device("meta"):
+            enc = VlmEncoder(cfg, Tokenizer.from_dir(hf_backbone))
         enc.load_hf_backbone(hf_backbone)
-    return enc, cfg
+        return enc.to(device).eval()
+    return build_encoder(vlm_preset(model), seed=seed, device=device)

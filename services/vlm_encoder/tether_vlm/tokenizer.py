@@ -69,7 +69,11 @@ class Tokenizer:
     def from_dir(cls, directory: Path) -> "Tokenizer":
         from transformers import AutoTokenizer
 
-        return cls(AutoTokenizer.from_pretrained(str(directory), local_files_only=True))
+        d = Path(directory)
+        if not ((d / "tokenizer.json").exists() or (d / "tokenizer_config.json").exists()):
+            # AutoTokenizer would otherwise build a default one that silently mismatches.
+            raise FileNotFoundError(f"{d}: no tokenizer.json / tokenizer_config.json")
+        return cls(AutoTokenizer.from_pretrained(str(d), local_files_only=True))
 
 
 def _bytes_to_unicode() -> dict[int, str]:
