@@ -275,6 +275,8 @@ class PolicyService:
             inp = PolicyInputs(
                 state=state, mask=codec.action_mask, state_mask=codec.mask,
                 ee_types=tuple(int(t) for t in codec.ee_types),
+                # Token order = the codec's arm order, which ee_types and refs follow too.
+                blocks=tuple(int(i) for i in codec.arm_indices),
                 calibrated=codec.calibrated(), visual_tokens=vis,
                 visual_camera_index=from_tensor(feats.visual_camera_index),
                 visual_patch_coords=from_tensor(feats.visual_patch_coords),
