@@ -237,3 +237,39 @@ def test_loss_default_draws(model):
     with torch.no_grad():
         loss = flow_matching_loss(model, ctx, a, m, generator=g)
     assert torch.isfinite(loss) and loss > 0
+
+
+# -- checkpoints ---------------------------------------------------------------------------
+
+def test_checkpoint_roundtrip_and_strict_config(tmp_path):
+    import json
+
+    from tether_expert.checkpoint import (
+        build_policy, load_checkpoint, main, policy_preset, save_checkpoint,
+    )
+    from tether_vlm.configs import ConfigError
+
+    assert main(["--init", "tiny", "--out", str(tmp_path / "a"), "--seed", "3"]) == 0
+    for f in ("config.json", "vlm.safetensors", "expert.safetensors", "stats.json"):
+        assert (tmp_path / "a" / f).exists()
+    loaded = load_checkpoint(tmp_path / "a", vlm=True)
+    fresh = build_policy(policy_preset("tiny"), seed=3)
+    for a, b in ((loaded.expert, fresh.expert), (loaded.vlm, fresh.vlm)):
+        sa, sb = a.state_dict(), b.state_dict()
+        assert sa.keys() == sb.keys()
+        assert all(torch.equal(sa[k], sb[k]) for k in sa)
+    assert loaded.cfg == fresh.cfg and loaded.cfg.chunk_len == 32
+    assert set(loaded.stats) == set(loaded.cfg.embodiments)
+    # Another seed gives other weights; a re-save loads back identically.
+    other = build_policy(policy_preset("tiny"), seed=4)
+    assert not torch.equal(other.expert.out.weight, fresh.expert.out.weight)
+    save_checkpoint(tmp_path / "b", loaded)
+    again = load_checkpoint(tmp_path / "b")
+    assert torch.equal(again.expert.out.weight, loaded.expert.out.weight)
+    # Unknown keys fail loudly.
+    cfg = json.loads((tmp_path / "a" / "config.json").read_text())
+    cfg["expert"]["hiden"] = 3
+    (tmp_path / "a" / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(ConfigError, match="did you mean 'hidden'"):
+        load_checkpoint(tmp_path / "a")
+    assert main(["--init", "tinny", "--out", str(tmp_path / "c")]) == 2
