@@ -91,9 +91,14 @@ def main() -> int:
     ap.add_argument("--cargo-target", default=os.environ.get("CARGO_TARGET_DIR"))
     a = ap.parse_args()
     if not a.check:
-        for d in (ROOT / PY_OUT, ROOT / RS_OUT):
-            shutil.rmtree(d, ignore_errors=True)
-        generate(ROOT, a.cargo_target)
+        # Generate aside, then swap in: the workspace build that makes tether-schemagen must
+        # still find the previous generated Rust code.
+        with tempfile.TemporaryDirectory() as tmp:
+            generate(Path(tmp), a.cargo_target)
+            for rel in (PY_OUT, RS_OUT):
+                shutil.rmtree(ROOT / rel, ignore_errors=True)
+                shutil.copytree(Path(tmp) / rel, ROOT / rel)
+            shutil.copyfile(Path(tmp) / DESCRIPTOR, ROOT / DESCRIPTOR)
         print(f"generated {len(_protos())} protos into {ROOT}")
         return 0
     with tempfile.TemporaryDirectory() as tmp:

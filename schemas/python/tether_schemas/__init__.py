@@ -68,7 +68,7 @@ def file_descriptor_set(msg_cls: type[Message]) -> bytes:
 from tether_schemas.v1.common_pb2 import (  # noqa: E402
     DType, Error, ErrorCode, Header, Pose, Quaternion, Tensor, Vec3,
 )
-from tether_schemas.v1.episode_pb2 import EpisodeStatus, ResetRequest  # noqa: E402
+from tether_schemas.v1.episode_pb2 import EpisodeStatus, ObjectPose, ResetRequest  # noqa: E402
 from tether_schemas.v1.policy_pb2 import (  # noqa: E402
     ActionChunk, ActionMode, HistoryEntry, InferenceRequest, Observation, PromptFields,
     RtcFields, RtcMethod, RtcSchedule, StageTimings, VlmEncodeRequest, VlmFeatures,
@@ -83,7 +83,7 @@ __all__ = [
     "ActionChunk", "ActionMode", "ArmSlot", "CameraInfo", "CameraIntrinsics", "CameraMount",
     "DType", "EmbodimentDescription", "EndEffectorType", "EpisodeStatus", "Error", "ErrorCode",
     "Header", "HistoryEntry", "Image", "ImageEncoding", "InferenceRequest", "JointCommand",
-    "JointLimit", "JointState", "LinkMount", "LoopStats", "ModelFormat", "Observation", "Pose",
+    "JointLimit", "JointState", "LinkMount", "LoopStats", "ModelFormat", "ObjectPose", "Observation", "Pose",
     "PromptFields", "Quaternion", "ResetRequest", "RtcFields", "RtcMethod", "RtcSchedule",
     "SmootherState", "SmootherStatus", "StageTimings", "Tensor", "Vec3", "VlmEncodeRequest",
     "VlmFeatures", "file_descriptor_set", "message_class", "messages", "schema_name",

@@ -72,7 +72,7 @@ fn golden_vectors_roundtrip_exactly() {
             EmbodimentDescription, JointState, JointCommand, Image,
             PromptFields, Observation, HistoryEntry, RtcFields, InferenceRequest, StageTimings,
             ActionChunk, VlmEncodeRequest, VlmFeatures,
-            LoopStats, SmootherStatus, ResetRequest, EpisodeStatus);
+            LoopStats, SmootherStatus, ResetRequest, EpisodeStatus, ObjectPose);
         if let Err(e) = r {
             failures.push(e);
         }

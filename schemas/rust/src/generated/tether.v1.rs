@@ -281,6 +281,11 @@ pub struct EpisodeStatus {
     /// counts resets since the gateway started
     #[prost(uint64, tag = "7")]
     pub episode: u64,
+    /// Privileged simulator state (sim gateways only; real robots leave it empty): the pose of
+    /// every task object and target zone in the robot base frame, for scripted demonstrators
+    /// and evaluations. Never an input of the policy.
+    #[prost(message, repeated, tag = "8")]
+    pub objects: ::prost::alloc::vec::Vec<ObjectPose>,
 }
 impl ::prost::Name for EpisodeStatus {
     const NAME: &'static str = "EpisodeStatus";
@@ -290,6 +295,28 @@ impl ::prost::Name for EpisodeStatus {
     }
     fn type_url() -> ::prost::alloc::string::String {
         "/tether.v1.EpisodeStatus".into()
+    }
+}
+#[derive(Clone, PartialEq, ::prost::Message)]
+pub struct ObjectPose {
+    /// e.g. "red_cube", "bin"
+    #[prost(string, tag = "1")]
+    pub name: ::prost::alloc::string::String,
+    /// T_base_object
+    #[prost(message, optional, tag = "2")]
+    pub pose: ::core::option::Option<Pose>,
+    /// box half sizes in m (object frame); zero if not a box
+    #[prost(message, optional, tag = "3")]
+    pub half_extents: ::core::option::Option<Vec3>,
+}
+impl ::prost::Name for ObjectPose {
+    const NAME: &'static str = "ObjectPose";
+    const PACKAGE: &'static str = "tether.v1";
+    fn full_name() -> ::prost::alloc::string::String {
+        "tether.v1.ObjectPose".into()
+    }
+    fn type_url() -> ::prost::alloc::string::String {
+        "/tether.v1.ObjectPose".into()
     }
 }
 /// Limits of one native joint. Positions in rad (revolute) or m (prismatic); derivatives in

@@ -1452,6 +1452,9 @@ impl serde::Serialize for EpisodeStatus {
         if self.episode != 0 {
             len += 1;
         }
+        if !self.objects.is_empty() {
+            len += 1;
+        }
         let mut struct_ser = serializer.serialize_struct("tether.v1.EpisodeStatus", len)?;
         if let Some(v) = self.header.as_ref() {
             struct_ser.serialize_field("header", v)?;
@@ -1478,6 +1481,9 @@ impl serde::Serialize for EpisodeStatus {
             #[allow(clippy::needless_borrows_for_generic_args)]
             struct_ser.serialize_field("episode", ToString::to_string(&self.episode).as_str())?;
         }
+        if !self.objects.is_empty() {
+            struct_ser.serialize_field("objects", &self.objects)?;
+        }
         struct_ser.end()
     }
 }
@@ -1496,6 +1502,7 @@ impl<'de> serde::Deserialize<'de> for EpisodeStatus {
             "sim_time",
             "simTime",
             "episode",
+            "objects",
         ];
 
         #[allow(clippy::enum_variant_names)]
@@ -1507,6 +1514,7 @@ impl<'de> serde::Deserialize<'de> for EpisodeStatus {
             Success,
             SimTime,
             Episode,
+            Objects,
         }
         impl<'de> serde::Deserialize<'de> for GeneratedField {
             fn deserialize<D>(deserializer: D) -> std::result::Result<GeneratedField, D::Error>
@@ -1535,6 +1543,7 @@ impl<'de> serde::Deserialize<'de> for EpisodeStatus {
                             "success" => Ok(GeneratedField::Success),
                             "simTime" | "sim_time" => Ok(GeneratedField::SimTime),
                             "episode" => Ok(GeneratedField::Episode),
+                            "objects" => Ok(GeneratedField::Objects),
                             _ => Err(serde::de::Error::unknown_field(value, FIELDS)),
                         }
                     }
@@ -1561,6 +1570,7 @@ impl<'de> serde::Deserialize<'de> for EpisodeStatus {
                 let mut success__ = None;
                 let mut sim_time__ = None;
                 let mut episode__ = None;
+                let mut objects__ = None;
                 while let Some(k) = map_.next_key()? {
                     match k {
                         GeneratedField::Header => {
@@ -1611,6 +1621,12 @@ impl<'de> serde::Deserialize<'de> for EpisodeStatus {
                                 Some(map_.next_value::<::pbjson::private::NumberDeserialize<_>>()?.0)
                             ;
                         }
+                        GeneratedField::Objects => {
+                            if objects__.is_some() {
+                                return Err(serde::de::Error::duplicate_field("objects"));
+                            }
+                            objects__ = Some(map_.next_value()?);
+                        }
                     }
                 }
                 Ok(EpisodeStatus {
@@ -1621,6 +1637,7 @@ impl<'de> serde::Deserialize<'de> for EpisodeStatus {
                     success: success__.unwrap_or_default(),
                     sim_time: sim_time__.unwrap_or_default(),
                     episode: episode__.unwrap_or_default(),
+                    objects: objects__.unwrap_or_default(),
                 })
             }
         }
@@ -3611,6 +3628,132 @@ impl<'de> serde::Deserialize<'de> for ModelFormat {
             }
         }
         deserializer.deserialize_any(GeneratedVisitor)
+    }
+}
+impl serde::Serialize for ObjectPose {
+    #[allow(deprecated)]
+    fn serialize<S>(&self, serializer: S) -> std::result::Result<S::Ok, S::Error>
+    where
+        S: serde::Serializer,
+    {
+        use serde::ser::SerializeStruct;
+        let mut len = 0;
+        if !self.name.is_empty() {
+            len += 1;
+        }
+        if self.pose.is_some() {
+            len += 1;
+        }
+        if self.half_extents.is_some() {
+            len += 1;
+        }
+        let mut struct_ser = serializer.serialize_struct("tether.v1.ObjectPose", len)?;
+        if !self.name.is_empty() {
+            struct_ser.serialize_field("name", &self.name)?;
+        }
+        if let Some(v) = self.pose.as_ref() {
+            struct_ser.serialize_field("pose", v)?;
+        }
+        if let Some(v) = self.half_extents.as_ref() {
+            struct_ser.serialize_field("halfExtents", v)?;
+        }
+        struct_ser.end()
+    }
+}
+impl<'de> serde::Deserialize<'de> for ObjectPose {
+    #[allow(deprecated)]
+    fn deserialize<D>(deserializer: D) -> std::result::Result<Self, D::Error>
+    where
+        D: serde::Deserializer<'de>,
+    {
+        const FIELDS: &[&str] = &[
+            "name",
+            "pose",
+            "half_extents",
+            "halfExtents",
+        ];
+
+        #[allow(clippy::enum_variant_names)]
+        enum GeneratedField {
+            Name,
+            Pose,
+            HalfExtents,
+        }
+        impl<'de> serde::Deserialize<'de> for GeneratedField {
+            fn deserialize<D>(deserializer: D) -> std::result::Result<GeneratedField, D::Error>
+            where
+                D: serde::Deserializer<'de>,
+            {
+                struct GeneratedVisitor;
+
+                impl serde::de::Visitor<'_> for GeneratedVisitor {
+                    type Value = GeneratedField;
+
+                    fn expecting(&self, formatter: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+                        write!(formatter, "expected one of: {:?}", &FIELDS)
+                    }
+
+                    #[allow(unused_variables)]
+                    fn visit_str<E>(self, value: &str) -> std::result::Result<GeneratedField, E>
+                    where
+                        E: serde::de::Error,
+                    {
+                        match value {
+                            "name" => Ok(GeneratedField::Name),
+                            "pose" => Ok(GeneratedField::Pose),
+                            "halfExtents" | "half_extents" => Ok(GeneratedField::HalfExtents),
+                            _ => Err(serde::de::Error::unknown_field(value, FIELDS)),
+                        }
+                    }
+                }
+                deserializer.deserialize_identifier(GeneratedVisitor)
+            }
+        }
+        struct GeneratedVisitor;
+        impl<'de> serde::de::Visitor<'de> for GeneratedVisitor {
+            type Value = ObjectPose;
+
+            fn expecting(&self, formatter: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+                formatter.write_str("struct tether.v1.ObjectPose")
+            }
+
+            fn visit_map<V>(self, mut map_: V) -> std::result::Result<ObjectPose, V::Error>
+                where
+                    V: serde::de::MapAccess<'de>,
+            {
+                let mut name__ = None;
+                let mut pose__ = None;
+                let mut half_extents__ = None;
+                while let Some(k) = map_.next_key()? {
+                    match k {
+                        GeneratedField::Name => {
+                            if name__.is_some() {
+                                return Err(serde::de::Error::duplicate_field("name"));
+                            }
+                            name__ = Some(map_.next_value()?);
+                        }
+                        GeneratedField::Pose => {
+                            if pose__.is_some() {
+                                return Err(serde::de::Error::duplicate_field("pose"));
+                            }
+                            pose__ = map_.next_value()?;
+                        }
+                        GeneratedField::HalfExtents => {
+                            if half_extents__.is_some() {
+                                return Err(serde::de::Error::duplicate_field("halfExtents"));
+                            }
+                            half_extents__ = map_.next_value()?;
+                        }
+                    }
+                }
+                Ok(ObjectPose {
+                    name: name__.unwrap_or_default(),
+                    pose: pose__,
+                    half_extents: half_extents__,
+                })
+            }
+        }
+        deserializer.deserialize_struct("tether.v1.ObjectPose", FIELDS, GeneratedVisitor)
     }
 }
 impl serde::Serialize for Observation {
