@@ -27,6 +27,12 @@ from tether_sim.gateway import build_scene  # noqa: E402
 
 pytestmark = pytest.mark.timeout(120)
 EXPECTED_CAMERAS = {"aloha": {"top", "left_wrist", "right_wrist"}, "ur5e": {"front", "wrist"}}
+EXPECTED_OBJECTS = {"aloha": {"red_cube", "target_zone"},
+                    "ur5e": {"red_cube", "green_cube", "blue_cube", "bin"}}
+
+
+def _xyz(v) -> np.ndarray:
+    return np.array([v.x, v.y, v.z])
 
 
 def _launch_sim(launch_module, embodiment: str, robot_id: str) -> GatewayUnderTest:
@@ -102,6 +108,33 @@ class SimGatewayChecks(GatewayContract):
                       robot=r)
         assert err.value.error.code == ErrorCode.ERROR_CODE_INVALID_ARGUMENT
         time.sleep(0.3)   # the reset teleported the robot home; let the servos settle
+
+    def test_episode_objects_follow_the_reset_seed(self, gateway, bus, desc, probe) -> None:
+        """Reset and status replies list every task object and the target; poses are those
+        the seed places (the same as an in-process reset of the same scene)."""
+        r = gateway.robot_id
+        a = bus.query("episode_reset", ResetRequest(seed=11), EpisodeStatus, robot=r)
+        names = [o.name for o in a.objects]
+        assert set(names) == EXPECTED_OBJECTS[self.embodiment] and len(set(names)) == len(names)
+        scene = build_scene(self.embodiment)
+        d = _reset(scene, a.task, 11)
+        expected = {o.name: o for o in scene.tasks[a.task].objects(scene.model, d)}
+        for o in a.objects:
+            want = expected[o.name].pose.translation
+            np.testing.assert_allclose(_xyz(o.pose.translation), _xyz(want), atol=1e-6,
+                                       err_msg=o.name)
+            assert min(_xyz(o.half_extents)[:2]) > 0.0, o.name
+        b = bus.query("episode_reset", ResetRequest(seed=12, task=a.task), EpisodeStatus, robot=r)
+        moved = [o.name for o, p in zip(a.objects, b.objects)
+                 if np.linalg.norm(_xyz(o.pose.translation) - _xyz(p.pose.translation)) > 1e-3]
+        assert any(n.endswith("_cube") for n in moved), "another seed moves the cubes"
+        time.sleep(0.2)
+        s = bus.query("episode_status", None, EpisodeStatus, robot=r)
+        for o, p in zip(b.objects, s.objects):   # resting objects stay where the reset put them
+            assert o.name == p.name
+            np.testing.assert_allclose(_xyz(o.pose.translation), _xyz(p.pose.translation),
+                                       atol=0.01, err_msg=o.name)
+        time.sleep(0.3)
 
 
 class TestAlohaGateway(SimGatewayChecks):

@@ -17,7 +17,9 @@ import numpy as np
 from tether_schemas import ArmSlot, EndEffectorType
 
 from tether_sim.assets import package_dir
-from tether_sim.embodiment import SimCamera, SimJoint, SimScene, Task, free_joint_qpos
+from tether_sim.embodiment import (
+    SimCamera, SimJoint, SimScene, Task, body_object, free_joint_qpos, object_pose,
+)
 from tether_sim.scene import add_box, add_floor, fast_visual, freeze_camera, look_at_quat
 
 MODEL_REL = "assets/bimanual_viperx_transfer_cube.xml"
@@ -63,6 +65,12 @@ class TransferCube(Task):
 
     def goal_placement(self, model, data):
         return "red_box_joint", np.array([*TARGET_CENTER, TABLE_Z + CUBE_HALF, 1, 0, 0, 0])
+
+    def objects(self, model, data):
+        # The file names the cube body `box`; on the bus it is named by colour like UR5e's.
+        return [body_object(data, "box", (CUBE_HALF,) * 3, name="red_cube"),
+                object_pose("target_zone", (*TARGET_CENTER, TABLE_Z), (1, 0, 0, 0),
+                            (TARGET_HALF, TARGET_HALF, 0.0))]
 
 
 def build() -> SimScene:

@@ -13,7 +13,8 @@ from dataclasses import dataclass, field
 import mujoco
 import numpy as np
 from tether_schemas import (
-    ArmSlot, CameraInfo, CameraIntrinsics, EmbodimentDescription, JointLimit, ModelFormat, Pose,
+    ArmSlot, CameraInfo, CameraIntrinsics, EmbodimentDescription, JointLimit, ModelFormat,
+    ObjectPose, Pose,
 )
 
 # MuJoCo cameras look along -z with y up; OpenCV cameras along +z with y down: a rotation of pi
@@ -61,6 +62,24 @@ class Task(ABC):
     @abstractmethod
     def goal_placement(self, model: mujoco.MjModel, data: mujoco.MjData) -> tuple[str, np.ndarray]:
         """(free joint of the object, a qpos[7] that satisfies the task): privileged, tests."""
+
+    @abstractmethod
+    def objects(self, model: mujoco.MjModel, data: mujoco.MjData) -> list[ObjectPose]:
+        """Every task object and target zone, T_base_object (privileged: demonstrators and
+        evaluations, never a policy input). The scenes put the robot base frame at the world
+        origin (`base_frame = "world"`), so world poses are base poses."""
+
+
+def body_object(data: mujoco.MjData, body: str, half_extents, name: str = "") -> ObjectPose:
+    """ObjectPose of a body's frame (its current xpos/xquat)."""
+    b = data.body(body)
+    return object_pose(name or body, b.xpos, b.xquat, half_extents)
+
+
+def object_pose(name: str, pos, quat, half_extents) -> ObjectPose:
+    o = ObjectPose(name=name, pose=_pose(pos, quat))
+    o.half_extents.x, o.half_extents.y, o.half_extents.z = (float(v) for v in half_extents)
+    return o
 
 
 def free_joint_qpos(model: mujoco.MjModel, data: mujoco.MjData, joint: str) -> np.ndarray:

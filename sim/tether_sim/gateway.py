@@ -148,8 +148,10 @@ class MujocoGateway(RobotGateway, EpisodeControl):
         with self._lock:
             ok = t.success(self._model, self._data)
             sim_time = float(self._data.time)
+            objects = t.objects(self._model, self._data)
         return EpisodeStatus(task=self._task, instruction=t.instruction(), seed=self._seed,
-                             success=ok, sim_time=sim_time, episode=self._episode)
+                             success=ok, sim_time=sim_time, episode=self._episode,
+                             objects=objects)
 
     def _reset_locked(self, seed: int, task: str) -> None:
         scene = self._scene

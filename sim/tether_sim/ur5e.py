@@ -15,7 +15,9 @@ import numpy as np
 from tether_schemas import ArmSlot, EndEffectorType
 
 from tether_sim.assets import package_dir
-from tether_sim.embodiment import SimCamera, SimJoint, SimScene, Task, free_joint_qpos
+from tether_sim.embodiment import (
+    SimCamera, SimJoint, SimScene, Task, body_object, free_joint_qpos, object_pose,
+)
 from tether_sim.scene import add_box, add_floor, add_lights, fast_visual, look_at_quat
 
 MODEL_REL = "models/assets/robots/ur5e/robot.xml"
@@ -42,6 +44,7 @@ CUBE_HALF = 0.025
 COLOURS = {"red": (0.9, 0.1, 0.1, 1), "green": (0.1, 0.8, 0.2, 1), "blue": (0.1, 0.3, 0.9, 1)}
 BIN_CENTER = (0.45, 0.35)
 BIN_HALF = 0.08
+BIN_WALL_HALF_Z = 0.015              # m, half height of the bin walls
 SPAWN_X, SPAWN_Y = (0.35, 0.6), (-0.3, 0.15)
 
 
@@ -80,6 +83,13 @@ class PickCube(Task):
         return f"{self._current}_cube_joint", np.array([*BIN_CENTER, CUBE_HALF + 0.002, 1, 0,
                                                         0, 0])
 
+    def objects(self, model, data):
+        # Poses are box centres: the bin's box spans its walls, from the table up.
+        b = data.body("bin")
+        return [*(body_object(data, f"{c}_cube", (CUBE_HALF,) * 3) for c in sorted(COLOURS)),
+                object_pose("bin", b.xpos + (0.0, 0.0, BIN_WALL_HALF_Z), b.xquat,
+                            (BIN_HALF, BIN_HALF, BIN_WALL_HALF_Z))]
+
 
 def _scene_dressing(spec: mujoco.MjSpec) -> None:
     add_floor(spec, z=-0.75)
@@ -96,8 +106,8 @@ def _scene_dressing(spec: mujoco.MjSpec) -> None:
             (0.5, 0.5, 0.5, 1), contype=0, conaffinity=0)
     for i, (dx, dy, hx, hy) in enumerate(((1, 0, 0.005, BIN_HALF), (-1, 0, 0.005, BIN_HALF),
                                           (0, 1, BIN_HALF, 0.005), (0, -1, BIN_HALF, 0.005))):
-        add_box(bin_body, f"bin_wall_{i}", (dx * BIN_HALF, dy * BIN_HALF, 0.015), (hx, hy, 0.015),
-                (0.4, 0.4, 0.4, 1))
+        add_box(bin_body, f"bin_wall_{i}", (dx * BIN_HALF, dy * BIN_HALF, BIN_WALL_HALF_Z),
+                (hx, hy, BIN_WALL_HALF_Z), (0.4, 0.4, 0.4, 1))
     for c, rgba in COLOURS.items():
         b = spec.worldbody.add_body(name=f"{c}_cube", pos=[0.5, 0.0, CUBE_HALF])
         b.add_freejoint(name=f"{c}_cube_joint")
