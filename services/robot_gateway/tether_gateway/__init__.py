@@ -9,9 +9,11 @@ from tether_gateway.description import DescriptionError, check_description, desc
 from tether_gateway.errors import CommandRejected, GatewayError, NotStartedError, UnknownTaskError
 from tether_gateway.gateway import CameraFrame, EpisodeControl, JointSample, RobotGateway
 from tether_gateway.node import GatewayNode, NodeStats, encode_jpeg
+from tether_gateway.observation import ObservationCollector, ObservationTimeout
 from tether_gateway.runner import serve, setup_logging
 
 __all__ = [
+    "ObservationCollector", "ObservationTimeout",
     "CameraFrame", "CommandRejected", "ConfigError", "DescriptionError", "EpisodeControl",
     "GatewayConfig", "GatewayError", "GatewayNode", "JointSample", "NodeStats",
     "NotStartedError", "RobotGateway", "UnknownTaskError", "check_description",

@@ -1,0 +1,80 @@
+"""./tether bench inference [--preset tiny] [-n 50]: one chunk request end to end.
+
+A MuJoCo gateway (ALOHA: 3 camera views, bimanual) provides real observations; the VLM encoder
+and the action expert run as separate processes over loopback Zenoh. Each request is the
+robot's latest state + 3 JPEG frames; the reply's per-stage timings come from the server.
+Prints a table and, as the last line, JSON with encode/sample/codec/e2e milliseconds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+
+import numpy as np
+
+from _stack import policy_stack
+
+
+def pct(xs, q) -> float:
+    return float(np.percentile(np.asarray(xs), q)) if xs else float("nan")
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--preset", default="tiny", choices=["tiny"],
+                    help="policy preset (only tiny runs on this CPU)")
+    ap.add_argument("-n", type=int, default=50, help="timed requests (default 50)")
+    ap.add_argument("--warmup", type=int, default=5)
+    ap.add_argument("--embodiment", default="aloha", choices=["aloha", "ur5e"])
+    a = ap.parse_args()
+
+    from tether_bus import Bus, TransportConfig, open_session
+    from tether_gateway import ObservationCollector
+    from tether_schemas import ActionChunk
+
+    print(f"starting gateway ({a.embodiment}) + vlm_encoder + action_expert ...", flush=True)
+    with policy_stack(a.embodiment) as st:
+        bus = Bus(open_session(TransportConfig(connect=(st["gateway"], st["expert"]))),
+                  name="bench")
+        obs = ObservationCollector(bus, st["robot_id"])
+        desc = obs.start()
+        obs.wait_complete(20)
+        rows = []
+        for i in range(a.warmup + a.n):
+            req = obs.request(step=i, instruction="transfer the red cube to the left",
+                              timeout_ms=10000)
+            t0 = time.perf_counter()
+            chunk = bus.query("infer", req, ActionChunk, timeout_s=20, model="tiny")
+            e2e = (time.perf_counter() - t0) * 1e3
+            if i >= a.warmup:
+                t = chunk.timings
+                rows.append((e2e, t.encode_ms, t.sample_ms, t.codec_ms, t.decode_ms,
+                             t.total_ms))
+            if i % 10 == 0:
+                print(f"  request {i + 1}/{a.warmup + a.n}: {e2e:.1f} ms", flush=True)
+        bus.close()
+        bus.session.close()
+    cols = list(zip(*rows))
+    names = ["e2e", "encode", "sample", "codec", "decode", "server_total"]
+    print(f"\ninference, preset {a.preset}, {a.embodiment} ({len(desc.cameras)} views, "
+          f"{len(desc.joints)} joints), {a.n} requests")
+    print(f"{'stage':<14}{'p50 ms':>10}{'p99 ms':>10}")
+    for n, c in zip(names, cols):
+        print(f"{n:<14}{pct(c, 50):>10.2f}{pct(c, 99):>10.2f}")
+    out = {"preset": a.preset, "embodiment": a.embodiment, "views": len(desc.cameras),
+           "requests": a.n,
+           "encode_ms_p50": round(pct(cols[1], 50), 2), "sample_ms_p50": round(pct(cols[2], 50), 2),
+           "codec_ms_p50": round(pct(cols[3], 50), 2), "e2e_ms_p50": round(pct(cols[0], 50), 2),
+           "e2e_ms_p99": round(pct(cols[0], 99), 2),
+           "e2e_ms_mean": round(statistics.fmean(cols[0]), 2),
+           "goal_e2e_ms": 100, "goal_met": pct(cols[0], 50) <= 100}
+    print(json.dumps(out))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
