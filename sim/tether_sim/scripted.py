@@ -3,6 +3,12 @@ smoother run with `--source scripted` (tests, benchmarks, demonstrations; no pol
 
     python -m tether_sim.scripted --robot-id r0 --pattern sinusoid --duration 20 \
         --connect tcp/127.0.0.1:7447
+    python -m tether_sim.scripted --robot-id r0 --pattern pick --episodes 10 --seed 0 \
+        --connect tcp/127.0.0.1:7447 --connect tcp/127.0.0.1:7448
+
+`pick` is the scripted demonstrator (`tether_sim.demonstrator`): per episode it resets the sim
+with seed `--seed + i`, plans from the privileged object poses of the reset reply and prints
+one JSON line per episode ({"episode", "seed", "task", "success", ...}) on stdout.
 
 Chunks carry step k = the smoother's current policy step (read from `tether/<robot>/status`)
 and native waypoints [H, n_joints] at the policy rate that are a function of the absolute
@@ -13,6 +19,7 @@ all-false mask: this source knows nothing of the canonical space.
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import math
 import signal
@@ -22,7 +29,9 @@ import time
 
 import numpy as np
 from tether_bus import Bus, BusError, TransportConfig, add_transport_args, open_session
-from tether_schemas import ActionChunk, EmbodimentDescription, JointState, SmootherStatus
+from tether_schemas import (
+    ActionChunk, EmbodimentDescription, EpisodeStatus, JointState, ResetRequest, SmootherStatus,
+)
 from tether_schemas.tensors import to_tensor
 
 log = logging.getLogger("tether.scripted")
@@ -40,6 +49,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--amplitude", type=float, default=0.25,
                    help="sinusoid amplitude as a fraction of each joint's half range (capped)")
     p.add_argument("--period", type=float, default=4.0, help="sinusoid period in s")
+    p.add_argument("--episodes", type=int, default=1,
+                   help="pick: episodes to run, each reset with the next seed")
+    p.add_argument("--seed", type=int, default=0,
+                   help="pick: seed of the first episode (scene and demonstration variety)")
+    p.add_argument("--task", default="", help="pick: task to reset with (default: the sim's)")
     add_transport_args(p)
     return p.parse_args(argv)
 
@@ -73,13 +87,6 @@ class Sinusoid:
         ramp = ramp * ramp * (3 - 2 * ramp)
         q = self.q0 + self.a * ramp * (np.sin(self.w * s + self.phase) - np.sin(self.phase))
         return np.clip(q, self.lo, self.hi)
-
-
-class Pick:
-    """Single-arm pick for the UR5e `pick_cube` task (not implemented yet)."""
-
-    def __init__(self, bus: Bus, robot: str, desc: EmbodimentDescription, q0: np.ndarray) -> None:
-        raise NotImplementedError("the pick pattern is not implemented yet; use --pattern sinusoid")
 
 
 class Source:
@@ -119,6 +126,19 @@ class Source:
             time.sleep(0.02)
         raise TimeoutError("no joint state")
 
+    def joint_state(self) -> tuple[np.ndarray, np.ndarray]:
+        with self._lock:
+            m = self.state
+        return np.array(m.position), np.array(m.velocity)
+
+    def reset(self, seed: int, task: str) -> EpisodeStatus:
+        return self.bus.query("episode_reset", ResetRequest(seed=seed, task=task), EpisodeStatus,
+                              timeout_s=5.0, robot=self.robot)
+
+    def episode_status(self) -> EpisodeStatus:
+        return self.bus.query("episode_status", None, EpisodeStatus, timeout_s=5.0,
+                              robot=self.robot)
+
     def smoother_step(self, dt: float) -> int | None:
         """The smoother's policy step now: its last status, aged by the time since it was
         stamped (same host, so the stamps are comparable)."""
@@ -146,10 +166,9 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
         desc = src.describe()
         dt = 1.0 / desc.policy_rate_hz
         q0 = src.wait_state()
-        if args.pattern == "sinusoid":
-            pattern = Sinusoid(desc, q0, args.amplitude, args.period)
-        else:
-            pattern = Pick(bus, args.robot_id, desc, q0)
+        if args.pattern == "pick":
+            return run_demonstrations(args, src, desc, stop)
+        pattern = Sinusoid(desc, q0, args.amplitude, args.period)
         t_end = None if args.duration is None else time.monotonic() + args.duration
         sent = 0
         while not stop.is_set() and (t_end is None or time.monotonic() < t_end):
@@ -166,6 +185,69 @@ def run(args: argparse.Namespace, stop: threading.Event) -> int:
         return 0
     finally:
         bus.close()
+
+
+def wait_at(src: Source, q: np.ndarray, stop: threading.Event, tol: float = 0.02,
+            timeout_s: float = 5.0) -> bool:
+    """Wait until the measured joints are within tol of q (a reset teleports the robot to
+    home: it must already be there, or the commanded arm would jump back)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline and not stop.is_set():
+        if np.abs(src.joint_state()[0] - q).max() < tol:
+            return True
+        stop.wait(0.05)
+    return False
+
+
+def run_demonstrations(args: argparse.Namespace, src: Source, desc: EmbodimentDescription,
+                       stop: threading.Event) -> int:
+    # Imported here: the sinusoid needs no MuJoCo scene, the demonstrator builds one for IK.
+    from tether_sim import demonstrator as demo
+    from tether_sim.ik import IkError, Kinematics
+
+    planner = demo.PLANNERS.get((desc.platform, args.pattern))
+    if planner is None:
+        log.error("no %s demonstrator for %s", args.pattern, desc.platform)
+        return 2
+    kin = Kinematics(desc)
+    home = kin.scene.home
+    for i in range(args.episodes):
+        if stop.is_set():
+            break
+        seed = args.seed + i
+        if not wait_at(src, home, stop):
+            log.warning("episode %d: the arm is not home; resetting anyway", i)
+        status = src.reset(seed, args.task)
+        stop.wait(0.3)    # the objects settle on the table after the teleport
+        t0 = time.monotonic()
+        q0 = src.joint_state()[0]
+        try:
+            plan = planner(desc, kin, status, q0, np.random.default_rng(seed))
+        except (demo.DemoError, IkError) as e:
+            log.error("episode %d (seed %d): no plan: %s", i, seed, e)
+            print(json.dumps({"episode": i, "seed": seed, "task": status.task,
+                              "success": False, "result": "no_plan"}), flush=True)
+            continue
+        log.info("episode %d (seed %d): %s; plan of %d waypoints (%.1f s), gates %s", i, seed,
+                 status.instruction, len(plan.waypoints), len(plan.waypoints) * plan_dt(desc),
+                 [g for g, _ in plan.gates])
+        result, q_hold = demo.execute(plan, src, desc, kin, horizon=args.horizon,
+                                      every=args.every, stop=stop)
+        if result == "empty":
+            demo.execute(demo.plan_recovery(desc, kin, q_hold), src, desc, kin,
+                         horizon=args.horizon, every=args.every, stop=stop)
+        wait_at(src, home, stop)
+        final = src.episode_status()
+        print(json.dumps({"episode": i, "seed": seed, "task": final.task,
+                          "instruction": final.instruction, "success": final.success,
+                          "result": result, "duration_s": round(time.monotonic() - t0, 2)}),
+              flush=True)
+        log.info("episode %d (seed %d): %s, success %s", i, seed, result, final.success)
+    return 0
+
+
+def plan_dt(desc: EmbodimentDescription) -> float:
+    return 1.0 / desc.policy_rate_hz
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,0 +1,324 @@
+"""Scripted demonstrators: plan a task from privileged object poses (EpisodeStatus.objects) as
+end-effector keyframes, turn them into native joint waypoints at the policy rate by IK, and
+execute them as ActionChunks through the real smoother and gateway.
+
+Kept apart from the production data path: only `python -m tether_sim.scripted --pattern pick`
+(demonstrations for training, tests) uses it. The planner needs the sim's own scene for IK
+(`tether_sim.ik`); execution needs only a `ChunkSink` (the scripted source).
+
+A plan is a list of `Segment`s sampled into waypoints [N, n_joints]. Some segments end at a
+*gate* (close the gripper): execution holds there until the gripper joint has stopped on the
+object, then continues, so a slow grasp never makes the arm lift an empty hand.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+from tether_schemas import EmbodimentDescription, EpisodeStatus
+
+from tether_sim.ik import Kinematics
+
+log = logging.getLogger("tether.demonstrator")
+
+
+class DemoError(RuntimeError):
+    """The scene cannot be demonstrated (object missing, target unreachable)."""
+
+
+# -- geometry ------------------------------------------------------------------------------
+def rot_z(yaw: float) -> np.ndarray:
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def quat_yaw(w: float, x: float, y: float, z: float) -> float:
+    """Yaw of a rotation about (mostly) z, from a (w, x, y, z) quaternion."""
+    return math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+
+@dataclass(frozen=True)
+class Obj:
+    name: str
+    pos: np.ndarray
+    yaw: float
+    half: np.ndarray
+
+
+def objects(status: EpisodeStatus) -> dict[str, Obj]:
+    out = {}
+    for o in status.objects:
+        t, r, h = o.pose.translation, o.pose.rotation, o.half_extents
+        out[o.name] = Obj(o.name, np.array([t.x, t.y, t.z]), quat_yaw(r.w, r.x, r.y, r.z),
+                          np.array([h.x, h.y, h.z]))
+    return out
+
+
+def min_jerk(n: int) -> np.ndarray:
+    """s(t) on n samples of (0, 1]: zero velocity and acceleration at both ends."""
+    t = np.arange(1, n + 1) / n
+    return t ** 3 * (10 - 15 * t + 6 * t * t)
+
+
+# -- plans ---------------------------------------------------------------------------------
+@dataclass
+class Segment:
+    """Move to per-arm TCP targets (pos, yaw) and gripper targets over `duration_s`; arms not
+    named hold. `joints` instead moves in joint space (home). `gate`: hold at the end until
+    these arms' grippers have closed on an object."""
+
+    name: str
+    duration_s: float                 # at least; Cartesian moves take distance / speed
+    speed: float = math.inf           # m/s of the TCP along a straight line
+    ee: dict[int, tuple[np.ndarray, float]] = field(default_factory=dict)
+    grip: dict[int, float] = field(default_factory=dict)
+    joints: np.ndarray | None = None
+    gate: tuple[int, ...] = ()
+
+
+@dataclass
+class Plan:
+    waypoints: np.ndarray                  # [N, n_joints], waypoints[0] = start
+    gates: list[tuple[int, tuple[int, ...]]]   # (waypoint index, arms) in order
+    names: list[str]                       # segment name per waypoint (logs)
+
+
+class Planner:
+    """Samples segments into joint waypoints by warm-started IK, slowing any segment whose
+    joint speed would exceed `speed_fraction` of the limits."""
+
+    def __init__(self, desc: EmbodimentDescription, kin: Kinematics,
+                 speed_fraction: float = 0.5) -> None:
+        self.desc, self.kin = desc, kin
+        self.dt = 1.0 / desc.policy_rate_hz
+        self.vmax = speed_fraction * np.array([j.max_velocity for j in desc.joints])
+        # The smoother rejects a chunk with a waypoint even 1e-9 outside the limits, and the
+        # measured start (an open gripper pressed on its stop) can be that far out.
+        lo = np.array([j.min_position for j in desc.joints])
+        hi = np.array([j.max_position for j in desc.joints])
+        margin = 1e-5 * np.maximum(hi - lo, 1.0)
+        self.lo, self.hi = lo + margin, hi - margin
+        # R_ee(yaw) = Rz(yaw) @ R0: each arm's TCP orientation at home, yaw measured from it.
+        self.rot0 = {i: kin.fk(i, kin.scene.home)[1] for i in kin.arms}
+
+    def tcp(self, arm: int, q: np.ndarray) -> tuple[np.ndarray, float]:
+        """TCP position and yaw about the base z axis relative to the home orientation."""
+        p, R = self.kin.fk(arm, q)
+        rel = R @ self.rot0[arm].T
+        return p, math.atan2(rel[1, 0], rel[0, 0])
+
+    def build(self, q_start: np.ndarray, segments: list[Segment]) -> Plan:
+        wps, names, gates = [np.clip(q_start, self.lo, self.hi)], ["start"], []
+        for seg in segments:
+            for attempt in range(5):
+                dur = seg.duration_s * 1.5 ** attempt
+                rows = np.clip(self._sample(wps[-1], seg, dur), self.lo, self.hi)
+                v = np.abs(np.diff(np.vstack([wps[-1], rows]), axis=0)).max(axis=0) / self.dt
+                if np.all(v <= self.vmax):
+                    break
+                log.debug("segment %s: joint speed %.2fx its budget, %.1f s -> %.1f s",
+                         seg.name, float((v / self.vmax).max()), dur, dur * 1.5)
+            else:
+                raise DemoError(f"segment {seg.name}: too fast even at {dur:.1f} s")
+            wps.extend(list(rows))
+            names.extend([seg.name] * len(rows))
+            if seg.gate:
+                gates.append((len(wps) - 1, seg.gate))
+        return Plan(np.array(wps), gates, names)
+
+    def _sample(self, q0: np.ndarray, seg: Segment, dur: float) -> list[np.ndarray]:
+        start = {i: self.tcp(i, q0) for i in seg.ee}
+        dist = max((float(np.linalg.norm(p - start[i][0])) for i, (p, _) in seg.ee.items()),
+                   default=0.0)
+        # Min-jerk peaks at 1.875x the mean speed: the mean is what `speed` bounds.
+        dur = max(dur, dist / seg.speed * (dur / seg.duration_s))
+        s = min_jerk(max(2, math.ceil(dur / self.dt)))
+        rows: list[np.ndarray] = []
+        if seg.joints is not None:
+            return [q0 + si * (seg.joints - q0) for si in s]
+        grip0 = {i: q0[self.kin.arms[i].gripper] for i in seg.grip}
+        q = q0.copy()
+        for si in s:
+            for i, (pos, yaw) in seg.ee.items():
+                p0, y0 = start[i]
+                p = p0 + si * (pos - p0)
+                y = y0 + si * (yaw - y0)
+                q = self.kin.ik(i, p, rot_z(y) @ self.rot0[i], q)
+            for i, g in seg.grip.items():
+                q[self.kin.arms[i].gripper] = grip0[i] + si * (g - grip0[i])
+            rows.append(q.copy())
+        return rows
+
+
+def grasp_yaw(cube_yaw: float) -> float:
+    """Yaw of a grasp across two faces of a cube nearest zero (the wrist turns least): the
+    cube is symmetric under quarter turns."""
+    return (cube_yaw + math.pi / 4) % (math.pi / 2) - math.pi / 4
+
+
+def pick_place_segments(cube: Obj, target: Obj, rng: np.random.Generator, *, arm: int,
+                        open_grip: float, closed_grip: float, home: np.ndarray,
+                        lift: float = 0.15) -> list[Segment]:
+    """Approach above the cube, descend, close, lift, carry above the target, lower, open,
+    retreat, return home. Seeded variety: approach height, speed, grasp offsets, drop point."""
+    speed = rng.uniform(0.15, 0.3)                 # m/s, free Cartesian moves
+    slow = 0.5 * speed                             # near the cube and the target
+    approach = rng.uniform(0.06, 0.12)             # m above the grasp point
+    grasp = cube.pos + np.array([*rng.uniform(-0.004, 0.004, 2), rng.uniform(-0.004, 0.006)])
+    yaw = grasp_yaw(cube.yaw) + rng.uniform(-0.08, 0.08)
+    room = target.half[:2] - cube.half[:2] - 0.015
+    drop_xy = target.pos[:2] + rng.uniform(-1, 1, 2) * np.maximum(room, 0.0)
+    # Release with the cube's bottom a little above the target's floor (its box bottom).
+    floor = target.pos[2] - target.half[2]
+    drop = np.array([*drop_xy, floor + cube.half[2] + rng.uniform(0.01, 0.025)])
+    carry_z = max(lift, drop[2] + 0.1)
+    lifted = np.array([*grasp[:2], carry_z])
+    return [
+        Segment("approach", 1.0, speed, ee={arm: (grasp + (0, 0, approach), yaw)}),
+        Segment("descend", 0.8, slow, ee={arm: (grasp, yaw)}),
+        Segment("close", 1.6, grip={arm: closed_grip}, gate=(arm,)),
+        Segment("lift", 0.8, slow, ee={arm: (lifted, yaw)}),
+        Segment("carry", 1.0, speed, ee={arm: (np.array([*drop[:2], carry_z]), 0.0)}),
+        Segment("lower", 0.8, slow, ee={arm: (drop, 0.0)}),
+        Segment("open", 1.6, grip={arm: open_grip}),
+        Segment("retreat", 0.8, slow, ee={arm: (drop + (0, 0, 0.1), 0.0)}),
+        Segment("home", 2.0, joints=home),
+    ]
+
+
+def plan_recovery(desc: EmbodimentDescription, kin: Kinematics, q: np.ndarray) -> Plan:
+    """After a failed grasp: open every gripper, rise 10 cm, go home (so that the next reset,
+    which teleports the robot home, does not make the commanded arm jump)."""
+    planner = Planner(desc, kin)
+    tcp = {i: planner.tcp(i, q) for i in kin.arms}
+    segs = [Segment("open", 0.8, grip={i: desc.joints[a.gripper].max_position
+                                       for i, a in kin.arms.items()}),
+            Segment("rise", 0.8, 0.1, ee={i: (p + (0, 0, 0.1), y) for i, (p, y) in tcp.items()}),
+            Segment("home", 2.0, joints=kin.scene.home)]
+    return planner.build(q, segs)
+
+
+def plan_ur5e_pick(desc: EmbodimentDescription, kin: Kinematics, status: EpisodeStatus,
+                   q_start: np.ndarray, rng: np.random.Generator) -> Plan:
+    """UR5e `pick_*cube`: the cube the instruction names goes into the bin."""
+    objs = objects(status)
+    colour = next((c for c in ("red", "green", "blue") if f" {c} cube" in status.instruction),
+                  None)
+    if colour is None or f"{colour}_cube" not in objs or "bin" not in objs:
+        raise DemoError(f"cannot read the target from {status.instruction!r} / objects "
+                        f"{sorted(objs)}")
+    arm = kin.arms[0]
+    g = desc.joints[arm.gripper]
+    segs = pick_place_segments(objs[f"{colour}_cube"], objs["bin"], rng, arm=0,
+                               open_grip=g.max_position, closed_grip=g.min_position,
+                               home=kin.scene.home)
+    return Planner(desc, kin).build(q_start, segs)
+
+
+PLANNERS = {("robot_ur5e", "pick"): plan_ur5e_pick}
+
+
+# -- execution -----------------------------------------------------------------------------
+class ChunkSink(Protocol):
+    def smoother_step(self, dt: float) -> int | None: ...
+    def publish(self, k: int, wp: np.ndarray, dt: float) -> None: ...
+    def joint_state(self) -> tuple[np.ndarray, np.ndarray]: ...
+
+
+class Execution:
+    """Maps the smoother's policy step to plan indices: index = step - k0, clamped between the
+    last gate passed and the next gate. Passing a gate shifts k0 forward, so every chunk
+    agrees with the previous one where they overlap (the smoother switches at index t - k)."""
+
+    def __init__(self, plan: Plan, k0: int) -> None:
+        self.plan, self.k0 = plan, k0
+        self.floor = 0
+        self.gates = list(plan.gates)
+
+    @property
+    def ceiling(self) -> int:
+        return self.gates[0][0] if self.gates else len(self.plan.waypoints) - 1
+
+    def index(self, steps: np.ndarray) -> np.ndarray:
+        return np.clip(steps - self.k0, self.floor, self.ceiling)
+
+    def waypoints(self, k: int, h: int) -> np.ndarray:
+        return self.plan.waypoints[self.index(np.arange(k, k + h))]
+
+    def at_gate(self, k: int) -> bool:
+        return bool(self.gates) and k - self.k0 >= self.gates[0][0]
+
+    def pass_gate(self, k: int) -> None:
+        """Continue after the gate from step k (at least the steps already published hold)."""
+        g = self.gates.pop(0)[0]
+        self.k0, self.floor = k - g, g
+
+    def done(self, k: int) -> bool:
+        return not self.gates and k - self.k0 >= len(self.plan.waypoints) - 1
+
+
+@dataclass
+class GraspCheck:
+    """The gripper has closed on an object: it stopped (|v| small for `settle_s`) between
+    `min_pos` (nothing held) and `max_pos` (still open)."""
+
+    min_pos: float
+    max_pos: float
+    settle_s: float = 0.2
+    _since: float | None = None
+
+    def update(self, q: float, v: float, now: float) -> str:
+        """'held', 'empty' (closed on nothing) or 'wait'."""
+        if abs(v) > 0.003 or q > self.max_pos:
+            self._since = None
+            return "wait"
+        self._since = self._since if self._since is not None else now
+        if now - self._since < self.settle_s:
+            return "wait"
+        return "held" if q >= self.min_pos else "empty"
+
+
+def execute(plan: Plan, sink: ChunkSink, desc: EmbodimentDescription, kin: Kinematics, *,
+            horizon: int, every: int, stop, grasp_timeout_s: float = 4.0
+            ) -> tuple[str, np.ndarray]:
+    """Stream the plan as chunks until it has been executed. Returns ('done' | 'empty' (a
+    grasp closed on nothing: the plan is abandoned at the gate) | 'stopped', the waypoint the
+    smoother holds now)."""
+    dt = 1.0 / desc.policy_rate_hz
+    while (k := sink.smoother_step(dt)) is None:
+        if stop.wait(0.05):
+            return "stopped", plan.waypoints[0]
+    ex = Execution(plan, k + 1)
+    checks: dict[int, GraspCheck] = {}
+    gate_t: float | None = None
+    while not stop.is_set():
+        k = sink.smoother_step(dt)
+        if ex.at_gate(k):
+            gate_t = gate_t or time.monotonic()
+            q, v = sink.joint_state()
+            results = []
+            for arm in ex.gates[0][1]:
+                gi = kin.arms[arm].gripper
+                lim = desc.joints[gi]
+                c = checks.setdefault(arm, GraspCheck(lim.min_position + 0.004,
+                                                      lim.max_position - 0.004))
+                results.append(c.update(float(q[gi]), float(v[gi]), time.monotonic()))
+            if all(r == "held" for r in results):
+                log.info("grasp held after %.2f s at gate %d", time.monotonic() - gate_t,
+                         ex.gates[0][0])
+                ex.pass_gate(k + 1)
+                checks.clear()
+                gate_t = None
+            elif "empty" in results or time.monotonic() - gate_t > grasp_timeout_s:
+                log.warning("grasp failed (%s) at step %d", results, k)
+                return "empty", plan.waypoints[ex.ceiling]
+        sink.publish(k, ex.waypoints(k, horizon), dt)
+        if ex.done(k):
+            return "done", plan.waypoints[-1]
+        stop.wait(every * dt)
+    return "stopped", plan.waypoints[ex.index(np.array([k]))[0]]
