@@ -1,0 +1,267 @@
+"""Recorded MCAP episodes -> training samples for the tiny policy.
+
+One sample per observation step k (every `stride` policy steps, at the policy rate of the
+recorded EmbodimentDescription):
+- images: the latest frame of every described camera at t_k, resized to the VLM image size;
+- state: canonical 80-dim state of the measured joints at t_k (the embodiment codec);
+- actions: the H-step commanded joint trajectory at t_k, t_k + dt, ... (the smoother's setpoints,
+  i.e. what was executed), joint mode, via `codec.encode_actions`; steps past the last command
+  or the episode end are invalid (and every later step with them);
+- masks: slot masks of the codec (state and joint-mode action dims) and the step validity;
+- prompt fields: embodiment (platform), instruction, speed (episode length in policy steps;
+  binned to 500 by the prompt renderer), fps (policy rate), camera view direction (of the first
+  described camera, like the smoother sends it).
+
+JPEG frames stay encoded in memory and are decoded when a sample is drawn: a 20 s two-camera
+episode is ~1 MB encoded and ~90 MB decoded at 160x160.
+"""
+
+from __future__ import annotations
+
+import glob
+import hashlib
+import io
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+log = logging.getLogger("tether.training.dataset")
+
+
+class DatasetError(ValueError):
+    """Recordings cannot be turned into training samples."""
+
+
+@dataclass(frozen=True)
+class DatasetConfig:
+    chunk_len: int = 32          # H: must match the expert's chunk length
+    image_size: int = 160        # must match the VLM preset's image size
+    stride: int = 3              # observation every `stride` policy steps
+    action_mode: str = "joint"
+    min_valid_steps: int = 4     # drop samples whose chunk has fewer valid steps
+
+    def __post_init__(self) -> None:
+        if self.chunk_len < 1 or self.image_size < 1 or self.stride < 1:
+            raise DatasetError("chunk_len, image_size and stride must be >= 1")
+        if self.action_mode != "joint":
+            raise DatasetError(f"action_mode {self.action_mode!r}: only 'joint' is trained")
+
+
+@dataclass(frozen=True)
+class PromptFields:
+    embodiment: str
+    instruction: str
+    speed: int                   # episode length in policy steps (the renderer bins it)
+    fps: int
+    camera_view_direction: str
+
+
+@dataclass(frozen=True)
+class Sample:
+    images: np.ndarray           # uint8 [N_cam, S, S, 3] in description camera order
+    cameras: tuple[str, ...]
+    state: np.ndarray            # float32 [80] canonical
+    state_mask: np.ndarray       # bool [80]
+    actions: np.ndarray          # float32 [H, 80] canonical, zeros at masked dims
+    action_mask: np.ndarray      # bool [80]
+    step_valid: np.ndarray       # bool [H], monotone (once False, False after)
+    camera_poses: np.ndarray     # float64 [N_cam, 4, 4] T_base_cam at t_k
+    reference_poses: np.ndarray  # float64 [N_ee, 4, 4]
+    ee_types: tuple[int, ...]
+    blocks: tuple[int, ...]
+    calibrated: bool
+    prompt: PromptFields
+    task: str
+    episode: int                 # index into EpisodeDataset.episodes
+    step: int                    # policy step k since the episode start
+
+
+@dataclass
+class _Episode:
+    """Precomputed per observation step; images as JPEG bytes."""
+
+    path: str
+    index: int
+    task: str
+    instruction: str
+    platform: str
+    cameras: tuple[str, ...]
+    steps: np.ndarray            # int [K]
+    states: np.ndarray           # float32 [K, 80]
+    actions: np.ndarray          # float32 [K, H, 80]
+    step_valid: np.ndarray       # bool [K, H]
+    camera_poses: np.ndarray     # [K, N_cam, 4, 4]
+    reference_poses: np.ndarray  # [K, N_ee, 4, 4]
+    frames: list[list[bytes]]    # [K][N_cam] encoded frames
+    state_mask: np.ndarray
+    action_mask: np.ndarray
+    ee_types: tuple[int, ...]
+    blocks: tuple[int, ...]
+    calibrated: bool
+    speed: int
+    fps: int
+    view_direction: str
+
+
+def expand_episodes(pattern: str | list[str]) -> list[str]:
+    pats = [pattern] if isinstance(pattern, str) else list(pattern)
+    files = sorted({f for p in pats for f in glob.glob(str(p), recursive=True)})
+    if not files:
+        raise DatasetError(f"no recordings match {pats}")
+    return files
+
+
+def _latest(times: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Index of the latest sample at or before each t (first sample if none is)."""
+    return np.clip(np.searchsorted(times, t, side="right") - 1, 0, len(times) - 1)
+
+
+class _Codecs:
+    """One EmbodimentCodec per distinct description (loading one compiles the robot model)."""
+
+    def __init__(self) -> None:
+        self._c: dict[str, object] = {}
+
+    def __call__(self, desc):
+        from tether_expert.codec import EmbodimentCodec
+
+        d = type(desc)()
+        d.CopyFrom(desc)
+        d.ClearField("header")
+        key = hashlib.sha256(d.SerializeToString(deterministic=True)).hexdigest()
+        if key not in self._c:
+            self._c[key] = EmbodimentCodec(desc)
+        return self._c[key]
+
+
+def _episode_samples(ep, path: str, index: int, cfg: DatasetConfig, codec) -> _Episode | None:
+    desc = ep.description
+    if desc is None:
+        log.warning("%s episode %d: no EmbodimentDescription recorded; skipped", path, ep.index)
+        return None
+    cams = tuple(c.name for c in desc.cameras)
+    missing = [c for c in cams if c not in ep.cameras or len(ep.cameras[c].jpeg) == 0]
+    if missing or not cams:
+        log.warning("%s episode %d: no frames for cameras %s; skipped", path, ep.index,
+                    missing or "(none described)")
+        return None
+    if len(ep.command_time_ns) < 2 or len(ep.time_ns) < 2:
+        log.warning("%s episode %d: no commanded trajectory; skipped", path, ep.index)
+        return None
+    rate = float(desc.policy_rate_hz) or 30.0
+    dt_ns = 1e9 / rate
+    h = cfg.chunk_len
+    # Observations start once every camera has a frame and the smoother commands.
+    t_first = max([int(ep.cameras[c].time_ns[0]) for c in cams] +
+                  [int(ep.command_time_ns[0]), int(ep.time_ns[0])])
+    t_last = min(int(ep.command_time_ns[-1]), int(ep.end_ns))
+    n_steps = int((t_last - t_first) // dt_ns)
+    if n_steps < cfg.min_valid_steps:
+        return None
+    steps = np.arange(0, n_steps - cfg.min_valid_steps + 2, cfg.stride)
+    t_obs = t_first + steps * dt_ns
+    i_state = _latest(ep.time_ns, t_obs)
+    t_act = t_obs[:, None] + np.arange(h)[None] * dt_ns                     # [K, H]
+    valid = t_act <= t_last
+    i_cmd = _latest(ep.command_time_ns, t_act.ravel()).reshape(t_act.shape)
+    states, actions, cposes, rposes = [], [], [], []
+    for k in range(len(steps)):
+        q_obs = ep.joint_position[i_state[k]]
+        q_traj = ep.command_position[i_cmd[k]]
+        states.append(codec.encode_state(q_obs))
+        a = codec.encode_actions(q_traj, q_obs, cfg.action_mode)
+        actions.append(np.where(valid[k][:, None], a, a[np.flatnonzero(valid[k])[-1]]))
+        poses = codec.camera_poses(q_obs)
+        cposes.append(np.stack([poses[c] for c in cams]))
+        rposes.append(np.stack(codec.reference_camera_poses(q_obs)))
+    frames = []
+    for k in range(len(steps)):
+        row = []
+        for c in cams:
+            s = ep.cameras[c]
+            row.append(s.jpeg[int(_latest(s.time_ns, np.array([t_obs[k]]))[0])])
+        frames.append(row)
+    amask = np.asarray(codec.mask_for(cfg.action_mode), bool)
+    return _Episode(
+        path=path, index=index, task=ep.task, instruction=ep.instruction,
+        platform=desc.platform, cameras=cams, steps=steps,
+        states=np.stack(states).astype(np.float32),
+        actions=(np.stack(actions) * amask).astype(np.float32), step_valid=valid,
+        camera_poses=np.stack(cposes), reference_poses=np.stack(rposes), frames=frames,
+        state_mask=np.asarray(codec.mask, bool), action_mask=amask,
+        ee_types=tuple(int(t) for t in codec.ee_types),
+        blocks=tuple(int(i) for i in codec.arm_indices), calibrated=bool(codec.calibrated()),
+        speed=int(round(ep.duration_s * rate)), fps=int(round(rate)),
+        view_direction=desc.cameras[0].view_direction)
+
+
+def decode_frame(data: bytes, size: int) -> np.ndarray:
+    from PIL import Image
+
+    with Image.open(io.BytesIO(data)) as im:
+        im = im.convert("RGB")
+        if im.size != (size, size):
+            im = im.resize((size, size), Image.BICUBIC)
+        return np.asarray(im)
+
+
+class EpisodeDataset:
+    """All observation steps of the given recordings, in a fixed order (file, episode, step)."""
+
+    def __init__(self, paths: str | list[str], cfg: DatasetConfig = DatasetConfig()) -> None:
+        from tether_recorder.reader import open_episodes
+
+        self.cfg = cfg
+        self.episodes: list[_Episode] = []
+        codecs = _Codecs()
+        for path in expand_episodes(paths):
+            for ep in open_episodes(path, decode_images=False):
+                e = _episode_samples(ep, path, len(self.episodes), cfg, codecs(ep.description)
+                                     if ep.description is not None else None)
+                if e is not None:
+                    self.episodes.append(e)
+        if not self.episodes:
+            raise DatasetError(f"no usable episodes in {paths}")
+        self.index = [(e.index, k) for e in self.episodes for k in range(len(e.steps))]
+        log.info("dataset: %d samples from %d episodes", len(self.index), len(self.episodes))
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    @property
+    def platforms(self) -> list[str]:
+        return sorted({e.platform for e in self.episodes})
+
+    def group(self, i: int) -> tuple:
+        """Samples with the same group can share a batch (same tokens, cameras, masks)."""
+        e = self.episodes[self.index[i][0]]
+        return (e.platform, e.cameras, e.blocks)
+
+    def __getitem__(self, i: int) -> Sample:
+        ei, k = self.index[i]
+        e = self.episodes[ei]
+        size = self.cfg.image_size
+        images = np.stack([decode_frame(f, size) for f in e.frames[k]])
+        return Sample(
+            images=images, cameras=e.cameras, state=e.states[k], state_mask=e.state_mask,
+            actions=e.actions[k], action_mask=e.action_mask, step_valid=e.step_valid[k],
+            camera_poses=e.camera_poses[k], reference_poses=e.reference_poses[k],
+            ee_types=e.ee_types, blocks=e.blocks, calibrated=e.calibrated,
+            prompt=PromptFields(e.platform, e.instruction, e.speed, e.fps, e.view_direction),
+            task=e.task, episode=ei, step=int(e.steps[k]))
+
+    def norm_values(self, platform: str) -> tuple[np.ndarray, np.ndarray]:
+        """(values [N, 80], valid [N, 80]) of every state and valid action row of a platform:
+        what the normalisation quantiles are computed from."""
+        vals, oks = [], []
+        for e in self.episodes:
+            if e.platform != platform:
+                continue
+            vals.append(e.states)
+            oks.append(np.broadcast_to(e.state_mask, e.states.shape))
+            a = e.actions[e.step_valid]
+            vals.append(a)
+            oks.append(np.broadcast_to(e.action_mask, a.shape))
+        return np.concatenate(vals), np.concatenate(oks)

@@ -1,0 +1,143 @@
+"""The policy's forward pass with gradients, batched: VLM features -> ExpertContext.
+
+`VlmEncoder.encode` is the serving path (inference mode, one sample, numpy out). Training needs
+the same token layout with autograd and a batch, so `vlm_features` builds exactly the sequence
+`encode` builds (a test compares the two) and right-pads the batch: both Qwen3.5 layer kinds
+(causal attention and the causal Gated-DeltaNet recurrence) make a position depend only on
+earlier ones, so right padding changes nothing at the real tokens, and the padded language
+positions are masked out of the expert's cross-attention (`language_valid`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from tether_expert.model.dit import ExpertContext
+from tether_expert.model.packing import pack
+from tether_expert.normalize import NormStats
+from tether_vlm.images import to_patches
+from tether_vlm.prompt import Prompt, prompt_text
+
+
+@dataclass
+class Features:
+    visual: torch.Tensor          # [B, N_vis, D]
+    visual_camera: torch.Tensor   # [B, N_vis] long
+    visual_coords: torch.Tensor   # [B, N_vis, 2]
+    language: torch.Tensor        # [B, L, D]
+    language_valid: torch.Tensor  # [B, L] bool
+
+
+def _sequence(enc, n_images: int, prompt: Prompt) -> tuple[list[int], list[int]]:
+    """Token ids and mm types of one context-free request, as `VlmEncoder.encode` lays them out."""
+    if enc.history is not None:
+        raise NotImplementedError("training the context variant needs history samples")
+    cfg, sp, tok = enc.cfg, enc.tokenizer.special, enc.tokenizer
+    n_tok = cfg.tokens_per_view
+    ids = [sp.im_start] + tok.encode("user\n")
+    types = [0] * len(ids)
+    for _ in range(n_images):
+        ids += [sp.vision_start] + [sp.image_pad] * n_tok + [sp.vision_end]
+        types += [0] + [1] * n_tok + [0]
+    body = tok.encode(prompt_text(prompt, current_images=n_images))
+    tail = [sp.im_end] + tok.encode("\n") + [sp.im_start] + tok.encode("assistant\n")
+    ids += body + tail
+    types += [0] * (len(body) + len(tail))
+    return ids, types
+
+
+def vlm_features(enc, images: torch.Tensor | np.ndarray, prompts: list[Prompt]) -> Features:
+    """images uint8 [B, N_cam, S, S, 3] (already at the VLM's size) -> batched features."""
+    cfg, sp = enc.cfg, enc.tokenizer.special
+    imgs = np.asarray(images)
+    b, n_cam = imgs.shape[:2]
+    seqs = [_sequence(enc, n_cam, p) for p in prompts]
+    length = max(len(s[0]) for s in seqs)
+    ids = torch.full((b, length), sp.pad, dtype=torch.long)
+    types = torch.zeros((b, length), dtype=torch.long)
+    real = torch.zeros((b, length), dtype=torch.bool)
+    for i, (si, st) in enumerate(seqs):
+        ids[i, :len(si)] = torch.tensor(si)
+        types[i, :len(st)] = torch.tensor(st)
+        real[i, :len(si)] = True
+    dev = next(enc.parameters()).device
+    pixels, grid = to_patches([im for row in imgs for im in row], cfg.image_size,
+                              cfg.patch_size, cfg.spatial_merge)
+    emb = enc.backbone.get_input_embeddings()(ids.to(dev))
+    out = enc.backbone(input_ids=ids.to(dev), inputs_embeds=emb, mm_token_type_ids=types.to(dev),
+                       pixel_values=pixels.to(dev, emb.dtype), image_grid_thw=grid.to(dev))
+    h = out.last_hidden_state.float()                                   # [B, T, D]
+    is_img = types.to(dev) == 1
+    n_vis = n_cam * cfg.tokens_per_view
+    visual = h[is_img].reshape(b, n_vis, -1)
+    # Language tokens: every real non-image position, left-aligned, padded.
+    lang_pos = (~is_img) & real.to(dev)
+    n_lang = lang_pos.sum(1)
+    width = int(n_lang.max())
+    order = torch.argsort((~lang_pos).to(torch.int8), dim=1, stable=True)[:, :width]
+    language = torch.gather(h, 1, order[..., None].expand(-1, -1, h.shape[-1]))
+    valid = torch.arange(width, device=dev)[None] < n_lang[:, None]
+    language = language * valid[..., None]
+    coords = torch.as_tensor(np.tile(enc._coords, (n_cam, 1)), device=dev)
+    cam = torch.arange(n_cam, device=dev).repeat_interleave(cfg.tokens_per_view)
+    return Features(visual, cam[None].expand(b, -1), coords[None].expand(b, -1, -1), language,
+                    valid)
+
+
+@dataclass
+class Batch:
+    """Collated samples of one group (same platform, cameras and arm blocks)."""
+
+    images: np.ndarray            # uint8 [B, N_cam, S, S, 3]
+    prompts: list[Prompt]
+    state: torch.Tensor           # [B, N_ee, 40] normalised, packed
+    state_mask: torch.Tensor      # [B, N_ee, 40]
+    token_mask: torch.Tensor      # [B, N_ee, 40] action dims
+    actions: torch.Tensor         # [B, H, N_ee, 40] normalised, packed
+    step_valid: torch.Tensor      # [B, H] bool
+    ee_types: torch.Tensor        # [B, N_ee]
+    calibrated: torch.Tensor      # [B]
+    camera_poses: torch.Tensor    # [B, N_cam, 4, 4]
+    reference_poses: torch.Tensor  # [B, N_ee, 4, 4]
+
+
+def collate(samples, stats: dict[str, NormStats], token_dim: int, prompts: list[Prompt],
+            images: np.ndarray | None = None) -> Batch:
+    """Normalise (per-platform quantiles, gripper unclipped) and pack into expert tokens."""
+    s0 = samples[0]
+    blocks = list(s0.blocks)
+    st, ac = [], []
+    for s in samples:
+        n = stats[s.prompt.embodiment]
+        st.append(np.where(s.state_mask, n.normalize(np.where(s.state_mask, s.state, 0.0)), 0.0))
+        ac.append(np.where(s.action_mask, n.normalize(np.where(s.action_mask, s.actions, 0.0)),
+                           0.0))
+
+    def t(x, dtype=torch.float32):
+        return torch.as_tensor(np.ascontiguousarray(np.stack(x)), dtype=dtype)
+
+    return Batch(
+        images=np.stack([s.images for s in samples]) if images is None else images,
+        prompts=prompts,
+        state=pack(t(st), blocks, token_dim),
+        state_mask=pack(t([s.state_mask.astype(np.float32) for s in samples]), blocks, token_dim),
+        token_mask=pack(t([s.action_mask.astype(np.float32) for s in samples]), blocks,
+                        token_dim),
+        actions=pack(t(ac), blocks, token_dim),
+        step_valid=t([s.step_valid for s in samples], torch.bool),
+        ee_types=t([np.asarray(s.ee_types, np.int64) for s in samples], torch.long),
+        calibrated=t([int(s.calibrated) for s in samples], torch.long),
+        camera_poses=t([s.camera_poses for s in samples]),
+        reference_poses=t([s.reference_poses for s in samples]))
+
+
+def expert_context(batch: Batch, feats: Features) -> ExpertContext:
+    return ExpertContext(
+        state=batch.state, token_mask=batch.token_mask, state_mask=batch.state_mask,
+        ee_types=batch.ee_types, calibrated=batch.calibrated, visual=feats.visual,
+        visual_coords=feats.visual_coords, visual_camera=feats.visual_camera,
+        camera_poses=batch.camera_poses, reference_poses=batch.reference_poses,
+        language=feats.language, language_valid=feats.language_valid)

@@ -1,0 +1,139 @@
+"""Instruction paraphrases composed from parts, with a held-out vocabulary for evaluation.
+
+A pick-and-place instruction is parsed into (colour, destination) and re-rendered from a verb,
+a colour synonym, an object noun, a destination phrase, a clause order and a polite prefix.
+Every part list is split into TRAIN and HELD_OUT words: training only ever composes TRAIN
+parts, so an evaluation wording that contains a HELD_OUT part is one the policy has never
+read (tests check that no held-out word can appear in a training wording). Instructions that
+do not parse (e.g. ALOHA's transfer task) are passed through unchanged.
+"""
+
+from __future__ import annotations
+
+import itertools
+import random
+import re
+from dataclasses import dataclass
+
+# Colour words: the canonical one first. Hue-preserving synonyms only, so that the visual
+# grounding of the colour stays the same.
+COLOURS_TRAIN: dict[str, tuple[str, ...]] = {
+    "red": ("red", "crimson"),
+    "green": ("green", "lime"),
+    "blue": ("blue", "navy"),
+}
+COLOURS_HELD_OUT: dict[str, tuple[str, ...]] = {
+    "red": ("scarlet",),
+    "green": ("emerald",),
+    "blue": ("azure",),
+}
+VERBS_TRAIN = ("pick up", "grab", "take")
+VERBS_HELD_OUT = ("lift", "get")
+OBJECTS_TRAIN = ("cube", "block")
+OBJECTS_HELD_OUT = ("brick",)
+# Destination clauses (after the object) and fronted destinations (clause reordering).
+DEST_TRAIN = ("put it in the bin", "place it into the container", "place it in the grey bin")
+DEST_HELD_OUT = ("drop it in the box",)
+FRONT_TRAIN = ("into the bin, put", "in the container, place")   # "<fronted destination>, <verb>"
+FRONT_HELD_OUT = ("into the box, drop",)
+POLITE_TRAIN = ("", "please ", "could you ")
+POLITE_HELD_OUT = ("kindly ",)
+
+_PICK = re.compile(r"\b(?:pick up|grab|take|lift|get)\s+the\s+(\w+)\s+(?:cube|block|brick)\b", re.I)
+
+
+@dataclass(frozen=True)
+class PickPhrase:
+    colour: str   # canonical colour key (red, green, blue)
+
+
+def parse(instruction: str) -> PickPhrase | None:
+    m = _PICK.search(instruction)
+    if not m:
+        return None
+    word = m.group(1).lower()
+    for key, words in {**COLOURS_TRAIN}.items():
+        if word in words or word in COLOURS_HELD_OUT[key]:
+            return PickPhrase(key)
+    return None
+
+
+def _render(polite: str, verb: str, colour: str, obj: str, dest: str | None,
+            front: str | None) -> str:
+    if front is not None:
+        # "into the bin, please put the red cube": the destination is fronted, its verb follows.
+        where, fverb = front.split(", ")
+        return f"{where}, {polite}{fverb} the {colour} {obj}"
+    return f"{polite}{verb} the {colour} {obj} and {dest}"
+
+
+def _wordings(p: PickPhrase, held_out: bool) -> list[str]:
+    """All wordings from TRAIN parts (held_out=False) or the ones that use at least one
+    HELD_OUT part (held_out=True), deduplicated, in a fixed order."""
+    def parts(train, extra):
+        return tuple(train) + (tuple(extra) if held_out else ())
+
+    colours = parts(COLOURS_TRAIN[p.colour], COLOURS_HELD_OUT[p.colour])
+    out: list[str] = []
+    held = set(VERBS_HELD_OUT) | set(OBJECTS_HELD_OUT) | set(DEST_HELD_OUT) | \
+        set(FRONT_HELD_OUT) | set(POLITE_HELD_OUT) | set(COLOURS_HELD_OUT[p.colour])
+    for polite, colour, obj in itertools.product(parts(POLITE_TRAIN, POLITE_HELD_OUT), colours,
+                                                 parts(OBJECTS_TRAIN, OBJECTS_HELD_OUT)):
+        for verb, dest in itertools.product(parts(VERBS_TRAIN, VERBS_HELD_OUT),
+                                            parts(DEST_TRAIN, DEST_HELD_OUT)):
+            used = {polite, colour, obj, verb, dest}
+            if held_out == bool(used & held):
+                out.append(_render(polite, verb, colour, obj, dest, None))
+        for front in parts(FRONT_TRAIN, FRONT_HELD_OUT):
+            used = {polite, colour, obj, front}
+            if held_out == bool(used & held):
+                out.append(_render(polite, "", colour, obj, None, front))
+    return list(dict.fromkeys(out))
+
+
+def training_wordings(instruction: str) -> list[str]:
+    """The wordings training may use for this instruction (the original included)."""
+    p = parse(instruction)
+    if p is None:
+        return [instruction]
+    return [instruction] + [w for w in _wordings(p, held_out=False) if w != instruction]
+
+
+def held_out_wordings(instruction: str) -> list[str]:
+    """Wordings with at least one held-out part (never seen in training); empty when the
+    instruction does not parse."""
+    p = parse(instruction)
+    return [] if p is None else _wordings(p, held_out=True)
+
+
+def _tokens(phrases) -> set[str]:
+    return {t for ph in phrases for t in re.findall(r"[a-z]+", ph.lower())}
+
+
+def held_out_words() -> set[str]:
+    """Words of the held-out parts that no training part contains (for the leakage test)."""
+    train = _tokens(VERBS_TRAIN + OBJECTS_TRAIN + DEST_TRAIN + FRONT_TRAIN + POLITE_TRAIN +
+                    tuple(w for ws in COLOURS_TRAIN.values() for w in ws))
+    held = _tokens(VERBS_HELD_OUT + OBJECTS_HELD_OUT + DEST_HELD_OUT + FRONT_HELD_OUT +
+                   POLITE_HELD_OUT + tuple(w for ws in COLOURS_HELD_OUT.values() for w in ws))
+    return held - train
+
+
+class Paraphraser:
+    """Seeded augmentation: with probability `p_keep` the recorded instruction, otherwise a
+    uniformly drawn training wording."""
+
+    def __init__(self, seed: int, p_keep: float = 0.25) -> None:
+        if not 0.0 <= p_keep <= 1.0:
+            raise ValueError(f"p_keep={p_keep} outside [0, 1]")
+        self._rng = random.Random(seed)
+        self.p_keep = p_keep
+        self._cache: dict[str, list[str]] = {}
+
+    def __call__(self, instruction: str) -> str:
+        ws = self._cache.get(instruction)
+        if ws is None:
+            ws = self._cache[instruction] = training_wordings(instruction)
+        if len(ws) == 1 or self._rng.random() < self.p_keep:
+            return instruction
+        return self._rng.choice(ws)

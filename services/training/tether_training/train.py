@@ -1,0 +1,344 @@
+"""`tether train`: the tiny policy end to end (VLM encoder + action expert) on recorded episodes.
+
+Recipe (MODEL.md sections 4 and 6): masked flow-matching loss, t ~ Beta(1, 1.5), K_repeat noise
+draws per VLM forward; prompt-field dropout 0.15 (embodiment, speed, fps); colour jitter
+(brightness, contrast, saturation; no hue shift, because the instructions name colours);
+instruction paraphrases from training parts only; AdamW, linear warm-up then cosine decay.
+Everything random is drawn from generators seeded by `seed`, and the data order is a seeded
+permutation, so a run is reproducible on the same machine and thread count.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import random
+import time
+from dataclasses import asdict, dataclass, fields, replace
+from pathlib import Path
+
+import numpy as np
+
+log = logging.getLogger("tether.training")
+
+
+class TrainError(ValueError):
+    """A training configuration or input that cannot work."""
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    episodes: tuple[str, ...]
+    out: str
+    steps: int = 1000
+    seed: int = 0
+    init: str = "tiny"             # a policy preset or a checkpoint directory
+    batch: int = 8
+    lr: float = 3e-4
+    min_lr_ratio: float = 0.1      # cosine decays to lr * this
+    warmup_steps: int = 50
+    weight_decay: float = 0.01
+    grad_clip: float = 1.0
+    k_repeat: int = 8
+    prompt_dropout: float = 0.15   # each of embodiment, speed, fps
+    jitter: float = 0.2            # brightness/contrast/saturation factor in [1-j, 1+j]
+    paraphrase_keep: float = 0.25  # probability of keeping the recorded instruction
+    stride: int = 3                # observation every `stride` policy steps
+    checkpoint_every: int = 0      # 0: only at the end
+    threads: int = 2
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        if not self.episodes:
+            raise TrainError("episodes: at least one recording pattern")
+        if self.steps < 1 or self.batch < 1 or self.k_repeat < 1:
+            raise TrainError("steps, batch and k_repeat must be >= 1")
+        if not (0 <= self.prompt_dropout <= 1 and 0 <= self.jitter < 1 and self.lr > 0):
+            raise TrainError("prompt_dropout in [0, 1], jitter in [0, 1), lr > 0 required")
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "TrainConfig":
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            import difflib
+
+            hints = [f"{k!r} (did you mean {m[0]!r}?)" if (m := difflib.get_close_matches(
+                k, known, 1)) else repr(k) for k in unknown]
+            raise TrainError(f"unknown training keys: {', '.join(hints)}")
+        return cls(**d)
+
+
+def seed_everything(seed: int) -> None:
+    import torch
+
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def lr_factor(step: int, cfg: TrainConfig) -> float:
+    """Linear warm-up to 1, then cosine to min_lr_ratio at the last step."""
+    w = min(cfg.warmup_steps, max(cfg.steps - 1, 0))
+    if step < w:
+        return (step + 1) / w
+    p = (step - w) / max(cfg.steps - w, 1)
+    return cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * p))
+
+
+def colour_jitter(images: np.ndarray, rng: np.random.Generator, amount: float) -> np.ndarray:
+    """uint8 [B, N_cam, H, W, 3]; one brightness, contrast and saturation factor per view."""
+    if amount <= 0:
+        return images
+    x = images.astype(np.float32)
+    shape = images.shape[:2] + (1, 1, 1)
+    b, c, s = (rng.uniform(1 - amount, 1 + amount, shape) for _ in range(3))
+    x = x * b
+    mean = x.mean(axis=(2, 3, 4), keepdims=True)
+    x = (x - mean) * c + mean
+    grey = x.mean(axis=4, keepdims=True)
+    x = (x - grey) * s + grey
+    return np.clip(np.rint(x), 0, 255).astype(np.uint8)
+
+
+class BatchPlan:
+    """Deterministic batches: a seeded permutation per epoch, samples bucketed by group (a
+    batch holds one platform/camera set), batch order shuffled too."""
+
+    def __init__(self, groups: list, batch: int, seed: int) -> None:
+        self.groups, self.batch = groups, batch
+        self.rng = np.random.default_rng(seed)
+        self._queue: list[list[int]] = []
+
+    def _epoch(self) -> list[list[int]]:
+        perm = self.rng.permutation(len(self.groups))
+        buckets: dict = {}
+        for i in perm:
+            buckets.setdefault(self.groups[i], []).append(int(i))
+        out = [idx[j:j + self.batch] for idx in buckets.values()
+               for j in range(0, len(idx), self.batch)]
+        order = self.rng.permutation(len(out))
+        return [out[i] for i in order]
+
+    def next(self) -> list[int]:
+        if not self._queue:
+            self._queue = self._epoch()
+        return self._queue.pop(0)
+
+
+class Augmenter:
+    """Per-sample prompt (paraphrase + field dropout) and image (colour jitter) augmentation."""
+
+    def __init__(self, cfg: TrainConfig, seed: int) -> None:
+        from tether_training.paraphrase import Paraphraser
+
+        self.cfg = cfg
+        self.rng = np.random.default_rng([seed, 1])
+        self.para = Paraphraser(seed + 7, cfg.paraphrase_keep)
+
+    def prompt(self, p, train: bool = True):
+        from tether_vlm.prompt import Prompt
+
+        if not train:
+            return Prompt(p.embodiment, p.instruction, p.speed, p.fps, p.camera_view_direction)
+        drop = self.rng.random(3) < self.cfg.prompt_dropout
+        return Prompt(embodiment="" if drop[0] else p.embodiment,
+                      instruction=self.para(p.instruction),
+                      speed=0 if drop[1] else p.speed, fps=0 if drop[2] else p.fps,
+                      camera_view_direction=p.camera_view_direction)
+
+    def images(self, images: np.ndarray) -> np.ndarray:
+        return colour_jitter(images, self.rng, self.cfg.jitter)
+
+
+def initial_policy(init: str, seed: int):
+    """A preset name builds an untrained policy from `seed`; a directory loads a checkpoint."""
+    from tether_expert.checkpoint import POLICY_PRESETS, build_policy, load_checkpoint, policy_preset
+
+    if init in POLICY_PRESETS:
+        return build_policy(policy_preset(init), seed=seed)
+    path = Path(init)
+    if not (path / "config.json").exists():
+        raise TrainError(f"--init {init!r}: neither a policy preset ({', '.join(POLICY_PRESETS)}) "
+                         f"nor a checkpoint directory")
+    return load_checkpoint(path, expert=True, vlm=True)
+
+
+def compute_stats(ds, platforms: list[str]) -> dict:
+    """q01/q99 per populated dim over every state and valid action of the platform; dims
+    without data keep [-1, 1]; near-constant dims get a minimum span (a joint that never moved
+    must not turn millimetres into saturated inputs)."""
+    from tether_expert.normalize import NormStats
+
+    out = {}
+    for p in platforms:
+        vals, ok = ds.norm_values(p)
+        q01, q99 = -np.ones(vals.shape[1]), np.ones(vals.shape[1])
+        for d in range(vals.shape[1]):
+            v = vals[ok[:, d], d]
+            if len(v):
+                lo, hi = np.quantile(v, 0.01), np.quantile(v, 0.99)
+                mid, half = (lo + hi) / 2, max((hi - lo) / 2, 0.02)
+                q01[d], q99[d] = mid - half, mid + half
+        out[p] = NormStats(q01, q99)
+    return out
+
+
+def _is_identity(s) -> bool:
+    return bool(np.all(s.q01 == -1) and np.all(s.q99 == 1))
+
+
+class Trainer:
+    """Holds the policy, data, optimiser and every generator; `step()` is one update."""
+
+    def __init__(self, cfg: TrainConfig) -> None:
+        import torch
+
+        from tether_training.dataset import DatasetConfig, EpisodeDataset
+
+        self.cfg = cfg
+        torch.set_num_threads(cfg.threads)
+        seed_everything(cfg.seed)
+        self.policy = initial_policy(cfg.init, cfg.seed)
+        pc = self.policy.cfg
+        if pc.uses_context:
+            raise TrainError(f"policy {pc.model_id!r} uses in-context history; this trainer "
+                             f"trains the context-free variant only")
+        self.ds = EpisodeDataset(list(cfg.episodes), DatasetConfig(
+            chunk_len=pc.chunk_len, image_size=pc.vlm.image_size, stride=cfg.stride))
+        platforms = self.ds.platforms
+        stats = compute_stats(self.ds, platforms)
+        for name, s in self.policy.stats.items():
+            if name in stats and not _is_identity(s):
+                stats[name] = s   # fine-tuning keeps the normalisation the weights learned
+        self.policy.stats = stats
+        self.policy.cfg = replace(pc, embodiments=tuple(sorted(stats)), seed=cfg.seed)
+        self.vlm, self.expert = self.policy.vlm, self.policy.expert
+        params = [p for m in (self.vlm, self.expert) for p in m.parameters()]
+        for p in params:
+            p.requires_grad_(True)
+        decay = [p for p in params if p.ndim >= 2]
+        no_decay = [p for p in params if p.ndim < 2]
+        self.opt = torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay},
+                                      {"params": no_decay, "weight_decay": 0.0}], lr=cfg.lr)
+        self.sched = torch.optim.lr_scheduler.LambdaLR(self.opt, lambda s: lr_factor(s, cfg))
+        self.plan = BatchPlan([self.ds.group(i) for i in range(len(self.ds))], cfg.batch,
+                              cfg.seed)
+        self.aug = Augmenter(cfg, cfg.seed)
+        self.gen = torch.Generator().manual_seed(cfg.seed + 3)
+        self.losses: list[float] = []
+        self.step_s: list[float] = []
+
+    def make_batch(self, idx: list[int], train: bool = True):
+        from tether_training.forward import collate
+
+        samples = [self.ds[i] for i in idx]
+        prompts = [self.aug.prompt(s.prompt, train) for s in samples]
+        images = np.stack([s.images for s in samples])
+        if train:
+            images = self.aug.images(images)
+        return collate(samples, self.policy.stats, self.expert.cfg.token_dim, prompts, images)
+
+    def loss(self, batch, *, generator=None, t=None, noise=None):
+        from tether_expert.loss import flow_matching_loss, loss_mask
+        from tether_training.forward import expert_context, vlm_features
+
+        feats = vlm_features(self.vlm, batch.images, batch.prompts)
+        ctx = expert_context(batch, feats)
+        mask = loss_mask(batch.token_mask, batch.step_valid)
+        return flow_matching_loss(self.expert, ctx, batch.actions, mask, k_repeat=self.cfg.k_repeat,
+                                  generator=generator, t=t, noise=noise)
+
+    def fixed_loss(self, batch, seed: int = 12345) -> float:
+        """The loss of `batch` with fixed noise and times (comparable across steps)."""
+        import torch
+
+        with torch.no_grad():
+            g = torch.Generator().manual_seed(seed)
+            return float(self.loss(batch, generator=g))
+
+    def step(self) -> float:
+        import torch
+
+        t0 = time.perf_counter()
+        self.vlm.train()
+        self.expert.train()
+        batch = self.make_batch(self.plan.next())
+        loss = self.loss(batch, generator=self.gen)
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_([p for g in self.opt.param_groups for p in g["params"]],
+                                       self.cfg.grad_clip)
+        self.opt.step()
+        self.sched.step()
+        v = float(loss.detach())
+        if not math.isfinite(v):
+            raise TrainError(f"loss is {v} at step {len(self.losses)}")
+        self.losses.append(v)
+        self.step_s.append(time.perf_counter() - t0)
+        return v
+
+    def save(self, directory: Path | None = None) -> Path:
+        from tether_expert.checkpoint import save_checkpoint
+
+        d = Path(directory or self.cfg.out)
+        self.vlm.eval()
+        self.expert.eval()
+        save_checkpoint(d, self.policy)
+        (d / "train.json").write_text(json.dumps(self.summary(), indent=1))
+        write_loss_plot(self.losses, d / "loss.png")
+        return d
+
+    def summary(self) -> dict:
+        st = np.asarray(self.step_s[1:] or self.step_s)  # the first step pays one-off costs
+        return {"config": {**asdict(self.cfg), "episodes": list(self.cfg.episodes)},
+                "samples": len(self.ds), "episodes": len(self.ds.episodes),
+                "platforms": self.ds.platforms, "steps_done": len(self.losses),
+                "loss_first": self.losses[0] if self.losses else None,
+                "loss_last": self.losses[-1] if self.losses else None,
+                "step_s_median": float(np.median(st)) if len(st) else None,
+                "losses": self.losses}
+
+
+def write_loss_plot(losses: list[float], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.5), dpi=100)
+    x = np.arange(1, len(losses) + 1)
+    ax.plot(x, losses, lw=0.6, alpha=0.4, label="per step")
+    if len(losses) >= 10:
+        w = max(5, len(losses) // 50)
+        sm = np.convolve(losses, np.ones(w) / w, mode="valid")
+        ax.plot(x[w - 1:], sm, lw=1.5, label=f"mean of {w}")
+    ax.set_xlabel("step")
+    ax.set_ylabel("masked flow-matching loss")
+    ax.set_yscale("log")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def train(cfg: TrainConfig) -> Trainer:
+    """Run the whole training; checkpoint (+ loss.png, train.json) in cfg.out."""
+    from tqdm import tqdm
+
+    tr = Trainer(cfg)
+    log.info("training %s on %d samples (%d episodes, %s) for %d steps, batch %d, seed %d",
+             tr.policy.cfg.model_id, len(tr.ds), len(tr.ds.episodes), tr.ds.platforms, cfg.steps,
+             cfg.batch, cfg.seed)
+    bar = tqdm(range(cfg.steps), desc="train", unit="step", disable=not cfg.progress,
+               dynamic_ncols=True)
+    for i in bar:
+        v = tr.step()
+        bar.set_postfix(loss=f"{v:.4f}", lr=f"{tr.sched.get_last_lr()[0]:.2e}")
+        if cfg.checkpoint_every and (i + 1) % cfg.checkpoint_every == 0 and i + 1 < cfg.steps:
+            tr.save(Path(cfg.out) / f"step-{i + 1:06d}")
+    bar.close()
+    tr.save()
+    return tr
