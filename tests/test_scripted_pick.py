@@ -1,0 +1,84 @@
+"""The scripted demonstrator end to end over loopback Zenoh: MuJoCo gateway + tether-smoother
+(scripted source) + `python -m tether_sim.scripted --pattern pick`, as separate processes.
+The task succeeds (episode/status) within a bounded time, the demonstrator's JSON line says
+so, and every commanded setpoint stays inside the description's position, velocity and
+acceleration limits (finite differences).
+
+Needs the release binary ($CARGO_TARGET_DIR/release/tether-smoother; `cargo build --release`).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+
+import numpy as np
+import pytest
+from conftest import find_free_port, loopback_endpoint
+from tether_schemas import EmbodimentDescription, EpisodeStatus, SmootherStatus
+from test_smoother_e2e import ROBOT, SMOOTHER, Recorder, check_limits
+
+pytestmark = [pytest.mark.skipif(not SMOOTHER.exists(), reason=f"{SMOOTHER} not built"),
+              pytest.mark.timeout(90)]
+EPISODE_TIMEOUT_S = 45.0
+
+
+def _json_lines(text: str) -> list[dict]:
+    return [json.loads(line) for line in text.splitlines() if line.startswith("{")]
+
+
+def run_demo(launch, embodiment: str, task: str, seed: int) -> dict:
+    sim_ep, sm_ep = loopback_endpoint(), loopback_endpoint(find_free_port())
+    sim = launch.python_module(
+        "sim", "tether_sim", "--robot-id", ROBOT, "--embodiment", embodiment, "--task", task,
+        "--seed", str(seed), "--no-cameras", "--listen", sim_ep)
+    assert sim.wait_for_log("ready", 60), sim.log_text()
+    smoother = launch("smoother", [
+        str(SMOOTHER), "--robot-id", ROBOT, "--source", "scripted", "--execution-horizon", "5",
+        "--d-init", "2", "--connect", sim_ep, "--listen", sm_ep], env={"RUST_LOG": "info"})
+    assert smoother.wait_for_log("described", 30), smoother.log_text()
+
+    from tether_bus import Bus, TransportConfig, open_session
+    session = open_session(TransportConfig(mode="peer", connect=(sim_ep, sm_ep)))
+    bus = Bus(session, name="test")
+    try:
+        rec = Recorder(bus)
+        desc = bus.query("describe", None, EmbodimentDescription, timeout_s=5.0, robot=ROBOT)
+        source = launch.python_module(
+            "demo", "tether_sim.scripted", "--robot-id", ROBOT, "--pattern", "pick",
+            "--episodes", "1", "--seed", str(seed), "--horizon", "32",
+            "--connect", sim_ep, "--connect", sm_ep)
+        t0 = time.monotonic()
+        while source.alive() and time.monotonic() - t0 < EPISODE_TIMEOUT_S:
+            time.sleep(0.2)
+        elapsed = time.monotonic() - t0
+        assert not source.alive(), f"no result in {EPISODE_TIMEOUT_S} s: {source.log_text()[-3000:]}"
+        assert source.proc.returncode == 0, source.log_text()[-3000:]
+        lines = _json_lines(source.log_text())
+        status = bus.query("episode_status", None, EpisodeStatus, timeout_s=5.0, robot=ROBOT)
+        with rec.lock:
+            commands = list(rec.commands)
+        last: SmootherStatus | None = rec.last_status()
+        return dict(desc=desc, lines=lines, status=status, commands=commands, last=last,
+                    elapsed=elapsed, log=source.log_text())
+    finally:
+        bus.close()
+        session.close()
+
+
+def assert_demo_ok(r: dict, seed: int) -> None:
+    assert len(r["lines"]) == 1, r["log"][-3000:]
+    line = r["lines"][0]
+    assert line["seed"] == seed and line["result"] == "done", line
+    assert line["success"] and r["status"].success, (line, r["log"][-3000:])
+    assert len(r["commands"]) > 2000, "the smoother streamed setpoints the whole episode"
+    check_limits(r["commands"], r["desc"])
+    assert r["last"].limit_violations == 0 and r["last"].chunks_rejected == 0, r["last"]
+    q = np.stack([c[1] for c in r["commands"]])
+    assert np.ptp(q, axis=0).max() > 0.3, "the arm moved"
+    print(f"seed {seed}: success in {r['elapsed']:.1f} s, {len(r['commands'])} setpoints")
+
+
+def test_ur5e_pick_succeeds_within_limits(launch) -> None:
+    seed = 3
+    assert_demo_ok(run_demo(launch, "ur5e", "pick_cube", seed), seed)
