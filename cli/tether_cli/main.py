@@ -26,6 +26,9 @@ COMMANDS: list[tuple[str, str, str]] = [
     ("ps", "ps", "show the services started by `tether up`"),
     ("certs", "certs", "create a development CA + router and client TLS certificates"),
     ("link", "link", "simulated WiFi link (TCP relay with delay, jitter, loss, bandwidth, cuts)"),
+    ("demos", "demos", "record scripted demonstrations to MCAP through the real stack"),
+    ("train", "train", "train the tiny policy on recorded episodes (checkpoint + loss curve)"),
+    ("eval", "eval", "closed-loop success rate of a checkpoint through the distributed stack"),
 ]
 
 

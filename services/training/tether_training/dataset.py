@@ -41,6 +41,8 @@ class DatasetConfig:
     stride: int = 3              # observation every `stride` policy steps
     action_mode: str = "joint"
     min_valid_steps: int = 4     # drop samples whose chunk has fewer valid steps
+    min_motion: float = 1e-3     # drop episodes whose commands never move (rad): e.g. the
+                                 # hold before a demonstrator's first reset teaches nothing
 
     def __post_init__(self) -> None:
         if self.chunk_len < 1 or self.image_size < 1 or self.stride < 1:
@@ -149,6 +151,9 @@ def _episode_samples(ep, path: str, index: int, cfg: DatasetConfig, codec) -> _E
         return None
     if len(ep.command_time_ns) < 2 or len(ep.time_ns) < 2:
         log.warning("%s episode %d: no commanded trajectory; skipped", path, ep.index)
+        return None
+    if float(np.ptp(ep.command_position, axis=0).max()) < cfg.min_motion:
+        log.info("%s episode %d: the commands never move; skipped", path, ep.index)
         return None
     rate = float(desc.policy_rate_hz) or 30.0
     dt_ns = 1e9 / rate

@@ -1,10 +1,11 @@
 """Scripted demonstrations recorded through the real stack (`tether demos`).
 
 Per task: the MuJoCo gateway, the Rust smoother (`--source scripted`), the MCAP recorder and
-the scripted chunk source run as separate processes over loopback Zenoh. Each episode: reset
-the scene with its seed, (re)start the smoother and the source (a reset teleports the arm home,
-and a running smoother would drive it back to its last setpoint), run until the gateway reports
-success or the episode times out. The recorder splits episodes on the gateway's episode/status.
+the scripted chunk source run as separate processes over loopback Zenoh. `pick`: the scripted
+demonstrator (`python -m tether_sim.scripted --pattern pick --episodes N`) resets, plans from
+the privileged object poses, executes and returns home for every episode. `sinusoid` (smoke
+data): one reset + smoother restart per episode. The recorder splits episodes on the gateway's
+episode/status.
 """
 
 from __future__ import annotations
@@ -60,7 +61,6 @@ class DemoEpisode:
 def record_demos(cfg: DemoConfig) -> tuple[Path, list[DemoEpisode]]:
     """Record `cfg.episodes` episodes into one MCAP file; returns it and per-episode results."""
     from tether_bus import Bus, TransportConfig, open_session
-    from tether_schemas import EpisodeStatus, ResetRequest
 
     sm_bin = smoother_binary()
     if not sm_bin.exists():
@@ -70,7 +70,6 @@ def record_demos(cfg: DemoConfig) -> tuple[Path, list[DemoEpisode]]:
     mcap = out_dir / f"{cfg.task}-{cfg.pattern}-s{cfg.seed}.mcap"
     rid = cfg.robot_id
     sim_ep, sm_ep = loopback(), loopback()
-    results: list[DemoEpisode] = []
     with Stack(out_dir / "logs" / f"{cfg.task}-s{cfg.seed}") as stack:
         sim_args = ["--robot-id", rid, "--embodiment", embodiment_for(cfg.task), "--task",
                     cfg.task, "--seed", str(cfg.seed), "--listen", sim_ep]
@@ -81,48 +80,83 @@ def record_demos(cfg: DemoConfig) -> tuple[Path, list[DemoEpisode]]:
         session = open_session(TransportConfig(mode="peer", connect=(sim_ep,)))
         bus = Bus(session, name="demos", robot_id=rid)
         try:
-            # The recorder listens on the smoother's endpoint side: it connects to both.
-            rec = None
-            for ep in range(cfg.episodes):
-                seed = cfg.seed + ep
-                st = bus.query("episode_reset", ResetRequest(seed=seed, task=cfg.task),
-                               EpisodeStatus, timeout_s=10.0, robot=rid)
-                log.info("episode %d/%d seed %d: %s", ep + 1, cfg.episodes, seed, st.instruction)
-                if rec is None:
-                    # Started after the first reset so the file holds no pre-reset warm-up.
-                    rec = stack.python("recorder", "tether_recorder", "--robot-id", rid,
-                                       "--out", str(mcap), "--connect", sim_ep, "--connect",
-                                       sm_ep)
-                    stack.need(rec, "RECORDING", 30)
-                sm = stack.start("smoother", [
-                    str(sm_bin), "--robot-id", rid, "--source", "scripted",
-                    "--execution-horizon", "5", "--d-init", "2", "--connect", sim_ep,
-                    "--listen", sm_ep], env={"RUST_LOG": "info"})
-                stack.need(sm, "described", 30)
-                src_args = ["--robot-id", rid, "--pattern", cfg.pattern, "--connect", sim_ep,
-                            "--connect", sm_ep]
-                if cfg.pattern == "sinusoid":
-                    src_args += ["--duration", str(cfg.episode_s)]
-                src = stack.python("scripted", "tether_sim.scripted", *src_args)
-                t0 = time.monotonic()
-                ok = False
-                while time.monotonic() - t0 < cfg.episode_s:
-                    st = bus.query("episode_status", None, EpisodeStatus, timeout_s=5.0,
-                                   robot=rid)
-                    if st.success and cfg.pattern != "sinusoid":
-                        ok = True
-                        time.sleep(0.5)   # a little settled tail: the end of a demo is data too
-                        break
-                    if not src.alive:
-                        ok = bool(st.success)
-                        break
-                    time.sleep(0.25)
-                dur = time.monotonic() - t0
-                stack.stop(src)
-                stack.stop(sm)
-                results.append(DemoEpisode(seed, ok, dur))
-                log.info("episode seed %d: success=%s after %.1f s", seed, ok, dur)
+            if cfg.pattern == "pick":
+                results = _run_pick(cfg, stack, bus, sm_bin, sim_ep, sm_ep, mcap)
+            else:
+                results = _run_sinusoid(cfg, stack, bus, sm_bin, sim_ep, sm_ep, mcap)
         finally:
             bus.close()
             session.close()
     return mcap, results
+
+
+def _start_recorder(stack: Stack, rid: str, mcap: Path, sim_ep: str, sm_ep: str) -> None:
+    rec = stack.python("recorder", "tether_recorder", "--robot-id", rid, "--out", str(mcap),
+                       "--connect", sim_ep, "--connect", sm_ep)
+    stack.need(rec, "RECORDING", 30)
+
+
+def _start_smoother(stack: Stack, sm_bin: Path, rid: str, sim_ep: str, sm_ep: str):
+    sm = stack.start("smoother", [
+        str(sm_bin), "--robot-id", rid, "--source", "scripted", "--execution-horizon", "5",
+        "--d-init", "2", "--connect", sim_ep, "--listen", sm_ep], env={"RUST_LOG": "info"})
+    stack.need(sm, "described", 30)
+    return sm
+
+
+def _run_pick(cfg: DemoConfig, stack: Stack, bus, sm_bin: Path, sim_ep: str, sm_ep: str,
+              mcap: Path) -> list[DemoEpisode]:
+    """The demonstrator runs all episodes itself (reset with seed+i, plan from the privileged
+    object poses, execute, return home) and prints one JSON line per episode."""
+    import json
+
+    rid = cfg.robot_id
+    _start_smoother(stack, sm_bin, rid, sim_ep, sm_ep)
+    _start_recorder(stack, rid, mcap, sim_ep, sm_ep)
+    src = stack.python("demonstrator", "tether_sim.scripted", "--robot-id", rid, "--pattern",
+                       "pick", "--episodes", str(cfg.episodes), "--seed", str(cfg.seed),
+                       "--task", cfg.task, "--horizon", "32", "--connect", sim_ep,
+                       "--connect", sm_ep)
+    deadline = time.monotonic() + cfg.episodes * cfg.episode_s + 30
+    while src.alive and time.monotonic() < deadline:
+        time.sleep(0.5)
+    if src.alive:
+        log.warning("demonstrator still running after %.0f s: stopped", cfg.episodes *
+                    cfg.episode_s + 30)
+    stack.stop(src)
+    out = []
+    for line in src.text().splitlines():
+        if line.startswith("{"):
+            r = json.loads(line)
+            out.append(DemoEpisode(int(r["seed"]), bool(r["success"]),
+                                   float(r.get("duration_s", 0.0))))
+            log.info("episode seed %d: %s, success=%s", r["seed"], r.get("result"), r["success"])
+    return out
+
+
+def _run_sinusoid(cfg: DemoConfig, stack: Stack, bus, sm_bin: Path, sim_ep: str, sm_ep: str,
+                  mcap: Path) -> list[DemoEpisode]:
+    """Smoke data: per episode reset, then the sinusoid source for episode_s seconds. The
+    smoother restarts per episode because the reset teleports the arm home."""
+    from tether_schemas import EpisodeStatus, ResetRequest
+
+    rid = cfg.robot_id
+    out = []
+    for ep in range(cfg.episodes):
+        seed = cfg.seed + ep
+        st = bus.query("episode_reset", ResetRequest(seed=seed, task=cfg.task), EpisodeStatus,
+                       timeout_s=10.0, robot=rid)
+        log.info("episode %d/%d seed %d: %s", ep + 1, cfg.episodes, seed, st.instruction)
+        if ep == 0:
+            _start_recorder(stack, rid, mcap, sim_ep, sm_ep)
+        sm = _start_smoother(stack, sm_bin, rid, sim_ep, sm_ep)
+        src = stack.python("scripted", "tether_sim.scripted", "--robot-id", rid, "--pattern",
+                           "sinusoid", "--duration", str(cfg.episode_s), "--connect", sim_ep,
+                           "--connect", sm_ep)
+        t0 = time.monotonic()
+        while src.alive and time.monotonic() - t0 < cfg.episode_s + 10:
+            time.sleep(0.25)
+        stack.stop(src)
+        stack.stop(sm)
+        out.append(DemoEpisode(seed, False, time.monotonic() - t0))
+    return out

@@ -1,0 +1,43 @@
+"""Record scripted demonstrations to MCAP through the real stack (MuJoCo gateway, Rust smoother,
+recorder, scripted demonstrator as loopback processes):
+`tether demos --task pick_cube --episodes 20 --out runs/demos`."""
+
+from __future__ import annotations
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--task", required=True, action="append",
+                   help="sim task (pick_cube, pick_red_cube, ..., transfer_cube); repeatable")
+    p.add_argument("--episodes", type=int, required=True, help="episodes per task")
+    p.add_argument("--out", required=True, metavar="DIR", help="directory for the MCAP files")
+    p.add_argument("--pattern", default="pick", choices=["pick", "sinusoid"],
+                   help="scripted source: the pick demonstrator, or the sinusoid (smoke data)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the first episode (then +1)")
+    p.add_argument("--episode-timeout", type=float, default=20.0, metavar="S",
+                   help="give an episode up after S seconds (sinusoid: its length)")
+    p.add_argument("--no-cameras", action="store_true", help="no frames (not trainable)")
+
+
+def run(args) -> int:
+    import json
+    import logging
+    from pathlib import Path
+
+    from tether_training.demos import DemoConfig, record_demos
+
+    log = logging.getLogger("tether.training.demos")
+    summary = []
+    for task in args.task:
+        try:
+            cfg = DemoConfig(task=task, episodes=args.episodes, out=Path(args.out),
+                             pattern=args.pattern, seed=args.seed,
+                             episode_s=args.episode_timeout, cameras=not args.no_cameras)
+            path, eps = record_demos(cfg)
+        except (ValueError, FileNotFoundError, RuntimeError) as e:
+            log.error("%s: %s", task, e)
+            return 1
+        ok = sum(e.success for e in eps)
+        print(f"{task}: {len(eps)} episodes, {ok} successful -> {path}")
+        summary.append({"task": task, "file": str(path), "episodes": len(eps), "successes": ok})
+    print(json.dumps({"demos": summary}))
+    return 0

@@ -1,0 +1,46 @@
+"""Closed-loop evaluation of a checkpoint through the distributed stack (gateway, smoother
+`--source policy`, VLM encoder, action expert; optional link emulator): success rate with a 95 %
+Wilson interval per task and wording (recorded instruction, seen and held-out paraphrases) and
+time to success. Prints a table; the last line is one JSON object.
+`tether eval --checkpoint runs/policy --task pick_cube --episodes 10`."""
+
+from __future__ import annotations
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--checkpoint", required=True, metavar="DIR", help="policy checkpoint")
+    p.add_argument("--task", required=True, action="append", help="sim task; repeatable")
+    p.add_argument("--episodes", type=int, default=5, help="episodes per task and wording kind")
+    p.add_argument("--seed", type=int, default=1000, help="seed of the first episode (then +1)")
+    p.add_argument("--timeout", type=float, default=30.0, metavar="S", help="episode timeout")
+    p.add_argument("--wordings", default="original,seen,held_out",
+                   help="comma list of original, seen, held_out")
+    p.add_argument("--link", default="", metavar="PROFILE",
+                   help="put the link emulator (wifi-good, wifi-busy) between smoother and policy")
+    p.add_argument("--method", default="rtc_identity",
+                   choices=["sync", "naive", "hard", "rtc_vjp", "rtc_identity"])
+    p.add_argument("--model", default="tiny", help="policy model id (key placeholder)")
+    p.add_argument("--log-dir", default="runs/eval-logs", help="per-process logs")
+
+
+def run(args) -> int:
+    import json
+    import logging
+    from pathlib import Path
+
+    from tether_training.evaluate import EvalConfig, evaluate, format_table
+
+    try:
+        cfg = EvalConfig(checkpoint=Path(args.checkpoint), tasks=tuple(args.task),
+                         episodes=args.episodes, seed=args.seed, timeout_s=args.timeout,
+                         kinds=tuple(k.strip() for k in args.wordings.split(",") if k.strip()),
+                         link_profile=args.link, method=args.method, model_id=args.model,
+                         log_dir=Path(args.log_dir))
+        cells = evaluate(cfg)
+    except (ValueError, FileNotFoundError, RuntimeError) as e:
+        logging.getLogger("tether.training.eval").error("%s", e)
+        return 1
+    print(format_table(cells))
+    print(json.dumps({"checkpoint": args.checkpoint, "results": [c.summary() for c in cells],
+                      "episodes": [vars(r) for c in cells for r in c.results]}))
+    return 0

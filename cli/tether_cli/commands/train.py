@@ -1,0 +1,50 @@
+"""Train the tiny policy (VLM encoder + action expert) on recorded MCAP episodes:
+`tether train --episodes 'runs/demos/*.mcap' --out runs/policy --steps 2000 --seed 0`.
+Writes a checkpoint (config.json, vlm/expert.safetensors, stats.json), loss.png and train.json."""
+
+from __future__ import annotations
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--episodes", required=True, action="append", metavar="GLOB",
+                   help="MCAP recordings (glob, quote it; repeatable)")
+    p.add_argument("--out", required=True, metavar="DIR", help="checkpoint directory to write")
+    p.add_argument("--steps", type=int, default=1000, help="optimiser steps (default 1000)")
+    p.add_argument("--seed", type=int, default=0, help="seed of init, data order, noise, augmentation")
+    p.add_argument("--init", default="tiny", metavar="CHECKPOINT",
+                   help="policy preset (tiny) or checkpoint directory to start from")
+    p.add_argument("--batch", type=int, default=8, help="samples per step (default 8)")
+    p.add_argument("--lr", type=float, default=3e-4, help="peak AdamW learning rate")
+    p.add_argument("--warmup-steps", type=int, default=50)
+    p.add_argument("--k-repeat", type=int, default=8, help="noise/time draws per VLM forward")
+    p.add_argument("--stride", type=int, default=3, help="observation every N policy steps")
+    p.add_argument("--checkpoint-every", type=int, default=0, metavar="N",
+                   help="also save DIR/step-N every N steps (0: only at the end)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run(args) -> int:
+    import json
+    import logging
+    import sys
+
+    from tether_training.dataset import DatasetError
+    from tether_training.train import TrainConfig, TrainError, train
+
+    try:
+        cfg = TrainConfig(episodes=tuple(args.episodes), out=args.out, steps=args.steps,
+                          seed=args.seed, init=args.init, batch=args.batch, lr=args.lr,
+                          warmup_steps=args.warmup_steps, k_repeat=args.k_repeat,
+                          stride=args.stride, checkpoint_every=args.checkpoint_every,
+                          progress=not args.no_progress)
+        tr = train(cfg)
+    except (TrainError, DatasetError) as e:
+        logging.getLogger("tether.training").error("%s", e)
+        return 2
+    s = tr.summary()
+    s.pop("losses")
+    s.pop("config")
+    print(f"checkpoint {args.out}: {s['steps_done']} steps, loss {s['loss_first']:.4f} -> "
+          f"{s['loss_last']:.4f}, {s['step_s_median']:.2f} s/step (median)")
+    print(json.dumps({"out": args.out, **s}), file=sys.stdout)
+    return 0

@@ -1,0 +1,206 @@
+"""Training pipeline on a short real recording (MuJoCo UR5e gateway + Rust smoother + scripted
+sinusoid source + MCAP recorder as loopback processes, via `tether_training.demos`): dataset
+shapes and masks, a few training steps lower the loss on a fixed batch, the checkpoint loads
+and is served by the real policy processes, training is reproducible from the seed; the
+paraphrase split never leaks held-out wordings into training; Wilson interval math.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import random
+import re
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tether_training.evaluate import wilson_interval
+from tether_training.paraphrase import (
+    Paraphraser, held_out_wordings, held_out_words, training_wordings,
+)
+
+SMOOTHER = Path(os.environ.get("CARGO_TARGET_DIR", "/root/.cache/tether/cargo-target")) / \
+    "release" / "tether-smoother"
+INSTRUCTIONS = [f"pick up the {c} cube and place it in the grey bin" for c in ("red", "green", "blue")]
+
+
+# -- paraphrases and statistics (no processes) ----------------------------------------------
+def _words(text: str) -> set[str]:
+    return set(re.findall(r"[a-z]+", text.lower()))
+
+
+def test_held_out_wordings_never_appear_in_training() -> None:
+    held = held_out_words()
+    assert {"lift", "get", "scarlet", "emerald", "azure", "brick", "box", "kindly"} <= held
+    for ins in INSTRUCTIONS:
+        train, test = training_wordings(ins), held_out_wordings(ins)
+        assert len(train) > 50 and len(test) > 50
+        assert not set(train) & set(test)
+        for w in train:
+            assert not _words(w) & held, f"training wording {w!r} uses held-out words"
+        for w in test:
+            assert _words(w) & held, f"held-out wording {w!r} has no held-out word"
+        para = Paraphraser(seed=3)
+        drawn = {para(ins) for _ in range(3000)}
+        assert drawn <= set(train) and len(drawn) > 0.8 * len(train)
+    assert training_wordings("transfer the red cube to the green square") == \
+        ["transfer the red cube to the green square"]
+
+
+def test_wilson_interval() -> None:
+    # Reference values (z = 1.96), worked by hand from (p + z^2/2n +- z sqrt(p(1-p)/n + z^2/4n^2))
+    # / (1 + z^2/n).
+    lo, hi = wilson_interval(0, 10)
+    assert lo == 0.0 and hi == pytest.approx(0.27753, abs=1e-4)
+    lo, hi = wilson_interval(5, 10)
+    assert (lo, hi) == (pytest.approx(0.23659, abs=1e-4), pytest.approx(0.76341, abs=1e-4))
+    lo, hi = wilson_interval(10, 10)
+    assert lo == pytest.approx(0.72247, abs=1e-4) and hi == 1.0
+    lo, hi = wilson_interval(81, 100)
+    assert (lo, hi) == (pytest.approx(0.72221, abs=1e-4), pytest.approx(0.87485, abs=1e-4))
+    assert wilson_interval(0, 0) == (0.0, 1.0)
+    with pytest.raises(ValueError):
+        wilson_interval(3, 2)
+
+
+# -- on a real recording --------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory) -> Path:
+    if not SMOOTHER.exists():
+        pytest.skip(f"{SMOOTHER} not built")
+    from tether_training.demos import DemoConfig, record_demos
+
+    out = tmp_path_factory.mktemp("demos")
+    path, eps = record_demos(DemoConfig(task="pick_red_cube", episodes=1, out=out,
+                                        pattern="sinusoid", episode_s=5.0, seed=4))
+    assert path.exists() and len(eps) == 1
+    return path
+
+
+@pytest.fixture(scope="module")
+def dataset(recording):
+    from tether_training.dataset import DatasetConfig, EpisodeDataset
+
+    return EpisodeDataset(str(recording), DatasetConfig(chunk_len=32, image_size=160, stride=4))
+
+
+def test_dataset_shapes_and_masks(dataset) -> None:
+    from tether_expert.model.packing import GRIPPER_DIMS
+
+    assert len(dataset.episodes) == 1 and len(dataset) > 15
+    first, last = dataset[0], dataset[len(dataset) - 1]
+    for s in (first, last):
+        assert s.images.shape == (2, 160, 160, 3) and s.images.dtype == np.uint8
+        assert s.cameras == ("front", "wrist")
+        assert s.state.shape == (80,) and s.actions.shape == (32, 80)
+        # UR5e: 6 joints + gripper in joint mode; the state also has ee position + 6D rotation.
+        assert np.flatnonzero(s.action_mask).tolist() == [0, 1, 2, 3, 4, 5, GRIPPER_DIMS[0]]
+        assert s.state_mask.sum() == 16
+        assert np.all(s.actions[:, ~s.action_mask] == 0) and np.all(s.state[~s.state_mask] == 0)
+        assert s.camera_poses.shape == (2, 4, 4) and s.reference_poses.shape == (1, 4, 4)
+        assert s.ee_types == (1,) and s.blocks == (0,) and s.calibrated
+        v = s.step_valid
+        assert v[0] and not np.any(v[np.argmin(v):]) if not v.all() else True  # monotone
+        p = s.prompt
+        assert (p.embodiment, p.fps, p.camera_view_direction) == ("robot_ur5e", 30, "opposite side")
+        assert p.instruction == "pick up the red cube and place it in the grey bin"
+        assert 100 < p.speed < 400          # ~5-8 s at 30 Hz, the renderer bins it
+        # The first commanded action is near the observed joints (the arm tracks its setpoints).
+        assert np.abs(s.actions[0, :6] - s.state[:6]).max() < 0.1
+    assert first.step_valid.all()
+    assert not last.step_valid.all() and last.step_valid[:4].all(), "chunk runs past the end"
+    steps = [dataset[i].step for i in range(3)]
+    assert steps == [0, 4, 8]
+
+
+def _small_cfg(recording, out, **kw):
+    from tether_training.train import TrainConfig
+
+    base = dict(episodes=(str(recording),), out=str(out), steps=8, seed=5, batch=4, k_repeat=4,
+                lr=2e-3, warmup_steps=1, stride=4, progress=False)
+    return TrainConfig(**{**base, **kw})
+
+
+def test_training_reproducible_from_seed(recording, tmp_path) -> None:
+    from tether_training.train import Trainer
+
+    runs = []
+    for i in range(2):
+        tr = Trainer(_small_cfg(recording, tmp_path / f"r{i}", steps=3, batch=2, k_repeat=2))
+        runs.append([tr.step() for _ in range(3)])
+    assert runs[0] == runs[1], runs
+    other = Trainer(_small_cfg(recording, tmp_path / "r2", steps=3, batch=2, k_repeat=2, seed=6))
+    assert [other.step() for _ in range(3)] != runs[0]
+
+
+def test_training_lowers_loss_and_checkpoint_serves(recording, tmp_path) -> None:
+    from tether_expert.checkpoint import load_checkpoint
+    from tether_training.train import Trainer
+
+    cfg = _small_cfg(recording, tmp_path / "ck")
+    tr = Trainer(cfg)
+    fixed = tr.make_batch(list(range(0, len(tr.ds), max(1, len(tr.ds) // 4)))[:4], train=False)
+    before = tr.fixed_loss(fixed)
+    for _ in range(cfg.steps):
+        tr.step()
+    after = tr.fixed_loss(fixed)
+    print(f"fixed-batch loss {before:.4f} -> {after:.4f}; step {np.median(tr.step_s):.2f} s")
+    assert after < 0.9 * before, (before, after, tr.losses)
+    out = tr.save()
+    assert (out / "loss.png").stat().st_size > 1000
+    pol = load_checkpoint(out, expert=True, vlm=True)
+    assert pol.cfg.embodiments == ("robot_ur5e",)
+    s = pol.stats["robot_ur5e"]
+    assert np.all(s.q99 > s.q01) and not np.all(s.q01 == -1)
+    for k, v in tr.expert.state_dict().items():
+        assert np.array_equal(v.numpy(), pol.expert.state_dict()[k].numpy()), k
+    _serve_one_request(out, recording)
+
+
+def _serve_one_request(ck: Path, recording: Path) -> None:
+    from tether_bus import Bus, TransportConfig, open_session
+    from tether_recorder.reader import open_episodes
+    from tether_schemas.tensors import from_tensor
+    from tether_schemas.v1.policy_pb2 import ActionChunk, InferenceRequest
+    from tether_schemas.v1.robot_pb2 import Image, ImageEncoding
+    from tether_training.procs import Stack, loopback
+
+    ep = [e for e in open_episodes(recording, decode_images=False) if e.description][-1]
+    desc = ep.description
+    req = InferenceRequest(embodiment=desc, step=0, timeout_ms=20000)
+    req.observation.state.position.extend(ep.joint_position[len(ep.joint_position) // 2].tolist())
+    for c in desc.cameras:
+        jpeg = ep.cameras[c.name].jpeg[0]
+        req.observation.images.append(Image(camera=c.name, encoding=ImageEncoding.IMAGE_ENCODING_JPEG,
+                                            width=224, height=224, data=jpeg))
+    req.prompt.embodiment, req.prompt.instruction, req.prompt.fps = desc.platform, ep.instruction, 30
+    vlm_ep, pol_ep = loopback(), loopback()
+    with Stack(ck / "logs") as stack:
+        env = {"HF_HUB_OFFLINE": "1"}
+        vlm = stack.python("vlm", "tether_vlm", "--model", "tiny", "--checkpoint", str(ck),
+                           "--listen", vlm_ep, env=env)
+        stack.need(vlm, "ready", 60)
+        exp = stack.python("expert", "tether_expert", "--model", "tiny", "--checkpoint", str(ck),
+                           "--vlm-model", "tiny", "--connect", vlm_ep, "--listen", pol_ep, env=env)
+        stack.need(exp, "ready", 60)
+        session = open_session(TransportConfig(mode="peer", connect=(pol_ep,)))
+        bus = Bus(session, name="test")
+        try:
+            reply, last = None, None
+            for _ in range(20):   # a fresh queryable's route may need a moment
+                try:
+                    reply = bus.query("infer", req, ActionChunk, timeout_s=30.0, model="tiny")
+                    break
+                except Exception as e:  # QueryTimeout while routes settle
+                    last = e
+                    time.sleep(0.3)
+            assert reply is not None, last
+        finally:
+            bus.close()
+            session.close()
+    wp = from_tensor(reply.waypoints)
+    assert wp.shape == (32, len(desc.joints)) and np.isfinite(wp).all()
+    assert from_tensor(reply.canonical).shape == (32, 80)
