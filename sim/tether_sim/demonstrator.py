@@ -19,6 +19,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Protocol
 
+import mujoco
 import numpy as np
 from tether_schemas import EmbodimentDescription, EpisodeStatus
 
@@ -59,6 +60,20 @@ def objects(status: EpisodeStatus) -> dict[str, Obj]:
     return out
 
 
+def slerp_rot(R0: np.ndarray, R1: np.ndarray, s: float) -> np.ndarray:
+    """Rotation a fraction s of the way from R0 to R1 (about the fixed axis of R1 R0^T)."""
+    q0, q1 = np.zeros(4), np.zeros(4)
+    mujoco.mju_mat2Quat(q0, R0.ravel())
+    mujoco.mju_mat2Quat(q1, R1.ravel())
+    if q0 @ q1 < 0:
+        q1 = -q1
+    ang = math.acos(min(1.0, float(q0 @ q1)))
+    q = q1 if ang < 1e-9 else (math.sin((1 - s) * ang) * q0 + math.sin(s * ang) * q1) / math.sin(ang)
+    out = np.zeros(9)
+    mujoco.mju_quat2Mat(out, q / np.linalg.norm(q))
+    return out.reshape(3, 3)
+
+
 def min_jerk(n: int) -> np.ndarray:
     """s(t) on n samples of (0, 1]: zero velocity and acceleration at both ends."""
     t = np.arange(1, n + 1) / n
@@ -79,6 +94,7 @@ class Segment:
     grip: dict[int, float] = field(default_factory=dict)
     joints: np.ndarray | None = None
     gate: tuple[int, ...] = ()
+    free: bool = False                # joint-space path to the IK solution of the target
 
 
 @dataclass
@@ -93,7 +109,8 @@ class Planner:
     joint speed would exceed `speed_fraction` of the limits."""
 
     def __init__(self, desc: EmbodimentDescription, kin: Kinematics,
-                 speed_fraction: float = 0.5) -> None:
+                 speed_fraction: float = 0.5, rot0: dict[int, np.ndarray] | None = None
+                 ) -> None:
         self.desc, self.kin = desc, kin
         self.dt = 1.0 / desc.policy_rate_hz
         self.vmax = speed_fraction * np.array([j.max_velocity for j in desc.joints])
@@ -103,8 +120,8 @@ class Planner:
         hi = np.array([j.max_position for j in desc.joints])
         margin = 1e-5 * np.maximum(hi - lo, 1.0)
         self.lo, self.hi = lo + margin, hi - margin
-        # R_ee(yaw) = Rz(yaw) @ R0: each arm's TCP orientation at home, yaw measured from it.
-        self.rot0 = {i: kin.fk(i, kin.scene.home)[1] for i in kin.arms}
+        # R_ee(yaw) = Rz(yaw) @ R0: each arm's grasp orientation (default: as at home).
+        self.rot0 = rot0 or {i: kin.fk(i, kin.scene.home)[1] for i in kin.arms}
 
     def tcp(self, arm: int, q: np.ndarray) -> tuple[np.ndarray, float]:
         """TCP position and yaw about the base z axis relative to the home orientation."""
@@ -132,23 +149,31 @@ class Planner:
         return Plan(np.array(wps), gates, names)
 
     def _sample(self, q0: np.ndarray, seg: Segment, dur: float) -> list[np.ndarray]:
-        start = {i: self.tcp(i, q0) for i in seg.ee}
+        start = {i: self.kin.fk(i, q0) for i in seg.ee}
         dist = max((float(np.linalg.norm(p - start[i][0])) for i, (p, _) in seg.ee.items()),
                    default=0.0)
         # Min-jerk peaks at 1.875x the mean speed: the mean is what `speed` bounds.
         dur = max(dur, dist / seg.speed * (dur / seg.duration_s))
         s = min_jerk(max(2, math.ceil(dur / self.dt)))
         rows: list[np.ndarray] = []
+        if seg.free:
+            # In free space the straight joint path is safe and avoids IK through awkward
+            # intermediate orientations (a reorientation from home to top-down).
+            goal = q0.copy()
+            for i, (pos, yaw) in seg.ee.items():
+                goal = self.kin.ik(i, pos, rot_z(yaw) @ self.rot0[i], goal, iters=1000)
+            for i, g in seg.grip.items():
+                goal[self.kin.arms[i].gripper] = g
+            return [q0 + si * (goal - q0) for si in s]
         if seg.joints is not None:
             return [q0 + si * (seg.joints - q0) for si in s]
         grip0 = {i: q0[self.kin.arms[i].gripper] for i in seg.grip}
         q = q0.copy()
         for si in s:
             for i, (pos, yaw) in seg.ee.items():
-                p0, y0 = start[i]
-                p = p0 + si * (pos - p0)
-                y = y0 + si * (yaw - y0)
-                q = self.kin.ik(i, p, rot_z(y) @ self.rot0[i], q)
+                p0, r0 = start[i]
+                rot = slerp_rot(r0, rot_z(yaw) @ self.rot0[i], float(si))
+                q = self.kin.ik(i, p0 + si * (pos - p0), rot, q)
             for i, g in seg.grip.items():
                 q[self.kin.arms[i].gripper] = grip0[i] + si * (g - grip0[i])
             rows.append(q.copy())
@@ -163,13 +188,14 @@ def grasp_yaw(cube_yaw: float) -> float:
 
 def pick_place_segments(cube: Obj, target: Obj, rng: np.random.Generator, *, arm: int,
                         open_grip: float, closed_grip: float, home: np.ndarray,
-                        lift: float = 0.15) -> list[Segment]:
+                        lift: float = 0.15, grasp_dz: float = 0.0) -> list[Segment]:
     """Approach above the cube, descend, close, lift, carry above the target, lower, open,
     retreat, return home. Seeded variety: approach height, speed, grasp offsets, drop point."""
     speed = rng.uniform(0.15, 0.3)                 # m/s, free Cartesian moves
     slow = 0.5 * speed                             # near the cube and the target
     approach = rng.uniform(0.06, 0.12)             # m above the grasp point
-    grasp = cube.pos + np.array([*rng.uniform(-0.004, 0.004, 2), rng.uniform(-0.004, 0.006)])
+    grasp = cube.pos + np.array([*rng.uniform(-0.004, 0.004, 2),
+                                 grasp_dz + rng.uniform(-0.004, 0.006)])
     yaw = grasp_yaw(cube.yaw) + rng.uniform(-0.08, 0.08)
     room = target.half[:2] - cube.half[:2] - 0.015
     drop_xy = target.pos[:2] + rng.uniform(-1, 1, 2) * np.maximum(room, 0.0)
@@ -179,7 +205,8 @@ def pick_place_segments(cube: Obj, target: Obj, rng: np.random.Generator, *, arm
     carry_z = max(lift, drop[2] + 0.1)
     lifted = np.array([*grasp[:2], carry_z])
     return [
-        Segment("approach", 1.0, speed, ee={arm: (grasp + (0, 0, approach), yaw)}),
+        Segment("approach", 1.5, speed, ee={arm: (grasp + (0, 0, approach), yaw)},
+                grip={arm: open_grip}, free=True),
         Segment("descend", 0.8, slow, ee={arm: (grasp, yaw)}),
         Segment("close", 1.6, grip={arm: closed_grip}, gate=(arm,)),
         Segment("lift", 0.8, slow, ee={arm: (lifted, yaw)}),
@@ -192,15 +219,12 @@ def pick_place_segments(cube: Obj, target: Obj, rng: np.random.Generator, *, arm
 
 
 def plan_recovery(desc: EmbodimentDescription, kin: Kinematics, q: np.ndarray) -> Plan:
-    """After a failed grasp: open every gripper, rise 10 cm, go home (so that the next reset,
-    which teleports the robot home, does not make the commanded arm jump)."""
-    planner = Planner(desc, kin)
-    tcp = {i: planner.tcp(i, q) for i in kin.arms}
-    segs = [Segment("open", 0.8, grip={i: desc.joints[a.gripper].max_position
+    """After a failed grasp: open every gripper, go home in joint space (so that the next
+    reset, which teleports the robot home, does not make the commanded arm jump)."""
+    segs = [Segment("open", 1.6, grip={i: desc.joints[a.gripper].max_position
                                        for i, a in kin.arms.items()}),
-            Segment("rise", 0.8, 0.1, ee={i: (p + (0, 0, 0.1), y) for i, (p, y) in tcp.items()}),
-            Segment("home", 2.0, joints=kin.scene.home)]
-    return planner.build(q, segs)
+            Segment("home", 3.0, joints=kin.scene.home)]
+    return Planner(desc, kin).build(q, segs)
 
 
 def plan_ur5e_pick(desc: EmbodimentDescription, kin: Kinematics, status: EpisodeStatus,
@@ -220,7 +244,41 @@ def plan_ur5e_pick(desc: EmbodimentDescription, kin: Kinematics, status: Episode
     return Planner(desc, kin).build(q_start, segs)
 
 
-PLANNERS = {("robot_ur5e", "pick"): plan_ur5e_pick}
+def rot_y(a: float) -> np.ndarray:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+ALOHA_HANDOFF = (0.0, 0.5)    # m, table midline: both arms reach it top-down
+
+
+def plan_aloha_transfer(desc: EmbodimentDescription, kin: Kinematics, status: EpisodeStatus,
+                        q_start: np.ndarray, rng: np.random.Generator) -> Plan:
+    """ALOHA `transfer_cube` as a hand-off on the table: the right arm picks the cube and sets
+    it down on the midline (the target zone is beyond its top-down reach), the left arm picks
+    it there and places it in the target zone. Both grasp top-down (gripper x axis down)."""
+    objs = objects(status)
+    if "red_cube" not in objs or "target_zone" not in objs:
+        raise DemoError(f"transfer_cube needs red_cube and target_zone, got {sorted(objs)}")
+    left, right = 0, 1
+    # gripper_link x points along the arm; the right arm faces -x (its base is turned by pi).
+    rot0 = {left: rot_y(math.pi / 2), right: rot_z(math.pi) @ rot_y(math.pi / 2)}
+    cube = objs["red_cube"]
+    handoff = Obj("handoff", np.array([*ALOHA_HANDOFF, 0.0]), 0.0,
+                  np.array([cube.half[0] + 0.02, cube.half[1] + 0.02, 0.0]))
+    # Set down on the midline the cube's faces are square to the base (its grasp yaw -> 0).
+    placed = Obj("red_cube", np.array([*ALOHA_HANDOFF, cube.pos[2]]), 0.0, cube.half)
+    kw = dict(home=kin.scene.home, grasp_dz=0.008, lift=0.12)
+    segs = []
+    for arm, obj, target in ((right, cube, handoff), (left, placed, objs["target_zone"])):
+        g = desc.joints[kin.arms[arm].gripper]
+        segs += pick_place_segments(obj, target, rng, arm=arm, open_grip=g.max_position,
+                                    closed_grip=g.min_position, **kw)
+    return Planner(desc, kin, rot0=rot0).build(q_start, segs)
+
+
+PLANNERS = {("robot_ur5e", "pick"): plan_ur5e_pick,
+            ("robot_aloha", "pick"): plan_aloha_transfer}
 
 
 # -- execution -----------------------------------------------------------------------------
@@ -274,7 +332,7 @@ class GraspCheck:
 
     def update(self, q: float, v: float, now: float) -> str:
         """'held', 'empty' (closed on nothing) or 'wait'."""
-        if abs(v) > 0.003 or q > self.max_pos:
+        if abs(v) > 0.01 or q > self.max_pos:
             self._since = None
             return "wait"
         self._since = self._since if self._since is not None else now
@@ -301,13 +359,14 @@ def execute(plan: Plan, sink: ChunkSink, desc: EmbodimentDescription, kin: Kinem
         if ex.at_gate(k):
             gate_t = gate_t or time.monotonic()
             q, v = sink.joint_state()
-            results = []
+            results, grips = [], []
             for arm in ex.gates[0][1]:
                 gi = kin.arms[arm].gripper
                 lim = desc.joints[gi]
                 c = checks.setdefault(arm, GraspCheck(lim.min_position + 0.004,
                                                       lim.max_position - 0.004))
                 results.append(c.update(float(q[gi]), float(v[gi]), time.monotonic()))
+                grips.append((round(float(q[gi]), 4), round(float(v[gi]), 4)))
             if all(r == "held" for r in results):
                 log.info("grasp held after %.2f s at gate %d", time.monotonic() - gate_t,
                          ex.gates[0][0])
@@ -315,7 +374,7 @@ def execute(plan: Plan, sink: ChunkSink, desc: EmbodimentDescription, kin: Kinem
                 checks.clear()
                 gate_t = None
             elif "empty" in results or time.monotonic() - gate_t > grasp_timeout_s:
-                log.warning("grasp failed (%s) at step %d", results, k)
+                log.warning("grasp failed (%s, gripper q, v %s) at step %d", results, grips, k)
                 return "empty", plan.waypoints[ex.ceiling]
         sink.publish(k, ex.waypoints(k, horizon), dt)
         if ex.done(k):

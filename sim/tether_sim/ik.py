@@ -20,6 +20,8 @@ from tether_sim.gateway import build_scene
 # fingertips that a grasp centres on the object. UR5e: robosuite's grip site of the Panda hand.
 TCP = {
     "robot_ur5e": {0: ("gripper0_eef", "gripper0_grip_site")},
+    # ALOHA: the ViperX fingers span x = 0.064 .. 0.154 m in gripper_link; 0.13 grasps a 4 cm
+    # cube with the fingertips' lower half, tips 2.4 cm below the TCP.
     "robot_aloha": {0: ("vx300s_left/gripper_link", (0.13, 0.0, 0.0)),
                     1: ("vx300s_right/gripper_link", (0.13, 0.0, 0.0))},
 }
@@ -84,7 +86,7 @@ class Kinematics:
         return self._tcp(arm)
 
     def ik(self, arm_index: int, pos: np.ndarray, rot: np.ndarray, q_init: np.ndarray, *,
-           iters: int = 100, damping: float = 0.02, tol_pos: float = 5e-4,
+           iters: int = 300, damping: float = 0.02, tol_pos: float = 5e-4,
            tol_rot: float = 5e-3) -> np.ndarray:
         """Native q (a copy of q_init with this arm's joints solved) whose TCP reaches
         (pos, rot). Warm start from q_init keeps consecutive solutions on one branch."""
