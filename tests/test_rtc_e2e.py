@@ -1,0 +1,164 @@
+"""Real-Time Chunking across a real process boundary: the MuJoCo ALOHA gateway, tether-smoother
+(`--source policy --method rtc_identity`, soft mask), the tiny VLM encoder and the action
+expert as separate processes over loopback Zenoh, with the link emulator between the smoother
+and the expert adding 80 ms +- 10 ms each way (>= 150 ms round trip). Gossip and multicast are
+off in every session, so the smoother's queries can only reach the expert through the link.
+
+Runs until >= 20 chunk switches and checks RTC.md's failure modes where they would show:
+no limit violation (the smoother's own count and finite differences of the setpoints), no
+stall (never HOLDING after the first chunk, the policy clock and ~500 Hz commands keep going),
+no backward step (each chunk executes from index t - k = steps actually elapsed, setpoints
+follow the chunk by absolute step and not from its start), and a measured delay that covers
+the injected one. The rig is bench/rtc.py's (`./tether bench rtc` uses the same one).
+
+Needs the release binary ($CARGO_TARGET_DIR/release/tether-smoother; `cargo build --release`).
+"""
+
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+import pytest
+from conftest import REPO
+
+sys.path.insert(0, str(REPO / "bench"))
+import rtc  # noqa: E402  (bench/rtc.py: the multi-process rig and its trace analysis)
+
+from tether_schemas import SmootherState  # noqa: E402
+
+pytestmark = pytest.mark.skipif(not rtc.SMOOTHER.exists(), reason=f"{rtc.SMOOTHER} not built")
+
+RTT_MS = 160.0            # injected round trip: 80 ms each way
+JITTER_FRAC = 0.125       # +- 10 ms each way
+S = 10                    # execution horizon
+MIN_SWITCHES = 20
+MAX_RECORD_S = 45.0       # bounded even when inference is slow on a loaded machine
+CONTROL_DT = 1.0 / rtc.CONTROL_RATE_HZ
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    log_dir = tmp_path_factory.mktemp("rtc-e2e")
+    with rtc.rig(log_dir) as r:
+        def enough(trace) -> bool:
+            return len(rtc.switches(trace, False, S)) >= MIN_SWITCHES + 1
+        trace = r.run_config("rtc_identity", RTT_MS, MAX_RECORD_S, s=S, d_init=5,
+                             jitter_frac=JITTER_FRAC, tag="e2e", until=enough)
+        yield dict(trace=trace, desc=r.desc, log_dir=log_dir,
+                   switches=rtc.switches(trace, False, S))
+
+
+def _logs(run) -> str:
+    return f"(logs in {run['log_dir']})"
+
+
+def test_enough_switches_over_the_link(run) -> None:
+    sw, trace = run["switches"], run["trace"]
+    assert len(sw) >= MIN_SWITCHES, f"only {len(sw)} switches {_logs(run)}"
+    # The traffic crossed the emulator (no direct route learnt by gossip): the requests
+    # carry three JPEG views each, the link must have carried all of them.
+    up = trace.link["up"]
+    assert trace.link["connections"] >= 1 and up["bytes"] > 50_000 * len(sw), trace.link
+    assert up["delay_ms_p50"] >= 0.9 * RTT_MS / 2, trace.link
+    assert trace.link["down"]["delay_ms_p50"] >= 0.9 * RTT_MS / 2, trace.link
+
+
+def test_no_limit_violation(run) -> None:
+    trace, desc = run["trace"], run["desc"]
+    assert all(st.limit_violations == 0 for st in trace.statuses), trace.statuses[-1]
+    assert all(st.chunks_rejected == 0 for st in trace.statuses), trace.statuses[-1].last_error
+    ticks, q = rtc.command_array(trace)
+    lo = np.array([j.min_position for j in desc.joints])
+    hi = np.array([j.max_position for j in desc.joints])
+    vmax = np.array([j.max_velocity for j in desc.joints])
+    amax = np.array([j.max_acceleration for j in desc.joints])
+    assert np.all(q >= lo - 1e-9) and np.all(q <= hi + 1e-9), "setpoint outside position limits"
+    consecutive = np.diff(ticks) == 1
+    v = np.diff(q, axis=0) / CONTROL_DT
+    assert np.all(np.abs(v[consecutive]) <= vmax * (1 + 1e-6) + 1e-9), \
+        f"velocity {np.abs(v[consecutive]).max(axis=0)} > {vmax}"
+    both = consecutive[1:] & consecutive[:-1]
+    a = np.diff(v, axis=0) / CONTROL_DT
+    assert np.all(np.abs(a[both]) <= amax * (1 + 1e-6) + 1e-6), \
+        f"acceleration {np.abs(a[both]).max(axis=0)} > {amax}"
+    assert consecutive.mean() > 0.9, "most setpoints arrived, in order"
+
+
+def test_no_stall(run) -> None:
+    trace = run["trace"]
+    states = [st.state for st in trace.statuses]
+    assert states and all(s == SmootherState.SMOOTHER_STATE_RUNNING for s in states), \
+        f"left RUNNING after the first chunk: {sorted(set(states))} {_logs(run)}"
+    steps = np.array([st.policy_step for st in trace.statuses])
+    assert np.all(np.diff(steps) > 0), "policy_step keeps increasing"
+    # Commands keep flowing at the control rate, measured on this side (receive times).
+    ticks, _ = rtc.command_array(trace)
+    recv = np.array(sorted(c[2] for c in trace.commands))
+    rate = (len(recv) - 1) / (recv[-1] - recv[0])
+    assert rate > 450, f"commands arrive at {rate:.0f} Hz"
+    assert np.diff(recv).max() < 0.25, f"a {np.diff(recv).max() * 1e3:.0f} ms gap in commands"
+    assert (ticks[-1] - ticks[0]) / (recv[-1] - recv[0]) > 450, "the smoother's tick keeps up"
+    assert trace.statuses[-1].loop.rate_hz > 450, trace.statuses[-1].loop
+
+
+def test_switches_execute_from_elapsed_steps(run) -> None:
+    """t - k of every switch = the steps the smoother's clock actually advanced between the
+    request and the arrival; chunk steps and executed steps only move forward."""
+    sw, trace = run["switches"], run["trace"]
+    ks = [x.k for x in sw]
+    assert all(b > a for a, b in zip(ks, ks[1:])), f"chunk steps not increasing: {ks}"
+    for x in sw:
+        # The switch step k + (t - k) lies between the status before and the one that first
+        # showed the chunk executing (statuses come every 3 policy steps).
+        assert x.prev_status_t < x.t <= x.status_t, (x.k, x.delay, x.prev_status_t, x.status_t)
+        assert x.delay >= 0 and x.t - x.k == x.delay
+    for st in trace.statuses:
+        assert st.chunk_step + st.chunk_index == st.policy_step, st
+    # The executed step index (where in which chunk) is strictly increasing across switches:
+    # the new chunk starts at a later absolute step than the old one had reached.
+    starts = [x.t for x in sw]
+    assert all(b > a for a, b in zip(starts, starts[1:])), starts
+
+
+def _reference(chunk: rtc.ChunkRec, idx: np.ndarray) -> np.ndarray:
+    wp = chunk.waypoints
+    i = np.clip(idx, 0, wp.shape[0] - 1)
+    return np.stack([np.interp(i, np.arange(wp.shape[0]), wp[:, j])
+                     for j in range(wp.shape[1])], 1)
+
+
+def test_setpoints_follow_chunks_by_absolute_step(run) -> None:
+    """From the commanded trajectory: after each switch the setpoints follow the new chunk at
+    index tau - k (absolute alignment). A smoother that restarted the chunk at its first
+    action (the arm "returning a few steps back") would follow index tau - t instead."""
+    sw, trace, desc = run["switches"], run["trace"], run["desc"]
+    ticks, q = rtc.command_array(trace)
+    tau = ticks * CONTROL_DT * desc.policy_rate_hz   # policy time of each setpoint
+    err_abs, err_back, n = 0.0, 0.0, 0
+    for a, b in zip(sw[:-1], sw[1:]):
+        # settle one step after the switch; stop at the next one
+        m = (tau >= a.t + 1) & (tau < b.t)
+        if m.sum() < 10 or a.delay < 2:
+            continue
+        ref = _reference(a.chunk, tau[m] - a.k)
+        back = _reference(a.chunk, tau[m] - a.t)
+        err_abs += np.abs(q[m] - ref).mean() * m.sum()
+        err_back += np.abs(q[m] - back).mean() * m.sum()
+        n += m.sum()
+    assert n > 1000, "enough setpoints between switches"
+    err_abs, err_back = err_abs / n, err_back / n
+    print(f"setpoints vs chunk at tau - k: {err_abs:.4f} rad, at tau - t: {err_back:.4f} rad")
+    assert err_abs < 0.02, f"setpoints do not follow the chunks by step: {err_abs:.4f} rad"
+    assert err_abs < 0.5 * err_back, (err_abs, err_back)
+
+
+def test_measured_delay_covers_the_injected_one(run) -> None:
+    trace, desc = run["trace"], run["desc"]
+    delays = rtc.delay_samples(trace)
+    injected_steps = RTT_MS / 1e3 * desc.policy_rate_hz
+    assert len(delays) >= MIN_SWITCHES
+    assert min(delays) >= int(injected_steps), (delays, injected_steps)
+    assert np.median(delays) >= injected_steps, (delays, injected_steps)
+    est = [st.delay_estimate_steps for st in trace.statuses]
+    assert min(est) >= int(injected_steps), est
