@@ -52,7 +52,8 @@ def run_demo(launch, embodiment: str, task: str, seed: int) -> dict:
         while source.alive() and time.monotonic() - t0 < EPISODE_TIMEOUT_S:
             time.sleep(0.2)
         elapsed = time.monotonic() - t0
-        assert not source.alive(), f"no result in {EPISODE_TIMEOUT_S} s: {source.log_text()[-3000:]}"
+        assert not source.alive(), \
+            f"no result in {EPISODE_TIMEOUT_S} s: {source.log_text()[-3000:]}"
         assert source.proc.returncode == 0, source.log_text()[-3000:]
         lines = _json_lines(source.log_text())
         status = bus.query("episode_status", None, EpisodeStatus, timeout_s=5.0, robot=ROBOT)

@@ -68,7 +68,10 @@ def slerp_rot(R0: np.ndarray, R1: np.ndarray, s: float) -> np.ndarray:
     if q0 @ q1 < 0:
         q1 = -q1
     ang = math.acos(min(1.0, float(q0 @ q1)))
-    q = q1 if ang < 1e-9 else (math.sin((1 - s) * ang) * q0 + math.sin(s * ang) * q1) / math.sin(ang)
+    if ang < 1e-9:
+        q = q1
+    else:
+        q = (math.sin((1 - s) * ang) * q0 + math.sin(s * ang) * q1) / math.sin(ang)
     out = np.zeros(9)
     mujoco.mju_quat2Mat(out, q / np.linalg.norm(q))
     return out.reshape(3, 3)

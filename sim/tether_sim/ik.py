@@ -111,5 +111,5 @@ class Kinematics:
             # A bounded step keeps the linearisation honest far from the solution.
             dq *= min(1.0, 0.3 / max(np.abs(dq).max(), 1e-12))
             qa = np.clip(qa + dq, lo, hi)
-        raise IkError(f"arm {arm_index}: IK did not converge to {np.round(pos, 3)} "
-                      f"(error {np.linalg.norm(e_pos) * 1e3:.1f} mm, {np.linalg.norm(e_rot):.3f} rad)")
+        raise IkError(f"arm {arm_index}: IK did not converge to {np.round(pos, 3)} (error "
+                      f"{np.linalg.norm(e_pos) * 1e3:.1f} mm, {np.linalg.norm(e_rot):.3f} rad)")

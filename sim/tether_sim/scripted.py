@@ -39,7 +39,8 @@ PATTERNS = ("sinusoid", "pick")
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(prog="python -m tether_sim.scripted", description=__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(prog="python -m tether_sim.scripted",
+                                description=__doc__.split("\n")[0])
     p.add_argument("--robot-id", required=True)
     p.add_argument("--pattern", choices=PATTERNS, default="sinusoid")
     p.add_argument("--duration", type=float, default=None, metavar="S",
