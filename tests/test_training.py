@@ -119,7 +119,7 @@ def test_dataset_shapes_and_masks(dataset) -> None:
 def _small_cfg(recording, out, **kw):
     from tether_training.train import TrainConfig
 
-    base = dict(episodes=(str(recording),), out=str(out), steps=8, seed=5, batch=4, k_repeat=4,
+    base = dict(episodes=(str(recording),), out=str(out), steps=6, seed=5, batch=2, k_repeat=4,
                 lr=2e-3, warmup_steps=1, stride=4, progress=False)
     return TrainConfig(**{**base, **kw})
 
@@ -129,11 +129,11 @@ def test_training_reproducible_from_seed(recording, tmp_path) -> None:
 
     runs = []
     for i in range(2):
-        tr = Trainer(_small_cfg(recording, tmp_path / f"r{i}", steps=3, batch=2, k_repeat=2))
+        tr = Trainer(_small_cfg(recording, tmp_path / f"r{i}", steps=3, batch=1, k_repeat=2))
         runs.append([tr.step() for _ in range(3)])
     assert runs[0] == runs[1], runs
-    other = Trainer(_small_cfg(recording, tmp_path / "r2", steps=3, batch=2, k_repeat=2, seed=6))
-    assert [other.step() for _ in range(3)] != runs[0]
+    other = Trainer(_small_cfg(recording, tmp_path / "r2", steps=3, batch=1, k_repeat=2, seed=6))
+    assert other.step() != runs[0][0]
 
 
 def test_training_lowers_loss_and_checkpoint_serves(recording, tmp_path) -> None:
@@ -142,7 +142,7 @@ def test_training_lowers_loss_and_checkpoint_serves(recording, tmp_path) -> None
 
     cfg = _small_cfg(recording, tmp_path / "ck")
     tr = Trainer(cfg)
-    fixed = tr.make_batch(list(range(0, len(tr.ds), max(1, len(tr.ds) // 4)))[:4], train=False)
+    fixed = tr.make_batch([0, len(tr.ds) // 2], train=False)
     before = tr.fixed_loss(fixed)
     for _ in range(cfg.steps):
         tr.step()

@@ -167,7 +167,8 @@ def _episode(stack: Stack, bus, sm_bin: Path, cfg: EvalConfig, task: str, kind: 
     st = bus.query("episode_reset", ResetRequest(seed=seed, task=task), EpisodeStatus,
                    timeout_s=10.0, robot=rid)
     wording = pick_wording(st.instruction, kind, rng)
-    sm = stack.start("smoother", [
+    # One log per episode: the smoother's log is the record of what the policy did.
+    sm = stack.start(f"smoother-{task}-{kind}-{seed}", [
         str(sm_bin), "--robot-id", rid, "--source", "policy", "--model", cfg.model_id,
         "--method", cfg.method, "--execution-horizon", "10", "--d-init", "3",
         "--policy-timeout-ms", "2000", "--instruction", wording, "--connect", sim_ep,
