@@ -13,6 +13,7 @@ import threading
 import time
 import uuid
 from collections import Counter
+from concurrent.futures import ThreadPoolExecutor
 from typing import Callable, Generic, TypeVar
 
 import zenoh
@@ -98,6 +99,7 @@ class Bus:
         self.session_id = uuid.uuid4().hex[:16]
         self.rejected: Counter[str] = Counter()  # key expr -> rejected payloads
         self._handles: list = []
+        self._pools: list[ThreadPoolExecutor] = []
 
     # -- helpers -------------------------------------------------------------------------
     def stamp(self, msg: Message, seq: int | None = None) -> None:
@@ -152,11 +154,16 @@ class Bus:
 
     # -- query / queryable ---------------------------------------------------------------
     def queryable(self, name_or_key: str, req_cls: type[M], reply_cls: type[R],
-                  handler: Callable[[M], R], *, allow_empty: bool = False, **placeholders: str):
+                  handler: Callable[[M], R], *, allow_empty: bool = False, workers: int = 1,
+                  **placeholders: str):
         """Serve `handler(request) -> reply`. Bad requests get a tether.v1.Error reply.
 
         A handler may raise `ReplyError(code, message)` to answer with a specific error.
         `allow_empty`: an empty untagged payload is taken as a default request (describe).
+        Handlers run on `workers` threads of their own, never on Zenoh's receive thread: a
+        handler that itself queries another service (the expert asking the VLM encoder) would
+        otherwise block the very link its reply must come back on when both share one
+        transport (client mode through a router).
         """
         key, _ = self._resolve(name_or_key, placeholders)
         reply_enc = encoding_of(reply_cls)
@@ -168,7 +175,22 @@ class Bus:
             self.stamp(err)
             query.reply_err(err.SerializeToString(), encoding=err_enc)
 
+        pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix=f"q-{key}")
+        self._pools.append(pool)
+
         def on_query(query: zenoh.Query) -> None:
+            try:
+                pool.submit(serve, query)
+            except RuntimeError:  # pool shut down: the bus is closing
+                query.drop()
+
+        def serve(query: zenoh.Query) -> None:
+            try:
+                serve_one(query)
+            finally:
+                query.drop()  # sends the final reply marker now, not at garbage collection
+
+        def serve_one(query: zenoh.Query) -> None:
             payload = query.payload.to_bytes() if query.payload is not None else b""
             try:
                 if allow_empty and not payload and query.encoding is None:
@@ -215,7 +237,15 @@ class Bus:
                 return decode_payload(str(s.key_expr), s.encoding, s.payload.to_bytes(),
                                       reply_cls)
             e = reply.err
-            err = decode_payload(key, e.encoding, e.payload.to_bytes(), Error)
+            try:
+                err = decode_payload(key, e.encoding, e.payload.to_bytes(), Error)
+            except PayloadError:
+                # Not from a tether queryable: Zenoh itself answers (e.g. a router's query
+                # timeout) with a plain text error.
+                text = e.payload.to_bytes().decode("utf-8", "replace")[:200]
+                raise QueryTimeout(key, timeout_s) if "timeout" in text.lower() else \
+                    RemoteError(key, Error(code=ErrorCode.ERROR_CODE_UNAVAILABLE,
+                                           message=f"zenoh: {text}"))
             raise RemoteError(key, err)
         raise QueryTimeout(key, timeout_s)
 
@@ -226,6 +256,8 @@ class Bus:
         return tok
 
     def close(self) -> None:
+        for pool in self._pools:
+            pool.shutdown(wait=False, cancel_futures=True)
         for h in reversed(self._handles):
             try:
                 h.undeclare()

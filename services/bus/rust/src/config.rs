@@ -23,10 +23,13 @@ pub struct TransportArgs {
 impl TransportArgs {
     pub fn to_zenoh(&self) -> Result<zenoh::Config, BusError> {
         let bad = |m: String| BusError::Config(m);
+        // An empty TETHER_ZENOH_LISTEN/CONNECT (as launchers write for "none") means no endpoint.
+        let nonempty = |v: &[String]| v.iter().filter(|e| !e.trim().is_empty()).cloned().collect::<Vec<_>>();
+        let (connect, listen) = (nonempty(&self.connect), nonempty(&self.listen));
         if !matches!(self.mode.as_str(), "peer" | "client" | "router") {
             return Err(bad(format!("--mode must be peer, client or router, not {:?}", self.mode)));
         }
-        for ep in self.connect.iter().chain(&self.listen) {
+        for ep in connect.iter().chain(&listen) {
             if !ep.contains('/') {
                 return Err(bad(format!("endpoint {ep:?} is not '<proto>/<addr>:<port>'")));
             }
@@ -51,11 +54,11 @@ impl TransportArgs {
         ins(&mut conf, "scouting/multicast/enabled", "false".into())?;
         ins(&mut conf, "mode", format!("{:?}", self.mode))?;
         let list = |v: &[String]| serde_json::to_string(v).expect("strings serialize");
-        if !self.connect.is_empty() {
-            ins(&mut conf, "connect/endpoints", list(&self.connect))?;
+        if !connect.is_empty() {
+            ins(&mut conf, "connect/endpoints", list(&connect))?;
         }
-        if !self.listen.is_empty() {
-            ins(&mut conf, "listen/endpoints", list(&self.listen))?;
+        if !listen.is_empty() {
+            ins(&mut conf, "listen/endpoints", list(&listen))?;
         } else if self.mode != "router" {
             ins(&mut conf, "listen/endpoints", "[]".into())?;
         }

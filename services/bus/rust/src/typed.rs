@@ -160,7 +160,26 @@ impl Bus {
             Ok(reply) => match reply.result() {
                 Ok(s) => decode_payload::<R>(s.key_expr().as_str(), Some(s.encoding()), &s.payload().to_bytes()),
                 Err(e) => {
-                    let err: v1::Error = decode_payload(key, Some(e.encoding()), &e.payload().to_bytes())?;
+                    let bytes = e.payload().to_bytes();
+                    let err: v1::Error = match decode_payload(key, Some(e.encoding()), &bytes) {
+                        Ok(err) => err,
+                        // Not from a tether queryable: Zenoh itself answers (e.g. a router's
+                        // query timeout) with a plain text error.
+                        Err(_) => {
+                            let text = String::from_utf8_lossy(&bytes).chars().take(200).collect::<String>();
+                            if text.to_lowercase().contains("timeout") {
+                                return Err(BusError::Timeout {
+                                    key_expr: key.to_string(),
+                                    timeout_ms: timeout.as_millis() as u64,
+                                });
+                            }
+                            v1::Error {
+                                code: v1::ErrorCode::Unavailable as i32,
+                                message: format!("zenoh: {text}"),
+                                ..Default::default()
+                            }
+                        }
+                    };
                     Err(BusError::Remote {
                         key_expr: key.to_string(),
                         code: v1::ErrorCode::try_from(err.code)
