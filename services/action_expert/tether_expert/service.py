@@ -73,6 +73,7 @@ class PolicyService:
         `vlm_wait_s`: a front door that cannot reach its encoder is not ready, but requests
         still get a clear UNAVAILABLE error rather than silence)."""
         self._bus = bus
+        log.info("warm-up: %.0f ms", self.warm_up())
         bus.queryable("infer", InferenceRequest, ActionChunk, self.handle, model=self.cfg.model_id)
         deadline = time.monotonic() + vlm_wait_s
         while not self.vlm_visible():
@@ -85,6 +86,31 @@ class PolicyService:
         bus.liveliness_token("action_expert")
         log.info("action_expert %s ready (H=%d, %d steps, VLM %s)", self.cfg.model_id,
                  self.policy.cfg.chunk_len, self.num_steps, self.cfg.vlm_model)
+
+    def warm_up(self, rounds: int = 2) -> float:
+        """First sampling passes are several times slower (allocator, kernel selection); run
+        them before announcing readiness, with and without RTC guidance."""
+        d = self.policy.cfg.vlm.hidden
+        mask = np.zeros(CANONICAL_DIM, bool)
+        mask[0:17] = mask[29:46] = True
+        eye = np.stack([np.eye(4)] * 3)
+        inp = PolicyInputs(state=np.where(mask, 0.1, 0.0), mask=mask, ee_types=(2, 3),
+                           calibrated=True, visual_tokens=np.zeros((75, d), np.float32),
+                           visual_camera_index=np.repeat(np.arange(3, dtype=np.int32), 25),
+                           visual_patch_coords=np.full((75, 2), 0.5, np.float32),
+                           language_tokens=np.zeros((8, d), np.float32), camera_poses=eye,
+                           reference_poses=eye[:2])
+        h = self.policy.cfg.chunk_len
+        t0 = time.perf_counter()
+        with self._lock:
+            for _ in range(rounds):
+                prev = sample(self.policy.expert, inp, NormStats.identity(), seed=0,
+                              num_steps=self.num_steps)
+                rtc = RtcConfig(prefix=prev[4:], prefix_start_step=4, delay_steps=3,
+                                execution_horizon=h // 2)
+                sample(self.policy.expert, inp, NormStats.identity(), seed=1,
+                       num_steps=self.num_steps, chunk_step=4, rtc=rtc)
+        return (time.perf_counter() - t0) * 1e3
 
     def vlm_visible(self) -> bool:
         try:

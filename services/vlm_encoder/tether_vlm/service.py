@@ -80,8 +80,20 @@ class VlmService:
         reply.header.robot_id = req.header.robot_id
         return reply
 
+    def warm_up(self, views: int = 3, rounds: int = 2) -> float:
+        """Run the first forward passes before announcing readiness (they are several times
+        slower: allocator and kernel selection), so that "ready" means "answers at speed"."""
+        n = self.encoder.cfg.image_size
+        black = [np.zeros((n, n, 3), np.uint8)] * views
+        t0 = time.perf_counter()
+        with self._lock:
+            for _ in range(rounds):
+                self.encoder.encode(black, Prompt(instruction="warm up"), [])
+        return (time.perf_counter() - t0) * 1e3
+
     def start(self, bus: Bus) -> None:
         self._bus = bus
+        log.info("warm-up: %.0f ms", self.warm_up())
         bus.queryable("encode", VlmEncodeRequest, VlmFeatures, self.handle, model=self.model_id)
         bus.liveliness_token("vlm_encoder")
         log.info("vlm_encoder %s ready (D_vlm=%d, %d tokens/view)", self.model_id,
