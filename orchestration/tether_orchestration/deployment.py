@@ -21,7 +21,8 @@ from pydantic import (
 from tether_orchestration.errors import DeploymentError
 
 # Known service kinds: the launcher knows their command and liveliness service name.
-KINDS = ("gateway", "smoother", "scripted", "vlm_encoder", "action_expert", "router", "link")
+KINDS = ("gateway", "smoother", "scripted", "vlm_encoder", "action_expert", "router", "link",
+         "recorder")
 
 
 class _Strict(BaseModel):
@@ -91,6 +92,9 @@ class ZenohSettings(_Strict):
     tls: Tls | None = None
     auth: UsrPwd | None = None
     access_control: AccessControl | None = None
+    # Gossip lets peers and routers learn each other's locators and connect directly; turn it
+    # off where traffic must take a given path (e.g. through a link emulator).
+    gossip: bool = True
 
     @field_validator("listen", "connect")
     @classmethod

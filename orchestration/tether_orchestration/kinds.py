@@ -25,6 +25,7 @@ def kind_command(kind: str) -> list[str]:
         "action_expert": [_PY, "-m", "tether_expert"],
         "router": [_PY, "-m", "tether_orchestration.router"],
         "link": [_PY, "-m", "tether_orchestration.linkemu"],
+        "recorder": [_PY, "-m", "tether_recorder"],
     }[kind]
 
 

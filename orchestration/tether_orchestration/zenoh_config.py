@@ -1,7 +1,7 @@
 """Zenoh JSON5 configs from deployment settings (keys as in zenoh-config 1.10.2).
 
 Keys written (checked against zenoh-config 1.10.2 `src/lib.rs`, whose structs deny unknown
-fields): `mode`, `listen/endpoints`, `connect/endpoints`, `scouting/multicast/enabled`,
+fields): `mode`, `listen/endpoints`, `connect/endpoints`, `scouting/multicast/enabled`, `scouting/gossip/enabled`,
 `transport/link/tls/{root_ca_certificate, listen_private_key, listen_certificate, enable_mtls,
 connect_private_key, connect_certificate, verify_name_on_connect}`,
 `transport/auth/usrpwd/{user, password, dictionary_file}`, and `access_control/{enabled,
@@ -26,7 +26,7 @@ def build(z: ZenohSettings, resolve: Callable[[str], str] = str) -> dict:
         "mode": z.mode,
         "listen": {"endpoints": list(z.listen)},
         "connect": {"endpoints": list(z.connect)},
-        "scouting": {"multicast": {"enabled": False}},
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": z.gossip}},
     }
     if z.tls is not None:
         t = z.tls

@@ -1,21 +1,44 @@
-"""The main demo. Until the policy services and the launcher land, it runs the bus smoke
-demo: a Rust process publishes typed JointState messages that this Python process decodes,
-and a Python queryable answers a Rust query, over loopback Zenoh.
+"""The main demo: the whole system on this machine, split like a robot host and a GPU server.
+
+Runs orchestration/deployments/demo.yaml through the launcher: the MuJoCo ALOHA gateway, the
+Rust smoother with asynchronous Real-Time Chunking, the recorder, and (behind a simulated WiFi
+link) the VLM encoder and the action expert with the tiny policy. Drives a few seeded
+episodes, then prints a summary and, as the last line, one JSON object. The recording (MCAP)
+and a Rerun file (.rrd) are written under --out.
 """
 
 from __future__ import annotations
 
 import json
+import os
+import signal
 import socket
 import subprocess
+import sys
 import threading
 import time
+from pathlib import Path
 
-from tether_cli.paths import rust_bin
+from tether_cli.paths import ROOT
+
+SHIPPED_CHECKPOINT = ROOT / "checkpoints" / "tiny"
 
 
 def add_arguments(p) -> None:
-    p.add_argument("--count", type=int, default=20, help="messages to publish (default 20)")
+    p.add_argument("--episodes", type=int, default=3, help="episodes to run (default 3)")
+    p.add_argument("--seconds", type=float, default=20.0,
+                   help="time limit of one episode in s (default 20)")
+    p.add_argument("--embodiment", choices=["aloha", "ur5e"], default="aloha")
+    p.add_argument("--link", default="wifi-good",
+                   help="simulated WiFi profile: none, wifi-good, wifi-busy (default wifi-good)")
+    p.add_argument("--method", default="rtc_identity",
+                   choices=["sync", "naive", "hard", "rtc_vjp", "rtc_identity"])
+    p.add_argument("--checkpoint", type=Path, default=None,
+                   help=f"policy checkpoint (default: {SHIPPED_CHECKPOINT.relative_to(ROOT)} "
+                        "if present, else a freshly initialized untrained one)")
+    p.add_argument("--out", type=Path, default=None,
+                   help="output directory (default runs/demo/<time>)")
+    p.add_argument("--no-view", action="store_true", help="skip writing the Rerun .rrd file")
 
 
 def _free_port() -> int:
@@ -24,41 +47,172 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+def _checkpoint(args, out: Path) -> tuple[Path, bool]:
+    if args.checkpoint:
+        return args.checkpoint.resolve(), (args.checkpoint / "stats.json").exists()
+    if (SHIPPED_CHECKPOINT / "config.json").exists():
+        return SHIPPED_CHECKPOINT, True
+    ck = out / "checkpoint-untrained"
+    subprocess.run([sys.executable, "-m", "tether_expert.checkpoint", "--init", "tiny", "--out",
+                    str(ck), "--seed", "0"], check=True, cwd=ROOT, capture_output=True)
+    return ck, False
+
+
+def _pct(xs: list[float], q: float) -> float | None:
+    if not xs:
+        return None
+    xs = sorted(xs)
+    return round(xs[min(len(xs) - 1, int(round(q / 100 * (len(xs) - 1))))], 2)
+
+
+class _Watch:
+    """Robot-side observer: smoother status, request copies and accepted chunks."""
+
+    def __init__(self, bus, robot: str) -> None:
+        from tether_schemas import ActionChunk, InferenceRequest, SmootherStatus
+
+        self.lock = threading.Lock()
+        self.status = None
+        self.sent: dict[int, int] = {}        # request step -> stamp (robot clock)
+        self.latency_ms: list[float] = []
+        self.chunks = 0
+        bus.subscribe("status", SmootherStatus, self._on_status, robot=robot)
+        bus.subscribe("request", InferenceRequest, self._on_request, robot=robot)
+        bus.subscribe("chunk", ActionChunk, self._on_chunk, robot=robot)
+
+    def _on_status(self, m) -> None:
+        with self.lock:
+            self.status = m
+
+    def _on_request(self, m) -> None:
+        with self.lock:
+            self.sent[m.step] = m.header.stamp_ns
+
+    def _on_chunk(self, m) -> None:
+        with self.lock:
+            self.chunks += 1
+            t0 = self.sent.pop(m.step, None)
+            if t0 is not None:
+                self.latency_ms.append((m.header.stamp_ns - t0) / 1e6)
+
+
 def run(args) -> int:
-    from tether_bus import Bus, TransportConfig, open_session
-    from tether_schemas import EmbodimentDescription, JointState
+    from tether_bus import Bus, QueryTimeout, TransportConfig, open_session
+    from tether_orchestration import load
+    from tether_orchestration.supervisor import Supervisor
+    from tether_schemas import EpisodeStatus, ResetRequest, SmootherState
 
-    port = _free_port()
-    ep = f"tcp/127.0.0.1:{port}"
-    bus = Bus(open_session(TransportConfig(listen=(ep,))), name="demo")
-    got: list[JointState] = []
-    lock = threading.Lock()
-
-    def on_state(m: JointState) -> None:
-        with lock:
-            got.append(m)
-
-    bus.subscribe("state", JointState, on_state, robot="demo0")
-    bus.queryable("describe", EmbodimentDescription, EmbodimentDescription,
-                  lambda _req: EmbodimentDescription(platform="demo"), allow_empty=True,
-                  robot="demo0")
-    probe = str(rust_bin("tether-bus-probe"))
-    t0 = time.monotonic()
-    pub = subprocess.run([probe, "--connect", ep, "--robot", "demo0", "publish", "--count",
-                          str(args.count), "--period-ms", "5"], capture_output=True, text=True,
-                         timeout=30)
-    desc = subprocess.run([probe, "--connect", ep, "--robot", "demo0", "describe"],
-                          capture_output=True, text=True, timeout=30)
-    time.sleep(0.2)
-    reply = json.loads(desc.stdout.strip().splitlines()[-1]) if desc.stdout.strip() else {}
-    with lock:
-        n = len(got)
-    print(f"Rust -> Python JointState: {n}/{args.count} received")
-    print(f"Rust query -> Python describe: platform={reply.get('platform')!r}")
-    bus.close()
-    bus.session.close()
-    ok = n == args.count and reply.get("platform") == "demo" and pub.returncode == 0
-    print(json.dumps({"demo": "bus-smoke", "received": n, "published": args.count,
-                      "describe_ok": reply.get("platform") == "demo",
-                      "seconds": round(time.monotonic() - t0, 2), "ok": ok}))
+    out = (args.out or ROOT / "runs" / "demo" / time.strftime("%Y%m%d-%H%M%S")).resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    ck, trained = _checkpoint(args, out)
+    ports = {k: str(_free_port()) for k in ("ROBOT", "LINK", "GPU")}
+    env = {f"TETHER_DEMO_{k}_PORT": v for k, v in ports.items()}
+    env.update(TETHER_DEMO_OUT=str(out), TETHER_CHECKPOINT=str(ck), TETHER_DEMO_LINK=args.link,
+               TETHER_DEMO_METHOD=args.method, TETHER_DEMO_EMBODIMENT=args.embodiment)
+    os.environ.update(env)
+    dep = load(ROOT / "orchestration" / "deployments" / "demo.yaml")
+    log_path = out / "launcher.log"
+    sup = Supervisor(dep, "local", None, out / "launcher", colour=False,
+                     out=open(log_path, "w", buffering=1))
+    print(f"tether demo: {args.embodiment} sim + {args.method} smoother | link {args.link} | "
+          f"tiny policy ({'trained' if trained else 'UNTRAINED: random motions'}: {ck})")
+    print(f"  logs: {log_path}")
+    result: dict = {}
+    thread = threading.Thread(target=lambda: result.setdefault("rc", sup.run()), daemon=True)
+    prev = signal.signal(signal.SIGINT, lambda *_: sup.stopping.set())
+    signal.signal(signal.SIGTERM, lambda *_: sup.stopping.set())
+    thread.start()
+    bus = None
+    episodes: list[dict] = []
+    try:
+        shown: set[str] = set()
+        deadline = time.monotonic() + 300
+        while not all(p.state == "ready" for p in sup.procs.values()):
+            for n, p in sup.procs.items():
+                if p.state == "ready" and n not in shown:
+                    shown.add(n)
+                    print(f"  ready: {n}", flush=True)
+            if sup.stopping.is_set() or not thread.is_alive() or time.monotonic() > deadline:
+                raise RuntimeError(f"the deployment did not come up; see {log_path}")
+            time.sleep(0.2)
+        print("  all services ready", flush=True)
+        bus = Bus(open_session(TransportConfig(mode="client",
+                                               connect=(f"tcp/127.0.0.1:{ports['ROBOT']}",),
+                                               extra={"scouting/gossip/enabled": False})),
+                  name="demo")
+        watch = _Watch(bus, "demo0")
+        for ep in range(args.episodes):
+            if sup.stopping.is_set():
+                break
+            st = bus.query("episode_reset", ResetRequest(seed=ep), EpisodeStatus, timeout_s=10,
+                           robot="demo0")
+            t0, success = time.monotonic(), False
+            while time.monotonic() - t0 < args.seconds and not sup.stopping.is_set():
+                time.sleep(0.5)
+                try:
+                    now = bus.query("episode_status", ResetRequest(), EpisodeStatus,
+                                    timeout_s=2, robot="demo0")
+                except QueryTimeout:
+                    continue
+                if now.success:
+                    success = True
+                    break
+            dt = time.monotonic() - t0
+            with watch.lock:
+                s = watch.status
+                state = SmootherState.Name(s.state) if s else "none"
+            episodes.append({"seed": ep, "task": st.task, "instruction": st.instruction,
+                             "success": success, "seconds": round(dt, 1)})
+            print(f"  episode {ep + 1}/{args.episodes} ({st.task}, seed {ep}): "
+                  f"{'SUCCESS' if success else 'no success'} after {dt:.1f} s; "
+                  f"smoother {state}, {watch.chunks} chunks so far", flush=True)
+    except Exception as e:  # report and still stop everything in order
+        print(f"tether demo: {e}", file=sys.stderr)
+        result["error"] = str(e)
+    finally:
+        sup.stopping.set()
+        thread.join(timeout=60)
+        signal.signal(signal.SIGINT, prev)
+        if bus is not None:
+            bus.close()
+            bus.session.close()
+    mcap = out / "demo.mcap"
+    rrd = out / "demo.rrd"
+    if mcap.exists() and not args.no_view:
+        subprocess.run([sys.executable, "-m", "tether_cli", "view", str(mcap), "--save",
+                        str(rrd)], cwd=ROOT, capture_output=True, timeout=300)
+    status = watch.status if "watch" in locals() else None
+    lat = watch.latency_ms if "watch" in locals() else []
+    n_ok = sum(e["success"] for e in episodes)
+    summary = {
+        "episodes": len(episodes),
+        "success_rate": round(n_ok / len(episodes), 3) if episodes else None,
+        "trained_policy": trained,
+        "chunks": watch.chunks if "watch" in locals() else 0,
+        "e2e_latency_ms_p50": _pct(lat, 50), "e2e_latency_ms_p99": _pct(lat, 99),
+        "delay_estimate_steps": round(status.delay_estimate_steps, 2) if status else None,
+        "limit_violations": status.limit_violations if status else None,
+        "stale_chunks": status.stale_chunks if status else None,
+        "chunks_rejected": status.chunks_rejected if status else None,
+        "method": args.method, "link": args.link,
+        "recording": str(mcap) if mcap.exists() else None,
+        "visualization": str(rrd) if rrd.exists() else None,
+        "logs": str(log_path),
+    }
+    print(f"\n{'episode':<8}{'task':<16}{'result':<12}{'seconds':>8}")
+    for e in episodes:
+        print(f"{e['seed']:<8}{e['task']:<16}{'success' if e['success'] else '-':<12}"
+              f"{e['seconds']:>8}")
+    print(f"chunks {summary['chunks']}, robot-side request->chunk latency p50 "
+          f"{summary['e2e_latency_ms_p50']} ms / p99 {summary['e2e_latency_ms_p99']} ms, "
+          f"limit violations {summary['limit_violations']}, stale chunks "
+          f"{summary['stale_chunks']}")
+    if not trained:
+        print("note: no trained checkpoint yet, so success is not expected; the system is "
+              "real, the policy is untrained")
+    if summary["recording"]:
+        print(f"recording: {summary['recording']}  (tether view {summary['recording']})")
+    print(json.dumps(summary))
+    ok = ("error" not in result and len(episodes) == args.episodes
+          and summary["chunks"] > 0 and summary["limit_violations"] == 0)
     return 0 if ok else 1
