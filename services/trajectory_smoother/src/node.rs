@@ -100,10 +100,12 @@ fn spawn_worker(
         for spec in requests {
             let mut req = build_request(&spec, &cfg, &desc, &latest);
             let timeout = Duration::from_millis(cfg.policy_timeout_ms as u64);
-            let r = bus.query::<v1::InferenceRequest, v1::ActionChunk>(&key, Some(&mut req), timeout);
+            // The copy goes out first so that its stamp is the send time: recorders and the
+            // demo measure request -> chunk latency on the robot's own clock from it.
             if let Err(e) = copy.put(&mut req) {
                 tracing::debug!("request copy not published: {e}");
             }
+            let r = bus.query::<v1::InferenceRequest, v1::ActionChunk>(&key, Some(&mut req), timeout);
             let ev = match r {
                 Ok(chunk) => Event::Chunk { msg: Box::new(chunk), sent_step: Some(spec.step) },
                 Err(e) => Event::Failed { sent_step: spec.step, error: e.to_string() },
