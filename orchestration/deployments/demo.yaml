@@ -50,6 +50,7 @@ services:
     zenoh: { connect: [tcp/127.0.0.1:${TETHER_DEMO_GPU_PORT:-7453}] }
     depends_on: [router_gpu]
     ready: { liveliness: vlm_encoder, timeout_s: 180 }
+    restart: { policy: on-failure, max_restarts: 3, backoff_s: 0.5 }
   action_expert:
     kind: action_expert
     host: local
@@ -58,6 +59,7 @@ services:
     zenoh: { connect: [tcp/127.0.0.1:${TETHER_DEMO_GPU_PORT:-7453}] }
     depends_on: [vlm_encoder]
     ready: { liveliness: action_expert, timeout_s: 180 }
+    restart: { policy: on-failure, max_restarts: 3, backoff_s: 0.5 }
   gateway:
     kind: gateway
     host: local

@@ -99,7 +99,7 @@ class _Watch:
 def run(args) -> int:
     from tether_bus import Bus, QueryTimeout, TransportConfig, open_session
     from tether_orchestration import load
-    from tether_orchestration.supervisor import Supervisor
+    from tether_orchestration.background import BackgroundLaunch
     from tether_schemas import EpisodeStatus, ResetRequest, SmootherState
 
     out = (args.out or ROOT / "runs" / "demo" / time.strftime("%Y%m%d-%H%M%S")).resolve()
@@ -112,29 +112,18 @@ def run(args) -> int:
     os.environ.update(env)
     dep = load(ROOT / "orchestration" / "deployments" / "demo.yaml")
     log_path = out / "launcher.log"
-    sup = Supervisor(dep, "local", None, out / "launcher", colour=False,
-                     out=open(log_path, "w", buffering=1))
+    launch = BackgroundLaunch(dep, "local", out / "launcher", out=open(log_path, "w", buffering=1))
     print(f"tether demo: {args.embodiment} sim + {args.method} smoother | link {args.link} | "
           f"tiny policy ({'trained' if trained else 'UNTRAINED: random motions'}: {ck})")
     print(f"  logs: {log_path}")
     result: dict = {}
-    thread = threading.Thread(target=lambda: result.setdefault("rc", sup.run()), daemon=True)
-    prev = signal.signal(signal.SIGINT, lambda *_: sup.stopping.set())
-    signal.signal(signal.SIGTERM, lambda *_: sup.stopping.set())
-    thread.start()
+    prev = signal.signal(signal.SIGINT, lambda *_: launch.sup.stopping.set())
+    signal.signal(signal.SIGTERM, lambda *_: launch.sup.stopping.set())
     bus = None
     episodes: list[dict] = []
+    sup = launch.sup
     try:
-        shown: set[str] = set()
-        deadline = time.monotonic() + 300
-        while not all(p.state == "ready" for p in sup.procs.values()):
-            for n, p in sup.procs.items():
-                if p.state == "ready" and n not in shown:
-                    shown.add(n)
-                    print(f"  ready: {n}", flush=True)
-            if sup.stopping.is_set() or not thread.is_alive() or time.monotonic() > deadline:
-                raise RuntimeError(f"the deployment did not come up; see {log_path}")
-            time.sleep(0.2)
+        launch.start(timeout_s=300, on_ready=lambda n: print(f"  ready: {n}", flush=True))
         print("  all services ready", flush=True)
         bus = Bus(open_session(TransportConfig(mode="client",
                                                connect=(f"tcp/127.0.0.1:{ports['ROBOT']}",),
@@ -170,8 +159,7 @@ def run(args) -> int:
         print(f"tether demo: {e}", file=sys.stderr)
         result["error"] = str(e)
     finally:
-        sup.stopping.set()
-        thread.join(timeout=60)
+        launch.stop()
         signal.signal(signal.SIGINT, prev)
         if bus is not None:
             bus.close()
