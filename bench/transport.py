@@ -5,8 +5,12 @@ action expert's front door). The server has two queryables:
   proto  the typed path: `Bus.queryable` checks the schema tag, parses the InferenceRequest,
          decodes it fully (3 JPEG views -> uint8 arrays, joint state, RTC prefix tensor) and
          answers an ActionChunk (canonical 50x80 f32, mask, waypoints 50x16 f64, timings);
-  raw    the floor: the same byte sizes as opaque bytes, echoed back without parsing.
-Blocks of both kinds alternate so that load from other processes on this shared host hits
+  raw_jpeg  the same byte sizes as raw length-prefixed frames; the server decodes the same 3
+         JPEGs and answers raw bytes of the reply's size: the same work without protobuf or
+         the typed Bus. `ratio_p50` = proto / raw_jpeg is what tether's transport costs;
+  raw    the floor: the same byte sizes echoed back without parsing (reported as well);
+  proto_nojpeg  the typed path with the JPEG decode skipped.
+Blocks of every kind alternate so that load from other processes on this shared host hits
 both alike. Prints a table and, as the last line, one JSON object; writes result.json and a
 latency histogram PNG to --out.
 """
@@ -33,6 +37,7 @@ SIZE = 224
 MODEL = "bench"   # the catalogue's `infer` key (and its QoS) with model=bench
 MODEL_NOJPEG = "bench-nojpeg"   # same, but the server leaves the JPEG bytes undecoded
 RAW_KEY = "tether/bench/raw/echo"
+RAW_JPEG_KEY = "tether/bench/raw/jpeg"   # raw framing, but the server decodes the JPEGs too
 INSTRUCTION = "pick up the red cube and place it in the blue bowl on the left"
 
 
@@ -199,13 +204,25 @@ def serve(listen: str, no_shm: bool) -> int:
         reply_size["n"] = int(query.payload.to_bytes())
         query.reply("tether/bench/raw/size", b"ok")
 
+    def on_raw_jpeg(query) -> None:
+        # Same server work as the typed path (3 JPEG decodes), raw length-prefixed framing.
+        data = query.payload.to_bytes() if query.payload else b""
+        n, off = int.from_bytes(data[:8], "little"), 8
+        for _ in CAMERAS:
+            ln = int.from_bytes(data[off:off + 4], "little")
+            decode_jpeg(data[off + 4:off + 4 + ln])
+            off += 4 + ln
+        query.reply(RAW_JPEG_KEY, n.to_bytes(8, "little") + bytes(max(0, reply_size["n"] - 8)))
+
     raw_q = session.declare_queryable(RAW_KEY, on_raw)
+    raw_jpeg_q = session.declare_queryable(RAW_JPEG_KEY, on_raw_jpeg)
     size_q = session.declare_queryable("tether/bench/raw/size", on_size)
     print("READY", flush=True)
     try:
         sys.stdin.read()   # until the client closes our stdin (or dies)
     finally:
         raw_q.undeclare()
+        raw_jpeg_q.undeclare()
         size_q.undeclare()
         bus.close()
         session.close()
@@ -285,10 +302,10 @@ def run_client(args, endpoint: str, proc: subprocess.Popen) -> dict:
                 raise RuntimeError(f"reply of step {step} carries {canonical[0, 0]}")
             return (t1 - t0) * 1e3, chunk.timings.decode_ms
 
-        def raw_rt(step: int) -> tuple[float, float]:
+        def raw_rt(step: int, key: str = RAW_KEY) -> tuple[float, float]:
             t0 = time.perf_counter()
             payload = builder.raw(req_size, step)
-            replies = session.get(RAW_KEY, payload=payload, timeout=5.0,
+            replies = session.get(key, payload=payload, timeout=5.0,
                                   consolidation=zenoh.ConsolidationMode.NONE, **qos)
             data = next(iter(replies)).ok.payload.to_bytes()
             t1 = time.perf_counter()
@@ -297,13 +314,14 @@ def run_client(args, endpoint: str, proc: subprocess.Popen) -> dict:
             return (t1 - t0) * 1e3, 0.0
 
         kinds = (("proto", proto_rt), ("raw", raw_rt),
+                 ("raw_jpeg", lambda k: raw_rt(k, RAW_JPEG_KEY)),
                  ("proto_nojpeg", lambda k: proto_rt(k, MODEL_NOJPEG)))
         step = 1
         for _ in range(args.warmup):
             for _kind, fn in kinds:
                 fn(step)
                 step += 1
-        res = {"proto": [], "raw": [], "proto_nojpeg": [], "server_decode": []}
+        res = {"proto": [], "raw": [], "raw_jpeg": [], "proto_nojpeg": [], "server_decode": []}
         block = max(1, args.block)
         done = 0
         while done < args.n:
@@ -335,7 +353,8 @@ def histogram(res: dict, path: Path) -> None:
     fig, ax = plt.subplots(figsize=(7, 4))
     hi = float(np.percentile(res["proto"] + res["raw"], 99.5))
     bins = np.linspace(0, hi, 60)
-    ax.hist(res["raw"], bins=bins, alpha=0.6, label="raw bytes (same sizes)")
+    ax.hist(res["raw"], bins=bins, alpha=0.6, label="raw bytes echo (same sizes)")
+    ax.hist(res["raw_jpeg"], bins=bins, alpha=0.6, label="raw bytes + same JPEG decode")
     ax.hist(res["proto_nojpeg"], bins=bins, alpha=0.6, label="protobuf, no JPEG decode")
     ax.hist(res["proto"], bins=bins, alpha=0.6, label="protobuf + full decode (JPEG)")
     ax.set_xlabel("round trip (ms)")
@@ -387,28 +406,35 @@ def main(argv: list[str] | None = None) -> int:
 
     proto, raw = percentiles(res["proto"]), percentiles(res["raw"])
     nojpeg = percentiles(res["proto_nojpeg"])
+    raw_jpeg = percentiles(res["raw_jpeg"])
     srv = percentiles(res["server_decode"])
     codec = res["codec"]
     print(f"\nrequest {res['req_size']} B (JPEG {res['jpeg_sizes']} B), reply "
           f"{res['reply_size']} B, {args.n} round trips each\n")
     print("| path | p50 ms | p90 ms | p99 ms | mean ms |\n|---|---|---|---|---|")
-    for name, st in (("protobuf (typed Bus, full decode)", proto), ("raw bytes echo", raw),
+    for name, st in (("protobuf (typed Bus, full decode)", proto),
+                     ("raw bytes, same JPEG decode", raw_jpeg), ("raw bytes echo", raw),
                      ("protobuf, server skips JPEG decode", nojpeg),
                      ("  server decode inside protobuf rt", srv)):
         print(f"| {name} | {st['p50']:.3f} | {st['p90']:.3f} | {st['p99']:.3f} | "
               f"{st['mean']:.3f} |")
-    ratio = proto["p50"] / raw["p50"]
+    # Same work on both sides (the server decodes the 3 JPEGs in both), only the framing and
+    # the typed Bus differ: that is what tether's transport costs over raw Zenoh.
+    ratio = proto["p50"] / raw_jpeg["p50"]
     ratio_nojpeg = nojpeg["p50"] / raw["p50"]
-    print(f"\nratio p50 {ratio:.2f} (goal <= 1.3); protobuf path without the server's JPEG "
-          f"decode {ratio_nojpeg:.2f}")
+    ratio_echo = proto["p50"] / raw["p50"]
+    print(f"\nratio p50 {ratio:.2f} (typed vs raw, both decoding the JPEGs; goal <= 1.3); "
+          f"without any JPEG decode {ratio_nojpeg:.2f}; typed vs bare echo {ratio_echo:.2f}")
     print(f"in-process request protobuf encode {codec['encode_us']:.0f} us, decode "
           f"{codec['decode_us']:.0f} us, full decode incl. 3 JPEG {codec['full_decode_us']:.0f} us")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     result = dict(
         rtt_ms_p50=round(proto["p50"], 4), rtt_ms_p99=round(proto["p99"], 4),
-        raw_rtt_ms_p50=round(raw["p50"], 4), raw_rtt_ms_p99=round(raw["p99"], 4),
+        raw_rtt_ms_p50=round(raw_jpeg["p50"], 4), raw_rtt_ms_p99=round(raw_jpeg["p99"], 4),
+        raw_echo_rtt_ms_p50=round(raw["p50"], 4),
         ratio_p50=round(ratio, 3), ratio_p50_nojpeg=round(ratio_nojpeg, 3),
+        ratio_p50_vs_echo=round(ratio_echo, 3),
         nojpeg_rtt_ms_p50=round(nojpeg["p50"], 4),
         server_decode_ms_p50=round(srv["p50"], 4),
         encode_us=round(codec["encode_us"], 1), decode_us=round(codec["decode_us"], 1),
