@@ -43,10 +43,16 @@ class DatasetConfig:
     min_valid_steps: int = 4     # drop samples whose chunk has fewer valid steps
     min_motion: float = 1e-3     # drop episodes whose commands never move (rad): e.g. the
                                  # hold before a demonstrator's first reset teaches nothing
+    # In-context variant (MODEL.md section 5): the `context_chunks` executed chunks of
+    # `context_steps` actions before t_k, oldest first; 0 = context-free samples.
+    context_chunks: int = 0
+    context_steps: int = 16
 
     def __post_init__(self) -> None:
         if self.chunk_len < 1 or self.image_size < 1 or self.stride < 1:
             raise DatasetError("chunk_len, image_size and stride must be >= 1")
+        if self.context_chunks < 0 or self.context_steps < 1:
+            raise DatasetError("context_chunks >= 0 and context_steps >= 1 required")
         if self.action_mode != "joint":
             raise DatasetError(f"action_mode {self.action_mode!r}: only 'joint' is trained")
 
@@ -78,6 +84,12 @@ class Sample:
     task: str
     episode: int                 # index into EpisodeDataset.episodes
     step: int                    # policy step k since the episode start
+    # Context chunks, oldest first (empty for context-free samples). Chunks before the episode
+    # start are absent (present False): the encoder then uses its zero placeholders.
+    history_images: np.ndarray | None = None   # uint8 [C, S, S, 3] first camera at chunk start
+    history_states: np.ndarray | None = None   # float32 [C, 80] canonical
+    history_actions: np.ndarray | None = None  # float32 [C, K, 80] canonical, executed
+    history_present: np.ndarray | None = None  # bool [C]
 
 
 @dataclass
@@ -105,6 +117,10 @@ class _Episode:
     speed: int
     fps: int
     view_direction: str
+    hist_states: np.ndarray | None = None    # [K, C, 80]
+    hist_actions: np.ndarray | None = None   # [K, C, Kc, 80]
+    hist_frames: list[list[bytes | None]] | None = None
+    hist_present: np.ndarray | None = None   # [K, C]
 
 
 def expand_episodes(pattern: str | list[str]) -> list[str]:
@@ -189,6 +205,8 @@ def _episode_samples(ep, path: str, index: int, cfg: DatasetConfig, codec) -> _E
             row.append(s.jpeg[int(_latest(s.time_ns, np.array([t_obs[k]]))[0])])
         frames.append(row)
     amask = np.asarray(codec.mask_for(cfg.action_mode), bool)
+    hist = _history(ep, cfg, codec, cams[0], t_first, steps, dt_ns, amask) \
+        if cfg.context_chunks else {}
     return _Episode(
         path=path, index=index, task=ep.task, instruction=ep.instruction,
         platform=desc.platform, cameras=cams, steps=steps,
@@ -199,7 +217,34 @@ def _episode_samples(ep, path: str, index: int, cfg: DatasetConfig, codec) -> _E
         ee_types=tuple(int(t) for t in codec.ee_types),
         blocks=tuple(int(i) for i in codec.arm_indices), calibrated=bool(codec.calibrated()),
         speed=int(round(ep.duration_s * rate)), fps=int(round(rate)),
-        view_direction=desc.cameras[0].view_direction)
+        view_direction=desc.cameras[0].view_direction, **hist)
+
+
+def _history(ep, cfg: DatasetConfig, codec, camera: str, t_first: int, steps: np.ndarray,
+             dt_ns: float, amask: np.ndarray) -> dict:
+    """Chunk j of sample k starts at step k - (C - j) K and holds the K commands from there."""
+    c, kc = cfg.context_chunks, cfg.context_steps
+    n = len(steps)
+    states = np.zeros((n, c, 80), np.float32)
+    actions = np.zeros((n, c, kc, 80), np.float32)
+    present = np.zeros((n, c), bool)
+    frames: list[list[bytes | None]] = [[None] * c for _ in range(n)]
+    cam = ep.cameras[camera]
+    for i, k in enumerate(steps):
+        for j in range(c):
+            s = int(k) - (c - j) * kc
+            if s < 0:
+                continue
+            t0 = t_first + s * dt_ns
+            q_obs = ep.joint_position[_latest(ep.time_ns, np.array([t0]))[0]]
+            q_traj = ep.command_position[_latest(ep.command_time_ns,
+                                                 t0 + np.arange(kc) * dt_ns)]
+            states[i, j] = codec.encode_state(q_obs)
+            actions[i, j] = codec.encode_actions(q_traj, q_obs, cfg.action_mode) * amask
+            frames[i][j] = cam.jpeg[int(_latest(cam.time_ns, np.array([t0]))[0])]
+            present[i, j] = True
+    return dict(hist_states=states, hist_actions=actions, hist_frames=frames,
+                hist_present=present)
 
 
 def decode_frame(data: bytes, size: int) -> np.ndarray:
@@ -249,13 +294,21 @@ class EpisodeDataset:
         e = self.episodes[ei]
         size = self.cfg.image_size
         images = np.stack([decode_frame(f, size) for f in e.frames[k]])
+        hist = {}
+        if e.hist_present is not None:
+            blank = np.zeros((size, size, 3), np.uint8)
+            hist = dict(
+                history_images=np.stack([blank if f is None else decode_frame(f, size)
+                                         for f in e.hist_frames[k]]),
+                history_states=e.hist_states[k], history_actions=e.hist_actions[k],
+                history_present=e.hist_present[k])
         return Sample(
             images=images, cameras=e.cameras, state=e.states[k], state_mask=e.state_mask,
             actions=e.actions[k], action_mask=e.action_mask, step_valid=e.step_valid[k],
             camera_poses=e.camera_poses[k], reference_poses=e.reference_poses[k],
             ee_types=e.ee_types, blocks=e.blocks, calibrated=e.calibrated,
             prompt=PromptFields(e.platform, e.instruction, e.speed, e.fps, e.view_direction),
-            task=e.task, episode=ei, step=int(e.steps[k]))
+            task=e.task, episode=ei, step=int(e.steps[k]), **hist)
 
     def norm_values(self, platform: str) -> tuple[np.ndarray, np.ndarray]:
         """(values [N, 80], valid [N, 80]) of every state and valid action row of a platform:

@@ -31,48 +31,68 @@ class Features:
     language_valid: torch.Tensor  # [B, L] bool
 
 
-def _sequence(enc, n_images: int, prompt: Prompt) -> tuple[list[int], list[int]]:
-    """Token ids and mm types of one context-free request, as `VlmEncoder.encode` lays them out."""
-    if enc.history is not None:
-        raise NotImplementedError("training the context variant needs history samples")
+def _sequence(enc, n_images: int, prompt: Prompt) -> tuple[list[int], list[int], int]:
+    """Token ids, mm types and the history-token start of one request, laid out exactly as
+    `VlmEncoder.encode` does (history frames first, then the current views; history tokens at
+    text positions after the prompt)."""
     cfg, sp, tok = enc.cfg, enc.tokenizer.special, enc.tokenizer
+    n_hist = cfg.context_chunks if enc.history is not None else 0
     n_tok = cfg.tokens_per_view
     ids = [sp.im_start] + tok.encode("user\n")
     types = [0] * len(ids)
-    for _ in range(n_images):
+    for _ in range(n_hist + n_images):
         ids += [sp.vision_start] + [sp.image_pad] * n_tok + [sp.vision_end]
         types += [0] + [1] * n_tok + [0]
-    body = tok.encode(prompt_text(prompt, current_images=n_images))
-    tail = [sp.im_end] + tok.encode("\n") + [sp.im_start] + tok.encode("assistant\n")
-    ids += body + tail
-    types += [0] * (len(body) + len(tail))
-    return ids, types
+    ids += tok.encode(prompt_text(prompt, history_images=n_hist, current_images=n_images))
+    hist_start = len(ids)
+    ids += [sp.pad] * (n_hist * (1 + cfg.context_action_tokens))
+    ids += [sp.im_end] + tok.encode("\n") + [sp.im_start] + tok.encode("assistant\n")
+    types += [0] * (len(ids) - len(types))
+    return ids, types, hist_start
 
 
-def vlm_features(enc, images: torch.Tensor | np.ndarray, prompts: list[Prompt]) -> Features:
-    """images uint8 [B, N_cam, S, S, 3] (already at the VLM's size) -> batched features."""
+def vlm_features(enc, images: torch.Tensor | np.ndarray, prompts: list[Prompt],
+                 history: tuple | None = None) -> Features:
+    """images uint8 [B, N_cam, S, S, 3] (already at the VLM's size) -> batched features.
+
+    history (context variants): (frames uint8 [B, C, S, S, 3], states [B, C, 80], actions
+    [B, C, K, 80]) in normalised units, zeros for absent chunks (the encoder's placeholders)."""
     cfg, sp = enc.cfg, enc.tokenizer.special
     imgs = np.asarray(images)
     b, n_cam = imgs.shape[:2]
+    n_hist = cfg.context_chunks if enc.history is not None else 0
+    if n_hist and history is None:
+        raise ValueError(f"encoder {cfg.name!r} needs history samples ({n_hist} chunks)")
     seqs = [_sequence(enc, n_cam, p) for p in prompts]
     length = max(len(s[0]) for s in seqs)
     ids = torch.full((b, length), sp.pad, dtype=torch.long)
     types = torch.zeros((b, length), dtype=torch.long)
     real = torch.zeros((b, length), dtype=torch.bool)
-    for i, (si, st) in enumerate(seqs):
+    for i, (si, st, _) in enumerate(seqs):
         ids[i, :len(si)] = torch.tensor(si)
         types[i, :len(st)] = torch.tensor(st)
         real[i, :len(si)] = True
     dev = next(enc.parameters()).device
-    pixels, grid = to_patches([im for row in imgs for im in row], cfg.image_size,
+    per_sample = [list(history[0][i]) + list(imgs[i]) if n_hist else list(imgs[i])
+                  for i in range(b)]
+    pixels, grid = to_patches([im for row in per_sample for im in row], cfg.image_size,
                               cfg.patch_size, cfg.spatial_merge)
     emb = enc.backbone.get_input_embeddings()(ids.to(dev))
+    if n_hist:
+        n_ht = n_hist * (1 + cfg.context_action_tokens)
+        states = torch.as_tensor(history[1], dtype=emb.dtype, device=dev)
+        acts = torch.as_tensor(history[2], dtype=emb.dtype, device=dev)
+        rows = []
+        for i, (_, _, hs) in enumerate(seqs):
+            tok = enc.history(states[i], acts[i])
+            rows.append(torch.cat([emb[i, :hs], tok, emb[i, hs + n_ht:]], 0))
+        emb = torch.stack(rows)
     out = enc.backbone(input_ids=ids.to(dev), inputs_embeds=emb, mm_token_type_ids=types.to(dev),
                        pixel_values=pixels.to(dev, emb.dtype), image_grid_thw=grid.to(dev))
     h = out.last_hidden_state.float()                                   # [B, T, D]
     is_img = types.to(dev) == 1
     n_vis = n_cam * cfg.tokens_per_view
-    visual = h[is_img].reshape(b, n_vis, -1)
+    visual = h[is_img].reshape(b, (n_hist + n_cam) * cfg.tokens_per_view, -1)[:, -n_vis:]
     # Language tokens: every real non-image position, left-aligned, padded.
     lang_pos = (~is_img) & real.to(dev)
     n_lang = lang_pos.sum(1)
@@ -102,6 +122,7 @@ class Batch:
     calibrated: torch.Tensor      # [B]
     camera_poses: torch.Tensor    # [B, N_cam, 4, 4]
     reference_poses: torch.Tensor  # [B, N_ee, 4, 4]
+    history: tuple | None = None  # (frames, states, actions) normalised; see vlm_features
 
 
 def collate(samples, stats: dict[str, NormStats], token_dim: int, prompts: list[Prompt],
@@ -119,6 +140,20 @@ def collate(samples, stats: dict[str, NormStats], token_dim: int, prompts: list[
     def t(x, dtype=torch.float32):
         return torch.as_tensor(np.ascontiguousarray(np.stack(x)), dtype=dtype)
 
+    history = None
+    if s0.history_present is not None:
+        hs, ha = [], []
+        for s in samples:
+            n = stats[s.prompt.embodiment]
+            pres = s.history_present[:, None]
+            # The history MLPs read normalised vectors (the service normalises what it sends);
+            # absent chunks are the encoder's zero placeholders, in normalised space.
+            hs.append(np.where(pres & s.state_mask, n.normalize(np.where(s.state_mask,
+                                                                         s.history_states, 0.0)), 0.0))
+            ha.append(np.where(pres[:, :, None] & s.action_mask,
+                               n.normalize(np.where(s.action_mask, s.history_actions, 0.0)), 0.0))
+        history = (np.stack([s.history_images for s in samples]), t(hs), t(ha))
+
     return Batch(
         images=np.stack([s.images for s in samples]) if images is None else images,
         prompts=prompts,
@@ -131,7 +166,7 @@ def collate(samples, stats: dict[str, NormStats], token_dim: int, prompts: list[
         ee_types=t([np.asarray(s.ee_types, np.int64) for s in samples], torch.long),
         calibrated=t([int(s.calibrated) for s in samples], torch.long),
         camera_poses=t([s.camera_poses for s in samples]),
-        reference_poses=t([s.reference_poses for s in samples]))
+        reference_poses=t([s.reference_poses for s in samples]), history=history)
 
 
 def expert_context(batch: Batch, feats: Features) -> ExpertContext:

@@ -202,11 +202,9 @@ class Trainer:
         seed_everything(cfg.seed)
         self.policy = initial_policy(cfg.init, cfg.seed)
         pc = self.policy.cfg
-        if pc.uses_context:
-            raise TrainError(f"policy {pc.model_id!r} uses in-context history; this trainer "
-                             f"trains the context-free variant only")
         self.ds = EpisodeDataset(list(cfg.episodes), DatasetConfig(
-            chunk_len=pc.chunk_len, image_size=pc.vlm.image_size, stride=cfg.stride))
+            chunk_len=pc.chunk_len, image_size=pc.vlm.image_size, stride=cfg.stride,
+            context_chunks=pc.vlm.context_chunks, context_steps=pc.vlm.context_steps))
         platforms = self.ds.platforms
         stats = compute_stats(self.ds, platforms)
         for name, s in self.policy.stats.items():
@@ -236,15 +234,18 @@ class Trainer:
         samples = [self.ds[i] for i in idx]
         prompts = [self.aug.prompt(s.prompt, train) for s in samples]
         images = np.stack([s.images for s in samples])
+        b = collate(samples, self.policy.stats, self.expert.cfg.token_dim, prompts, images)
         if train:
-            images = self.aug.images(images)
-        return collate(samples, self.policy.stats, self.expert.cfg.token_dim, prompts, images)
+            b.images = self.aug.images(b.images)
+            if b.history is not None:
+                b.history = (self.aug.images(b.history[0]),) + b.history[1:]
+        return b
 
     def loss(self, batch, *, generator=None, t=None, noise=None):
         from tether_expert.loss import flow_matching_loss, loss_mask
         from tether_training.forward import expert_context, vlm_features
 
-        feats = vlm_features(self.vlm, batch.images, batch.prompts)
+        feats = vlm_features(self.vlm, batch.images, batch.prompts, batch.history)
         ctx = expert_context(batch, feats)
         mask = loss_mask(batch.token_mask, batch.step_valid)
         return flow_matching_loss(self.expert, ctx, batch.actions, mask, k_repeat=self.cfg.k_repeat,
