@@ -7,9 +7,7 @@ paraphrase split never leaks held-out wordings into training; Wilson interval ma
 
 from __future__ import annotations
 
-import io
 import os
-import random
 import re
 import time
 from pathlib import Path

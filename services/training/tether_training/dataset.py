@@ -23,7 +23,6 @@ import hashlib
 import io
 import logging
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 

@@ -126,7 +126,6 @@ def _start_policy(stack: Stack, cfg: EvalConfig) -> str:
 
 def evaluate(cfg: EvalConfig) -> list[Cell]:
     from tether_bus import Bus, TransportConfig, open_session
-    from tether_schemas import EpisodeStatus, ResetRequest
 
     sm_bin = smoother_binary()
     if not sm_bin.exists():
