@@ -36,6 +36,7 @@ ROOT = Path(__file__).resolve().parent.parent
 TARGET = Path(os.environ.get("CARGO_TARGET_DIR", Path.home() / ".cache/tether/cargo-target"))
 SMOOTHER = TARGET / "release" / "tether-smoother"
 ROBOT = "rtc0"
+H = 32                    # chunk length of the tiny preset
 METHODS = ("sync", "naive", "hard", "rtc_vjp", "rtc_identity")
 CONTROL_RATE_HZ = 500.0
 # Every session of the rig: no multicast, and no gossip either, so that the smoother and

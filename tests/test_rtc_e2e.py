@@ -31,10 +31,11 @@ pytestmark = pytest.mark.skipif(not rtc.SMOOTHER.exists(), reason=f"{rtc.SMOOTHE
 
 RTT_MS = 160.0            # injected round trip: 80 ms each way
 JITTER_FRAC = 0.125       # +- 10 ms each way
-S = 10                    # execution horizon
+S = 5                     # execution horizon: H - s = 27 steps before a chunk is stale
 MIN_SWITCHES = 20
 MAX_RECORD_S = 45.0       # bounded even when inference is slow on a loaded machine
 CONTROL_DT = 1.0 / rtc.CONTROL_RATE_HZ
+LOOKAHEAD = 3             # tether-smoother --lookahead-steps (default): where each plan aims
 
 
 @pytest.fixture(scope="module")
@@ -57,9 +58,9 @@ def test_enough_switches_over_the_link(run) -> None:
     sw, trace = run["switches"], run["trace"]
     assert len(sw) >= MIN_SWITCHES, f"only {len(sw)} switches {_logs(run)}"
     # The traffic crossed the emulator (no direct route learnt by gossip): the requests
-    # carry three JPEG views each, the link must have carried all of them.
+    # carry three 224x224 JPEG views each (tens of kB), which only the link carried.
     up = trace.link["up"]
-    assert trace.link["connections"] >= 1 and up["bytes"] > 50_000 * len(sw), trace.link
+    assert trace.link["connections"] >= 1 and up["bytes"] > 20_000 * len(sw), trace.link
     assert up["delay_ms_p50"] >= 0.9 * RTT_MS / 2, trace.link
     assert trace.link["down"]["delay_ms_p50"] >= 0.9 * RTT_MS / 2, trace.link
 
@@ -86,12 +87,39 @@ def test_no_limit_violation(run) -> None:
 
 
 def test_no_stall(run) -> None:
-    trace = run["trace"]
-    states = [st.state for st in trace.statuses]
-    assert states and all(s == SmootherState.SMOOTHER_STATE_RUNNING for s in states), \
-        f"left RUNNING after the first chunk: {sorted(set(states))} {_logs(run)}"
+    """Never HOLDING after the first chunk, the policy clock and the commands keep going.
+
+    One request is in flight at a time (RTC.md), so chunk i + 1 is asked for when chunk i
+    arrives (or s steps after the last request) and arrives d_{i+1} later: the arm can only
+    run out of actions if d_i + d_{i+1} > H - 1, i.e. if inference plus link take more than
+    about H / 2 = 16 steps (530 ms). That is not a stall of the smoother but a policy too
+    slow for the chunk length; the test tells the two apart and fails only on a real stall
+    (a request not sent when it was due, an answer not executed)."""
+    trace, sw = run["trace"], run["switches"]
+    states = np.array([st.state for st in trace.statuses])
+    assert len(states) and set(states) <= {SmootherState.SMOOTHER_STATE_RUNNING,
+                                           SmootherState.SMOOTHER_STATE_HOLDING}, set(states)
     steps = np.array([st.policy_step for st in trace.statuses])
     assert np.all(np.diff(steps) > 0), "policy_step keeps increasing"
+    # The schedule never idles: the next request leaves at the arrival of the previous answer
+    # or s steps after the previous request, whichever is later (+1 step of control latency).
+    stale = {st.policy_step: st.stale_chunks for st in trace.statuses}
+    for a, b in zip(sw[:-1], sw[1:]):
+        if stale.get(b.status_t, 0) != stale.get(a.status_t, 0):
+            continue  # a stale answer in between moved the schedule
+        assert b.k <= max(a.k + S, a.t) + 1, f"request for step {b.k} late: {a}"
+    holding = states == SmootherState.SMOOTHER_STATE_HOLDING
+    infeasible = [(a.delay, b.delay) for a, b in zip(sw[:-1], sw[1:])
+                  if a.delay + b.delay >= rtc.H - 1]
+    print(f"HOLDING in {holding.sum()} of {len(states)} statuses; measured delays "
+          f"{[x.delay for x in sw]}; pairs with d_i + d_i+1 >= H - 1: {infeasible}")
+    for i in np.flatnonzero(holding):
+        st = trace.statuses[i]
+        nxt = next((x for x in sw if x.k > st.chunk_step), None)
+        cur = next((x for x in sw if x.k == st.chunk_step), None)
+        assert nxt is not None and cur is not None, f"held at {st.policy_step}, never resumed"
+        assert cur.delay + nxt.delay >= rtc.H - 1, \
+            f"HOLDING at step {st.policy_step} though chunks were feasible: {cur} {nxt}"
     # Commands keep flowing at the control rate, measured on this side (receive times).
     ticks, _ = rtc.command_array(trace)
     recv = np.array(sorted(c[2] for c in trace.commands))
@@ -110,8 +138,9 @@ def test_switches_execute_from_elapsed_steps(run) -> None:
     assert all(b > a for a, b in zip(ks, ks[1:])), f"chunk steps not increasing: {ks}"
     for x in sw:
         # The switch step k + (t - k) lies between the status before and the one that first
-        # showed the chunk executing (statuses come every 3 policy steps).
-        assert x.prev_status_t < x.t <= x.status_t, (x.k, x.delay, x.prev_status_t, x.status_t)
+        # showed the chunk executing (statuses come every 3 policy steps; a status reports the
+        # clock after its tick, so the chunk may take over at that very step).
+        assert x.prev_status_t <= x.t <= x.status_t, (x.k, x.delay, x.prev_status_t, x.status_t)
         assert x.delay >= 0 and x.t - x.k == x.delay
     for st in trace.statuses:
         assert st.chunk_step + st.chunk_index == st.policy_step, st
@@ -129,28 +158,32 @@ def _reference(chunk: rtc.ChunkRec, idx: np.ndarray) -> np.ndarray:
 
 
 def test_setpoints_follow_chunks_by_absolute_step(run) -> None:
-    """From the commanded trajectory: after each switch the setpoints follow the new chunk at
-    index tau - k (absolute alignment). A smoother that restarted the chunk at its first
-    action (the arm "returning a few steps back") would follow index tau - t instead."""
+    """From the commanded trajectory: after each switch the setpoints head for the new chunk
+    at index tau + lookahead - k (absolute alignment). A smoother that restarted the chunk at
+    its first action (the arm "returning a few steps back") would head for tau + lookahead - t.
+
+    The untrained policy's chunks are not trackable (consecutive actions differ by ~0.4 rad,
+    the velocity limit allows 0.1 rad per step), so the setpoints lag far behind and position
+    error says little. What they do show is where they are pulled to: the commanded
+    acceleration points at the reference the plan aims at. Its sign agrees with the absolutely
+    aligned reference much more often than with the restarted one (chance = 0.5)."""
     sw, trace, desc = run["switches"], run["trace"], run["desc"]
     ticks, q = rtc.command_array(trace)
     tau = ticks * CONTROL_DT * desc.policy_rate_hz   # policy time of each setpoint
-    err_abs, err_back, n = 0.0, 0.0, 0
+    acc = np.gradient(np.gradient(q, axis=0), axis=0)
+    arm = [i for i, j in enumerate(desc.joints) if "finger" not in j.name]
+    agree = {"abs": [], "back": []}
     for a, b in zip(sw[:-1], sw[1:]):
-        # settle one step after the switch; stop at the next one
-        m = (tau >= a.t + 1) & (tau < b.t)
+        m = (tau >= a.t + 1) & (tau < b.t)   # settle one step after the switch
         if m.sum() < 10 or a.delay < 2:
             continue
-        ref = _reference(a.chunk, tau[m] - a.k)
-        back = _reference(a.chunk, tau[m] - a.t)
-        err_abs += np.abs(q[m] - ref).mean() * m.sum()
-        err_back += np.abs(q[m] - back).mean() * m.sum()
-        n += m.sum()
-    assert n > 1000, "enough setpoints between switches"
-    err_abs, err_back = err_abs / n, err_back / n
-    print(f"setpoints vs chunk at tau - k: {err_abs:.4f} rad, at tau - t: {err_back:.4f} rad")
-    assert err_abs < 0.02, f"setpoints do not follow the chunks by step: {err_abs:.4f} rad"
-    assert err_abs < 0.5 * err_back, (err_abs, err_back)
+        for name, start in (("abs", a.k), ("back", a.t)):
+            e = _reference(a.chunk, tau[m] + LOOKAHEAD - start)[:, arm] - q[m][:, arm]
+            agree[name].append((np.sign(acc[m][:, arm]) == np.sign(e)).mean())
+    assert len(agree["abs"]) >= MIN_SWITCHES // 2
+    ab, back = float(np.mean(agree["abs"])), float(np.mean(agree["back"]))
+    print(f"acceleration sign agrees with the chunk at tau - k: {ab:.3f}, at tau - t: {back:.3f}")
+    assert ab > 0.55 and ab > back + 0.08, (ab, back)
 
 
 def test_measured_delay_covers_the_injected_one(run) -> None:
