@@ -322,6 +322,7 @@ class Switch:
     status_t: int         # policy_step of the first status that showed it executing
     prev_status_t: int    # policy_step of the status before (the switch lies in between)
     exact: bool           # delay read from a status with exactly one new arrival
+    estimate: int = -1    # the smoother's d estimate just after the request (status)
 
     def action(self, step: int) -> np.ndarray:
         """The action this chunk plans for absolute `step` (held at its last one after)."""
@@ -332,6 +333,15 @@ class Switch:
 def switches(trace: Trace, sync: bool, s: int) -> list[Switch]:
     """Match re-published chunks to the statuses that show them executing. A status carries
     chunk_step (sync: the rebased step t) and the last measured delay t - k."""
+    statuses = trace.statuses
+    steps = np.array([st.policy_step for st in statuses])
+
+    def estimate_after(k: int) -> int:
+        # first status after the request at step k: its estimate is what the request carried
+        # (the next arrival is >= 3 steps later, statuses come every 3 steps)
+        i = int(np.searchsorted(steps, k, side="right"))
+        return int(statuses[i].delay_estimate_steps) if i < len(statuses) else -1
+
     by_step: dict[int, ChunkRec] = {}
     for c in trace.chunks:
         by_step.setdefault(c.step, c)
@@ -349,7 +359,7 @@ def switches(trace: Trace, sync: bool, s: int) -> list[Switch]:
                 base = t if sync else k
                 length = s if sync else c.waypoints.shape[0]
                 out.append(Switch(c, k, t, delay, base, length, int(st.policy_step),
-                                  int(prev.policy_step), exact))
+                                  int(prev.policy_step), exact, estimate_after(k)))
         prev = st
     return out
 
@@ -400,6 +410,10 @@ def delay_samples(trace: Trace) -> list[int]:
 def metrics(trace: Trace, method: str, delay_ms: float, s: int) -> dict:
     sw = switches(trace, method == "sync", s)
     jumps = boundary_jumps(sw)
+    # switches whose chunk came later than the delay estimate the request carried: the
+    # executed index then lies past the frozen prefix, where guidance is weaker or absent
+    late = np.array([method != "sync" and b.delay > b.estimate >= 0 for b in sw[1:]],
+                    dtype=bool)
     ticks, q = command_array(trace) if trace.commands else (np.zeros(0), np.zeros((0, 1)))
     rate = policy_rate_wall(trace)
     span = sw[-1].t - sw[0].t if len(sw) > 1 else 0
@@ -411,6 +425,9 @@ def metrics(trace: Trace, method: str, delay_ms: float, s: int) -> dict:
         "switches": len(sw),
         "boundary_jump_p95": float(np.percentile(jumps, 95)) if jumps.size else float("nan"),
         "boundary_jump_p50": float(np.percentile(jumps, 50)) if jumps.size else float("nan"),
+        "late_switches": int(late.sum()),
+        "boundary_jump_p95_on_time": (float(np.percentile(jumps[~late], 95))
+                                      if (~late).any() else float("nan")),
         "jerk_rms": jerk_rms(ticks, q) if len(ticks) > 4 else float("nan"),
         "steps_per_s": executed_steps(sw) / span * rate if span else float("nan"),
         "measured_delay_steps_p50": float(np.median(delays)) if delays else float("nan"),
@@ -454,6 +471,8 @@ def evaluate_goals(results: list[dict]) -> dict:
 def table(results: list[dict]) -> str:
     cols = [("delay_ms", "delay ms", "{:.0f}"), ("method", "method", "{}"),
             ("switches", "switches", "{}"), ("boundary_jump_p95", "jump p95 rad", "{:.4f}"),
+            ("late_switches", "late", "{}"),
+            ("boundary_jump_p95_on_time", "on-time p95", "{:.4f}"),
             ("jerk_rms", "jerk rms", "{:.0f}"), ("steps_per_s", "steps/s", "{:.1f}"),
             ("measured_delay_steps_p50", "d p50", "{:.1f}"), ("stale_chunks", "stale", "{}"),
             ("sample_ms_p50", "sample ms", "{:.1f}"), ("limit_violations", "viol", "{}")]
