@@ -475,7 +475,8 @@ def table(results: list[dict]) -> str:
             ("boundary_jump_p95_on_time", "on-time p95", "{:.4f}"),
             ("jerk_rms", "jerk rms", "{:.0f}"), ("steps_per_s", "steps/s", "{:.1f}"),
             ("measured_delay_steps_p50", "d p50", "{:.1f}"), ("stale_chunks", "stale", "{}"),
-            ("sample_ms_p50", "sample ms", "{:.1f}"), ("limit_violations", "viol", "{}")]
+            ("sample_ms_p50", "sample ms", "{:.1f}"), ("limit_violations", "viol", "{}"),
+            ("loadavg_1m", "load", "{:.1f}")]
     rows = [[h for _, h, _ in cols]]
     for r in results:
         rows.append([f.format(r[k]) if r[k] is not None else "-" for k, _, f in cols])
@@ -560,6 +561,8 @@ def main() -> int:
         for i, (d, m) in enumerate(configs):
             trace = r.run_config(m, d, seconds, s=args.execution_horizon, d_init=args.d_init)
             res = metrics(trace, m, d, args.execution_horizon)
+            # the host is shared: inference time (hence d) follows its load, so keep it
+            res["loadavg_1m"] = round(os.getloadavg()[0], 2)
             results.append(res)
             log.info("[%d/%d] %4.0f ms %-12s switches %d jump p95 %.4f steps/s %.1f d p50 %.1f "
                      "stale %d (%.0f s elapsed)", i + 1, len(configs), d, m, res["switches"],

@@ -27,7 +27,8 @@ import rtc  # noqa: E402  (bench/rtc.py: the multi-process rig and its trace ana
 
 from tether_schemas import SmootherState  # noqa: E402
 
-pytestmark = pytest.mark.skipif(not rtc.SMOOTHER.exists(), reason=f"{rtc.SMOOTHER} not built")
+pytestmark = [pytest.mark.skipif(not rtc.SMOOTHER.exists(), reason=f"{rtc.SMOOTHER} not built"),
+              pytest.mark.timeout(180)]
 
 RTT_MS = 160.0            # injected round trip: 80 ms each way
 JITTER_FRAC = 0.125       # +- 10 ms each way
