@@ -13,7 +13,7 @@ import threading
 import time
 import uuid
 from collections import Counter
-from concurrent.futures import ThreadPoolExecutor
+import queue
 from typing import Callable, Generic, TypeVar
 
 import zenoh
@@ -99,7 +99,7 @@ class Bus:
         self.session_id = uuid.uuid4().hex[:16]
         self.rejected: Counter[str] = Counter()  # key expr -> rejected payloads
         self._handles: list = []
-        self._pools: list[ThreadPoolExecutor] = []
+        self._pools: list[_Workers] = []
 
     # -- helpers -------------------------------------------------------------------------
     def stamp(self, msg: Message, seq: int | None = None) -> None:
@@ -175,13 +175,11 @@ class Bus:
             self.stamp(err)
             query.reply_err(err.SerializeToString(), encoding=err_enc)
 
-        pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix=f"q-{key}")
+        pool = _Workers(workers, f"q-{key}")
         self._pools.append(pool)
 
         def on_query(query: zenoh.Query) -> None:
-            try:
-                pool.submit(serve, query)
-            except RuntimeError:  # pool shut down: the bus is closing
+            if not pool.submit(serve, query):  # closing: answer nothing, finalize now
                 query.drop()
 
         def serve(query: zenoh.Query) -> None:
@@ -257,13 +255,48 @@ class Bus:
 
     def close(self) -> None:
         for pool in self._pools:
-            pool.shutdown(wait=False, cancel_futures=True)
+            pool.close()
         for h in reversed(self._handles):
             try:
                 h.undeclare()
             except Exception:  # already undeclared or session gone; nothing to keep
                 log.debug("undeclare failed", exc_info=True)
         self._handles.clear()
+
+
+class _Workers:
+    """Daemon worker threads for queryable handlers. Unlike ThreadPoolExecutor, whose threads
+    are joined at interpreter exit, a handler still running when a service stops cannot hold
+    the process up."""
+
+    def __init__(self, n: int, name: str) -> None:
+        self._q: queue.Queue = queue.Queue()
+        self._closed = False
+        self._n = max(1, n)
+        for i in range(self._n):
+            threading.Thread(target=self._loop, name=f"{name}-{i}", daemon=True).start()
+
+    def submit(self, fn, *args) -> bool:
+        if self._closed:
+            return False
+        self._q.put((fn, args))
+        return True
+
+    def _loop(self) -> None:
+        while True:
+            item = self._q.get()
+            if item is None:
+                return
+            fn, args = item
+            try:
+                fn(*args)
+            except Exception:  # serve() handles its own errors; this is a last resort
+                log.exception("queryable worker failed")
+
+    def close(self) -> None:
+        self._closed = True
+        for _ in range(self._n):
+            self._q.put(None)
 
 
 class ReplyError(Exception):
