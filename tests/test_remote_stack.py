@@ -173,7 +173,8 @@ def stack(tmp_path_factory):
         _wait(lambda: ev.status() is not None, 60, "smoother status at the observer",
               smoother, observer, gateway)
         _wait(lambda: "vlm_encoder tiny ready" in vlm.log_text(), 120, "the VLM encoder", vlm)
-        _wait(lambda: "action_expert tiny ready" in expert.log_text(), 120, "the action expert", expert)
+        _wait(lambda: "action_expert tiny ready" in expert.log_text(), 120, "the action expert",
+              expert)
         yield dict(pair=pair, procs=procs, run=run, ev=ev, link=link, report=report,
                    smoother=smoother, expert=expert, vlm=vlm, gateway=gateway, router=router)
     finally:
