@@ -13,6 +13,7 @@ import json
 import statistics
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -30,6 +31,8 @@ def main() -> int:
     ap.add_argument("-n", type=int, default=50, help="timed requests (default 50)")
     ap.add_argument("--warmup", type=int, default=5)
     ap.add_argument("--embodiment", default="aloha", choices=["aloha", "ur5e"])
+    ap.add_argument("--out", type=Path, default=Path(__file__).resolve().parent.parent / "runs"
+                    / "bench-inference", help="where result.json and the breakdown PNG go")
     a = ap.parse_args()
 
     from tether_bus import Bus, TransportConfig, open_session
@@ -72,8 +75,42 @@ def main() -> int:
            "e2e_ms_p99": round(pct(cols[0], 99), 2),
            "e2e_ms_mean": round(statistics.fmean(cols[0]), 2),
            "goal_e2e_ms": 100, "goal_met": pct(cols[0], 50) <= 100}
+    a.out.mkdir(parents=True, exist_ok=True)
+    out["plot"] = str(a.out / "latency_breakdown.png")
+    breakdown(cols, a.out / "latency_breakdown.png")
+    (a.out / "result.json").write_text(json.dumps(out | {"rows_ms": rows}, indent=1))
     print(json.dumps(out))
     return 0
+
+
+def breakdown(cols, path: Path) -> None:
+    """Per-hop p50: request decode, VLM encode hop, sampling, codec, rest of the server, and
+    the client<->server transport (up + down) = end to end minus the server's total."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    e2e, enc, smp, codec, dec, total = (np.asarray(c) for c in cols)
+    parts = {"transport (up + down)": e2e - total, "decode": dec, "encode (VLM hop)": enc,
+             "sample": smp, "codec": codec,
+             "other server": np.maximum(total - dec - enc - smp - codec, 0)}
+    fig, (a, b) = plt.subplots(1, 2, figsize=(11, 3.8))
+    left = 0.0
+    for name, v in parts.items():
+        m = float(np.median(v))
+        a.barh([0], [m], left=left, label=f"{name} {m:.1f} ms")
+        left += m
+    a.set_yticks([])
+    a.set_xlabel("ms (medians)")
+    a.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.25), ncol=2)
+    a.set_title("latency breakdown per hop")
+    b.hist(e2e, bins=30)
+    b.set_xlabel("end-to-end ms")
+    b.set_title("end-to-end latency")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
 
 
 if __name__ == "__main__":

@@ -53,6 +53,8 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--seconds", type=float, default=15.0)
     ap.add_argument("--spin-us", type=int, default=300)
+    ap.add_argument("--out", type=Path, default=ROOT / "runs" / "bench-smoother",
+                    help="where result.json and jitter.png go")
     args = ap.parse_args()
     if not SMOOTHER.exists():
         print(f"{SMOOTHER} missing: cargo build --release", file=sys.stderr)
@@ -132,9 +134,31 @@ def main() -> int:
     print(f"{'ruckig update p99 (us)':28}{lp.ruckig_update_p99_us:>12.1f}{'-':>12}")
     print(f"{'limit violations':28}{final.limit_violations:>12d}{'-':>12}")
     print(f"{'chunks received / rejected':28}{final.chunks_received:>8d} / {final.chunks_rejected}")
+    args.out.mkdir(parents=True, exist_ok=True)
+    result["plot"] = str(args.out / "jitter.png")
+    plot(result, args.out / "jitter.png")
+    (args.out / "result.json").write_text(json.dumps(result, indent=1))
     print(json.dumps(result))
     return 0
 
 
-if __name__ == "__main__":
-    sys.exit(main())
+def plot(result: dict, path: Path) -> None:
+    """Period jitter p50/p99 of the smoother next to the bare loop measured in the same run."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, a = plt.subplots(figsize=(5.5, 3.6))
+    for i, q in enumerate(("p50", "p99")):
+        vals = [result[f"period_jitter_{q}_us"], result[f"bare_loop_jitter_{q}_us"]]
+        a.bar([x + 0.38 * i for x in range(2)], vals, width=0.36, label=q)
+    a.set_xticks([0.19, 1.19], ["smoother", "bare loop"])
+    a.set_ylabel("period jitter (us, log)")
+    a.set_yscale("log")
+    a.legend()
+    a.set_title(f"{result['rate_hz']:.0f} Hz, ruckig p99 {result['ruckig_update_p99_us']:.0f} us, "
+                f"{result['limit_violations']} limit violations", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
