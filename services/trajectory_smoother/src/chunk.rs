@@ -143,15 +143,18 @@ impl ChunkStore {
     }
 
     /// Remainder Y: canonical rows of the current chunk for steps >= t, row-major [n, 80],
-    /// with the step of its first row. Empty when there is no chunk or it has run out.
+    /// with the step of its first row. Once the chunk has run out the arm holds its last
+    /// action, so Y is that one row at step t: the next chunk must continue from the held
+    /// pose (the server pads a short Y with its last row), not start anywhere (an empty Y
+    /// means unguided sampling: a jump at the resume). Empty only when there is no chunk.
     pub fn remainder(&self, t: u64) -> (Vec<f32>, usize, u64) {
         match &self.current {
-            Some(c) if t <= c.last_step() => {
-                let from = t.saturating_sub(c.step) as usize;
+            Some(c) => {
+                let from = (t.saturating_sub(c.step) as usize).min(c.horizon - 1);
                 let w = CANONICAL_DIM as usize;
                 (c.canonical[from * w..].to_vec(), c.horizon - from, t.max(c.step))
             }
-            _ => (vec![], 0, t),
+            None => (vec![], 0, t),
         }
     }
 }
@@ -213,7 +216,10 @@ pub(crate) mod tests {
         assert_eq!((rows, start), (6, 12));
         assert_eq!(y.len(), 6 * 80);
         assert_eq!(y[0], 12.0, "row 0 is the action of step 12");
-        assert_eq!(s.remainder(30).1, 0);
+        let (y, rows, start) = s.remainder(30);
+        assert_eq!((rows, start), (1, 30), "run out: the held last action, at step t");
+        assert_eq!(y[0], 17.0, "row 0 is the chunk's last action (step 17)");
+        assert_eq!(ChunkStore::default().remainder(3).1, 0, "no chunk: nothing to continue");
     }
 
     #[test]
