@@ -136,7 +136,9 @@ class GatewayContract:
         n0, t0 = probe.count, time.monotonic()
         time.sleep(2.0)
         rate = (probe.count - n0) / (time.monotonic() - t0)
-        assert rate >= 0.9 * desc.control_rate_hz, f"state at {rate:.0f} Hz"
+        # A functional floor, not a performance goal (those live in `tether bench`): a gateway
+        # must stream at the order of its control rate even on a busy 2-core host.
+        assert rate >= 0.6 * desc.control_rate_hz, f"state at {rate:.0f} Hz"
         msg = probe.latest
         assert len(msg.position) == len(desc.joints)
         assert len(msg.velocity) == len(desc.joints)

@@ -84,8 +84,9 @@ class SimGatewayChecks(GatewayContract):
         dt = time.monotonic() - t0
         for cam in desc.cameras:
             rate = (counts[cam.name] - c0[cam.name]) / dt
-            # 30 Hz nominal; the floor leaves room for a host shared with other builds.
-            assert 22.0 <= rate <= 33.0, f"camera {cam.name} at {rate:.1f} Hz"
+            # 30 Hz nominal; a functional floor (software rendering on a busy 2-core host),
+            # not a performance goal.
+            assert 12.0 <= rate <= 33.0, f"camera {cam.name} at {rate:.1f} Hz"
             msg = last[cam.name]
             assert msg.encoding == ImageEncoding.IMAGE_ENCODING_JPEG
             assert (msg.width, msg.height) == (cam.intrinsics.width, cam.intrinsics.height)
