@@ -494,10 +494,12 @@ def plots(results: list[dict], out: Path) -> list[str]:
     for m in METHODS:
         rs = sorted((r for r in results if r["method"] == m), key=lambda r: r["delay_ms"])
         if rs:
-            ax.plot([r["delay_ms"] for r in rs], [r["boundary_jump_p95"] for r in rs], "o-",
-                    label=m)
+            line, = ax.plot([r["delay_ms"] for r in rs], [r["boundary_jump_p95"] for r in rs],
+                            "o-", label=f"{m} p95")
+            ax.plot([r["delay_ms"] for r in rs], [r["boundary_jump_p50"] for r in rs], "x--",
+                    color=line.get_color(), alpha=0.6)
     ax.set_xlabel("injected round-trip delay (ms)")
-    ax.set_ylabel("boundary jump p95 (rad, max over joints)")
+    ax.set_ylabel("boundary jump (rad, max over joints); p50 dashed")
     ax.set_yscale("log")
     ax.legend()
     ax.grid(alpha=0.3)
