@@ -241,9 +241,7 @@ class Rig:
             f"127.0.0.1:{link_port}", "--forward", f"127.0.0.1:{self.ex_port}", "--profile",
             "none", "--delay-ms", str(one_way), "--jitter-ms", str(one_way * jitter_frac),
             "--seed", "1", "--report", str(report)], self.log_dir)
-        smoother = None
-        rec = None
-        session = None
+        smoother = rec = session = bus = None
         try:
             link.wait_log("link ready", 30)
             smoother = Proc(f"smoother-{tag}", [
@@ -285,8 +283,9 @@ class Rig:
         finally:
             if smoother is not None:
                 smoother.stop()
-            if session is not None:
+            if bus is not None:
                 bus.close()
+            if session is not None:
                 session.close()
             link.stop()
         if report.exists():
