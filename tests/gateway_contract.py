@@ -129,8 +129,15 @@ class GatewayContract:
 
     def test_liveliness_token(self, gateway: GatewayUnderTest, bus, desc) -> None:
         k = key("alive", service="gateway", id=gateway.robot_id)
-        replies = list(bus.session.liveliness().get(k, timeout=2.0))
-        assert any(r.ok is not None and str(r.ok.key_expr) == k for r in replies), k
+        # The token is declared once the gateway is fully up, which may be a moment after it
+        # first answers describe.
+        deadline = time.monotonic() + 15.0
+        while True:
+            replies = list(bus.session.liveliness().get(k, timeout=2.0))
+            if any(r.ok is not None and str(r.ok.key_expr) == k for r in replies):
+                break
+            assert time.monotonic() < deadline, f"no liveliness token {k}"
+            time.sleep(0.2)
 
     def test_state_rate_and_shape(self, probe: StateProbe, desc) -> None:
         n0, t0 = probe.count, time.monotonic()
