@@ -37,7 +37,12 @@ const TARGET_VEL_FRACTION: f64 = 0.9;
 pub struct Streamer {
     otg: Ruckig<0, ThrowErrorHandler>,
     input: InputParameter<0>,
+    /// The last good plan (the one the current state was sampled from).
     output: OutputParameter<0>,
+    /// Scratch for a new plan; swapped into `output` only once it has been accepted. A failed
+    /// ruckig calculation overwrites the profiles of its trajectory in place (every DoF up to
+    /// the one that failed), so planning straight into `output` destroyed the last good plan.
+    trial: OutputParameter<0>,
     limits: Limits,
     tpos: Vec<f64>,
     tvel: Vec<f64>,
@@ -68,6 +73,7 @@ impl Streamer {
             otg: Ruckig::new(Some(n), dt),
             input,
             output: OutputParameter::new(Some(n)),
+            trial: OutputParameter::new(Some(n)),
             tpos: vec![0.0; n],
             tvel: vec![0.0; n],
             along: 0.0,
@@ -103,15 +109,78 @@ impl Streamer {
         }
     }
 
+    /// Plan from the current state into `trial`; on success (ruckig succeeded and the plan
+    /// passed `check_plan`) it becomes `output`, otherwise `output` keeps the last good plan.
     fn run(&mut self, what: &'static str) -> Result<(), StreamError> {
+        // Always recalculate. Ruckig skips the calculation when the input equals the one of
+        // its last *successful* update and just samples the trajectory it holds, but a failed
+        // calculation in between (a fallback tick) has already overwritten that trajectory,
+        // so the "continuation" was sampled from a half-overwritten plan at the old plan's
+        // time: jumps of thousands of rad/s^3 (tests/stream_fallback.rs).
+        self.otg.reset();
         let t0 = Instant::now();
-        let r = self.otg.update(&self.input, &mut self.output);
+        let r = self.otg.update(&self.input, &mut self.trial);
         self.last_update_us += t0.elapsed().as_secs_f64() * 1e6;
         match r {
-            Ok(RuckigResult::Working) | Ok(RuckigResult::Finished) => Ok(()),
+            Ok(RuckigResult::Working) | Ok(RuckigResult::Finished) => {
+                self.check_plan().map_err(|message| StreamError::Ruckig { goal: what, message })?;
+                std::mem::swap(&mut self.output, &mut self.trial);
+                Ok(())
+            }
             Ok(other) => Err(StreamError::Ruckig { goal: what, message: format!("{other:?}") }),
             Err(e) => Err(StreamError::Ruckig { goal: what, message: e.to_string() }),
         }
+    }
+
+    /// Do not trust a plan that ruckig reports as found: check every phase of every DoF
+    /// against the jerk, acceleration and velocity limits (and the position limits when they
+    /// were given). rsruckig's time-synchronised (step 2) profiles can violate them: e.g. a
+    /// velocity-interface brake from v = -0.056, a = 5.9 synchronised to another DoF's
+    /// 0.42 s used jerk -313 with a limit of 100. A rejected plan is treated as not found.
+    fn check_plan(&self) -> Result<(), String> {
+        let l = &self.limits;
+        let with_pos = self.input.max_position.is_some();
+        for (j, pr) in self.trial.trajectory.profiles[0].iter().enumerate().take(self.pos.len()) {
+            let (jl, al, vl) = (l.max_jerk[j] * (1.0 + 1e-6), l.max_acc[j] * (1.0 + 1e-6) + 1e-9, l.max_vel[j] * (1.0 + 1e-6) + 1e-9);
+            // Phases as (duration, start v, start a, jerk): the pre-trajectories, then the profile.
+            let mut phases = [(0.0, 0.0, 0.0, 0.0); 11];
+            let mut k = 0;
+            for b in [&pr.brake, &pr.accel] {
+                for i in 0..2 {
+                    if b.duration > 0.0 && b.t[i] > 0.0 {
+                        phases[k] = (b.t[i], b.v[i], b.a[i], b.j[i]);
+                        k += 1;
+                    }
+                }
+            }
+            for i in 0..7 {
+                if pr.t[i] > 0.0 {
+                    phases[k] = (pr.t[i], pr.v[i], pr.a[i], pr.j[i]);
+                    k += 1;
+                }
+            }
+            for &(t, v, a, jk) in &phases[..k] {
+                let a_end = a + jk * t;
+                let v_end = v + a * t + 0.5 * jk * t * t;
+                // Velocity extremum inside the phase where the acceleration crosses zero.
+                let tz = if jk != 0.0 { -a / jk } else { -1.0 };
+                let v_mid = if tz > 0.0 && tz < t { v - 0.5 * a * a / jk } else { v };
+                if jk.abs() > jl || a.abs() > al || a_end.abs() > al || v.abs() > vl || v_end.abs() > vl || v_mid.abs() > vl {
+                    return Err(format!(
+                        "plan rejected: joint {j} ({}) phase jerk {jk:.3} acc {a:.3}..{a_end:.3} vel {v:.3}..{v_end:.3} \
+                         outside the limits ({}, {}, {})", l.names[j], l.max_jerk[j], l.max_acc[j], l.max_vel[j]));
+                }
+            }
+            if with_pos {
+                let ext = pr.get_position_extrema();
+                if ext.min < l.min_pos[j] - 1e-9 || ext.max > l.max_pos[j] + 1e-9 {
+                    return Err(format!(
+                        "plan rejected: joint {j} ({}) reaches {:.6}..{:.6} outside the position limits",
+                        l.names[j], ext.min, ext.max));
+                }
+            }
+        }
+        Ok(())
     }
 
     fn set_position_limits(&mut self, on: bool) {
@@ -140,6 +209,10 @@ impl Streamer {
     fn brake(&mut self) -> Result<(), StreamError> {
         self.input.control_interface = ControlInterface::Velocity;
         self.input.minimum_duration = None;
+        // Every joint stops on its own time-optimal (step 1) profile, which is also its
+        // shortest stopping distance: no time synchronisation, whose step-2 profiles are the
+        // ones found violating the jerk limit, and no joint stopping later than it could.
+        self.input.synchronization = Synchronization::None;
         // Braking only needs velocity/acceleration/jerk; position limits cannot be honoured
         // by a velocity plan anyway and only make it fail.
         self.set_position_limits(false);
@@ -191,8 +264,13 @@ impl Streamer {
                 self.acc[j] = self.output.new_acceleration[j];
             }
         } else {
+            // `output` still holds the last good plan, which was checked and left the state
+            // it ends in able to stop inside the position limits. Its `time` is that of the
+            // last sample taken from it; past its end ruckig extrapolates its final state
+            // (continuous), where clamping the time froze the position while the velocity
+            // was not zero.
             self.along += self.dt;
-            let t = (self.output.time + self.along).min(self.output.trajectory.get_duration());
+            let t = self.output.time + self.along;
             let mut section = None;
             self.output.trajectory.at_time(
                 t,
@@ -252,5 +330,39 @@ mod tests {
         assert!(s.is_at_rest(1e-6));
         assert_eq!(c.violations, 0, "{}", c.last_violation);
         assert!(s.pos[0] <= 2.0 + 1e-9);
+    }
+
+    /// The safe stop of `./tether demo` (ALOHA, SIGTERM while the untrained policy drove the
+    /// arms hard): the state of the 14 joints at the first braking tick, from the recording.
+    /// A time-synchronised brake gave the right elbow (joint 9: v = -0.31, a = 9.4) a single
+    /// jerk phase of -141 rad/s^3 (limit 100) for ~0.07 s: 34 violations in a row.
+    #[test]
+    fn safe_stop_from_demo_state_within_limits() {
+        let p = [-0.11013092603368066, -0.18589781266356042, -0.21609939108664805, -0.02613815892415172, -0.1122410433991182, 0.004349564572882009, 0.036007166350533054, -0.1575793568069803, 0.02912579764494864, -0.043732727420418185, -0.0360327773684438, 0.012725591559867713, -0.06606856578787675, 0.03756715026488479];
+        let v = [0.47400591970917955, -0.04003256579312862, 0.5475037382872823, 0.3063480457839247, -0.10531732030400186, -0.09766516022199036, 0.014126453482324997, 1.0216103359315494, -1.3338349438462471, -0.31275124922906017, 0.15122817574295763, -0.8450544521236526, -1.2111452738550217, -0.006885614130233282];
+        let a = [10.0, 6.433560810275102, 7.800000000000007, -0.5896486291972335, 3.9999999999999982, 9.747704107717926, 0.3106295195167977, -1.9999999999999978, 4.482238126846859, 9.399999999999997, -2.619910096429497, -0.8000000000000018, 3.737187436172411, -0.1404292125771615];
+        let mut l = limits(14);
+        for j in 0..14 {
+            let arm = j != 6 && j != 13;
+            (l.min_pos[j], l.max_pos[j]) = if arm { (-1.7, 1.6) } else { (0.021, 0.057) };
+            (l.max_vel[j], l.max_acc[j], l.max_jerk[j]) = if arm { (3.0, 10.0, 100.0) } else { (0.1, 1.0, 10.0) };
+        }
+        let mut s = Streamer::new(l.clone(), 0.002, &p);
+        for j in 0..14 {
+            (s.vel[j], s.acc[j]) = (v[j], a[j]);
+            (s.input.current_velocity[j], s.input.current_acceleration[j]) = (v[j], a[j]);
+        }
+        let mut c = SetpointChecker::new(l, 0.002);
+        // Seed the checker's history with the two setpoints before, as the arm emitted them.
+        let back = |k: f64| -> Vec<f64> { (0..14).map(|j| p[j] - v[j] * k * 0.002 + 0.5 * a[j] * (k * 0.002).powi(2)).collect() };
+        c.check(&back(2.0));
+        c.check(&back(1.0));
+        c.check(&p);
+        for _ in 0..500 {
+            s.step(Goal::Brake).unwrap();
+            c.check(&s.pos);
+        }
+        assert!(s.is_at_rest(1e-6));
+        assert_eq!(c.violations, 0, "{}", c.last_violation);
     }
 }
