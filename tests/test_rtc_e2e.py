@@ -26,6 +26,7 @@ sys.path.insert(0, str(REPO / "bench"))
 import rtc  # noqa: E402  (bench/rtc.py: the multi-process rig and its trace analysis)
 
 from tether_schemas import SmootherState  # noqa: E402
+from test_smoother_e2e import check_limits  # noqa: E402
 
 pytestmark = [pytest.mark.skipif(not rtc.SMOOTHER.exists(), reason=f"{rtc.SMOOTHER} not built"),
               pytest.mark.timeout(180)]
@@ -71,20 +72,7 @@ def test_no_limit_violation(run) -> None:
     assert all(st.limit_violations == 0 for st in trace.statuses), trace.statuses[-1]
     assert all(st.chunks_rejected == 0 for st in trace.statuses), trace.statuses[-1].last_error
     ticks, q = rtc.command_array(trace)
-    lo = np.array([j.min_position for j in desc.joints])
-    hi = np.array([j.max_position for j in desc.joints])
-    vmax = np.array([j.max_velocity for j in desc.joints])
-    amax = np.array([j.max_acceleration for j in desc.joints])
-    assert np.all(q >= lo - 1e-9) and np.all(q <= hi + 1e-9), "setpoint outside position limits"
-    consecutive = np.diff(ticks) == 1
-    v = np.diff(q, axis=0) / CONTROL_DT
-    assert np.all(np.abs(v[consecutive]) <= vmax * (1 + 1e-6) + 1e-9), \
-        f"velocity {np.abs(v[consecutive]).max(axis=0)} > {vmax}"
-    both = consecutive[1:] & consecutive[:-1]
-    a = np.diff(v, axis=0) / CONTROL_DT
-    assert np.all(np.abs(a[both]) <= amax * (1 + 1e-6) + 1e-6), \
-        f"acceleration {np.abs(a[both]).max(axis=0)} > {amax}"
-    assert consecutive.mean() > 0.9, "most setpoints arrived, in order"
+    check_limits(list(zip(ticks, q)), desc)
 
 
 def test_no_stall(run) -> None:
