@@ -178,3 +178,13 @@ def test_rust_probe_help_lists_transport_flags():
     for flag in ("--mode", "--connect", "--listen", "--config"):
         assert flag in out.stdout
     assert find_free_port() > 0
+
+
+def test_rust_binaries_are_built_under_tether_test():
+    """Tests that need the Rust binaries skip when run by hand without them; under
+    `./tether test` (TETHER_BIN_DIR set) a missing binary is a failure, never a skip."""
+    bin_dir = os.environ.get("TETHER_BIN_DIR")
+    if not bin_dir:
+        pytest.skip("not run through ./tether (TETHER_BIN_DIR unset)")
+    for name in ("tether-smoother", "tether-bus-probe", "tether-schemagen"):
+        assert os.path.exists(os.path.join(bin_dir, name)), f"{name} missing in {bin_dir}"
