@@ -767,6 +767,9 @@ impl ::prost::Name for Observation {
     }
 }
 /// One executed context chunk h = (o_h, s_h, a_h) for in-context adaptation (MODEL.md section 5).
+/// Units of `state` and `actions`: in InferenceRequest.history, canonical units (as executed);
+/// in VlmEncodeRequest.history, normalized by the expert with the embodiment's quantile stats
+/// (q01..q99 -> \[-1, 1\]), which is what the encoder's history MLPs take.
 #[derive(Clone, PartialEq, ::prost::Message)]
 pub struct HistoryEntry {
     /// policy step the chunk started at
