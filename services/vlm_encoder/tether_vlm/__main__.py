@@ -5,16 +5,15 @@ from __future__ import annotations
 import argparse
 import logging
 import os
-import signal
 import sys
-import threading
 from pathlib import Path
 
 log = logging.getLogger("tether.vlm")
 
 
 def main(argv: list[str] | None = None) -> int:
-    from tether_bus import TransportConfig, TransportConfigError, add_transport_args
+    from tether_bus import add_transport_args
+    from tether_bus.process import stop_on_signals, transport_or_none
 
     ap = argparse.ArgumentParser(
         prog="python -m tether_vlm",
@@ -36,14 +35,9 @@ def main(argv: list[str] | None = None) -> int:
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     os.environ.setdefault("HF_HUB_OFFLINE", "1")  # never download at run time
 
-    stop = threading.Event()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda signum, _f: (log.info("signal %d: stopping", signum), stop.set()))
-    try:
-        transport = TransportConfig.from_args(args)
-        transport.to_zenoh()
-    except TransportConfigError as e:
-        print(f"error: {e}", file=sys.stderr)
+    stop = stop_on_signals(log)
+    transport = transport_or_none(args)
+    if transport is None:
         return 2
 
     import torch
