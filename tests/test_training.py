@@ -137,6 +137,17 @@ def test_training_reproducible_from_seed(recording, tmp_path) -> None:
     assert other.step() != runs[0][0]
 
 
+def test_training_stops_at_the_time_limit_and_saves(recording, tmp_path) -> None:
+    from tether_training.train import TrainError, train
+
+    with pytest.raises(TrainError, match="max_minutes"):
+        _small_cfg(recording, tmp_path / "bad", max_minutes=-1)
+    tr = train(_small_cfg(recording, tmp_path / "tl", steps=500, max_minutes=1e-6))
+    assert len(tr.losses) <= 1 and tr.summary()["steps_done"] == len(tr.losses)
+    assert (tmp_path / "tl" / "config.json").exists()
+    assert (tmp_path / "tl" / "loss.png").exists()
+
+
 def test_training_lowers_loss_and_checkpoint_serves(recording, tmp_path) -> None:
     from tether_expert.checkpoint import load_checkpoint
     from tether_training.train import Trainer

@@ -20,6 +20,9 @@ def add_arguments(p) -> None:
     p.add_argument("--stride", type=int, default=3, help="observation every N policy steps")
     p.add_argument("--checkpoint-every", type=int, default=0, metavar="N",
                    help="also save DIR/step-N every N steps (0: only at the end)")
+    p.add_argument("--max-minutes", type=float, default=0.0, metavar="M",
+                   help="stop and save after M minutes of training even if steps remain "
+                        "(0: no limit)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -36,6 +39,7 @@ def run(args) -> int:
                           seed=args.seed, init=args.init, batch=args.batch, lr=args.lr,
                           warmup_steps=args.warmup_steps, k_repeat=args.k_repeat,
                           stride=args.stride, checkpoint_every=args.checkpoint_every,
+                          max_minutes=args.max_minutes,
                           progress=not args.no_progress)
         tr = train(cfg)
     except (TrainError, DatasetError) as e:

@@ -46,12 +46,15 @@ class TrainConfig:
     paraphrase_keep: float = 0.25  # probability of keeping the recorded instruction
     stride: int = 3                # observation every `stride` policy steps
     checkpoint_every: int = 0      # 0: only at the end
+    max_minutes: float = 0.0       # > 0: stop (and save) after this much wall time
     threads: int = 2
     progress: bool = True
 
     def __post_init__(self) -> None:
         if not self.episodes:
             raise TrainError("episodes: at least one recording pattern")
+        if self.max_minutes < 0:
+            raise TrainError(f"max_minutes {self.max_minutes}: must be >= 0 (0 = no limit)")
         if self.steps < 1 or self.batch < 1 or self.k_repeat < 1:
             raise TrainError("steps, batch and k_repeat must be >= 1")
         if not (0 <= self.prompt_dropout <= 1 and 0 <= self.jitter < 1 and self.lr > 0):
@@ -335,7 +338,13 @@ def train(cfg: TrainConfig) -> Trainer:
              cfg.batch, cfg.seed)
     bar = tqdm(range(cfg.steps), desc="train", unit="step", disable=not cfg.progress,
                dynamic_ncols=True)
+    t_start = time.monotonic()
     for i in bar:
+        if cfg.max_minutes and time.monotonic() - t_start > 60 * cfg.max_minutes:
+            # The schedule assumed cfg.steps: the learning rate has not decayed all the way.
+            log.warning("stopping after %d of %d steps: --max-minutes %.0f reached", i,
+                        cfg.steps, cfg.max_minutes)
+            break
         v = tr.step()
         bar.set_postfix(loss=f"{v:.4f}", lr=f"{tr.sched.get_last_lr()[0]:.2e}")
         if cfg.checkpoint_every and (i + 1) % cfg.checkpoint_every == 0 and i + 1 < cfg.steps:
