@@ -32,7 +32,8 @@ def _words(text: str) -> set[str]:
 
 def test_held_out_wordings_never_appear_in_training() -> None:
     held = held_out_words()
-    assert {"lift", "get", "scarlet", "emerald", "azure", "brick", "box", "kindly"} <= held
+    assert {"lift", "get", "brick", "box", "kindly"} <= held
+    assert not held & {"scarlet", "emerald", "azure"}   # colour words are all trained
     for ins in INSTRUCTIONS:
         train, test = training_wordings(ins), held_out_wordings(ins)
         assert len(train) > 50 and len(test) > 50

@@ -16,17 +16,15 @@ import re
 from dataclasses import dataclass
 
 # Colour words: the canonical one first. Hue-preserving synonyms only, so that the visual
-# grounding of the colour stays the same.
+# grounding of the colour stays the same. No colour word is held out: the tiny preset's language
+# tower is trained from scratch on these instructions, so it cannot ground a colour word it has
+# never read (a pretrained Qwen-VL could). Unseen wordings vary everything else.
 COLOURS_TRAIN: dict[str, tuple[str, ...]] = {
-    "red": ("red", "crimson"),
-    "green": ("green", "lime"),
-    "blue": ("blue", "navy"),
+    "red": ("red", "crimson", "scarlet"),
+    "green": ("green", "lime", "emerald"),
+    "blue": ("blue", "navy", "azure"),
 }
-COLOURS_HELD_OUT: dict[str, tuple[str, ...]] = {
-    "red": ("scarlet",),
-    "green": ("emerald",),
-    "blue": ("azure",),
-}
+COLOURS_HELD_OUT: dict[str, tuple[str, ...]] = {"red": (), "green": (), "blue": ()}
 VERBS_TRAIN = ("pick up", "grab", "take")
 VERBS_HELD_OUT = ("lift", "get")
 OBJECTS_TRAIN = ("cube", "block")
