@@ -79,7 +79,8 @@ services:
     host: local
     args: [--robot-id, demo0, --source, policy, --model, tiny,
            --method, "${TETHER_DEMO_METHOD:-rtc_identity}",
-           --instruction, "${TETHER_DEMO_INSTRUCTION:-transfer the red cube to the left}"]
+           # Empty: the smoother asks the gateway for the current episode's instruction.
+           --instruction, "${TETHER_DEMO_INSTRUCTION:-}"]
     depends_on: [gateway, action_expert, recorder]
     stop_timeout_s: 5
     restart: { policy: always, max_restarts: 5, backoff_s: 0.5 }

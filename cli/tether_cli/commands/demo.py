@@ -28,7 +28,12 @@ def add_arguments(p) -> None:
     p.add_argument("--episodes", type=int, default=3, help="episodes to run (default 3)")
     p.add_argument("--seconds", type=float, default=20.0,
                    help="time limit of one episode in s (default 20)")
-    p.add_argument("--embodiment", choices=["aloha", "ur5e"], default="aloha")
+    p.add_argument("--embodiment", choices=["aloha", "ur5e"], default=None,
+                   help="sim robot (default: the one the checkpoint was trained for; aloha for "
+                        "an untrained policy)")
+    p.add_argument("--seed", type=int, default=1000,
+                   help="scene seed of the first episode, then +1 (default 1000: scenes the "
+                        "demonstrations, seeds 0..999, never showed)")
     p.add_argument("--link", default="wifi-good",
                    help="simulated WiFi profile: none, wifi-good, wifi-busy (default wifi-good)")
     p.add_argument("--method", default="rtc_identity",
@@ -56,6 +61,19 @@ def _checkpoint(args, out: Path) -> tuple[Path, bool]:
     subprocess.run([sys.executable, "-m", "tether_expert.checkpoint", "--init", "tiny", "--out",
                     str(ck), "--seed", "0"], check=True, cwd=ROOT, capture_output=True)
     return ck, False
+
+
+def _embodiment(args, ck: Path) -> str:
+    """--embodiment, else the first platform the checkpoint was trained on (config.json
+    `embodiments`), else ALOHA."""
+    if args.embodiment:
+        return args.embodiment
+    try:
+        trained = json.loads((ck / "config.json").read_text()).get("embodiments") or []
+    except (OSError, ValueError):
+        trained = []
+    names = {"robot_aloha": "aloha", "robot_ur5e": "ur5e"}
+    return next((names[p] for p in trained if p in names), "aloha")
 
 
 def _pct(xs: list[float], q: float) -> float | None:
@@ -105,6 +123,7 @@ def run(args) -> int:
     out = (args.out or ROOT / "runs" / "demo" / time.strftime("%Y%m%d-%H%M%S")).resolve()
     out.mkdir(parents=True, exist_ok=True)
     ck, trained = _checkpoint(args, out)
+    args.embodiment = _embodiment(args, ck)
     ports = {k: str(_free_port()) for k in ("ROBOT", "LINK", "GPU")}
     env = {f"TETHER_DEMO_{k}_PORT": v for k, v in ports.items()}
     env.update(TETHER_DEMO_OUT=str(out), TETHER_CHECKPOINT=str(ck), TETHER_DEMO_LINK=args.link,
@@ -133,7 +152,8 @@ def run(args) -> int:
         for ep in range(args.episodes):
             if sup.stopping.is_set():
                 break
-            st = bus.query("episode_reset", ResetRequest(seed=ep), EpisodeStatus, timeout_s=10,
+            seed = args.seed + ep
+            st = bus.query("episode_reset", ResetRequest(seed=seed), EpisodeStatus, timeout_s=10,
                            robot="demo0")
             t0, success = time.monotonic(), False
             while time.monotonic() - t0 < args.seconds and not sup.stopping.is_set():
@@ -150,9 +170,9 @@ def run(args) -> int:
             with watch.lock:
                 s = watch.status
                 state = SmootherState.Name(s.state) if s else "none"
-            episodes.append({"seed": ep, "task": st.task, "instruction": st.instruction,
+            episodes.append({"seed": seed, "task": st.task, "instruction": st.instruction,
                              "success": success, "seconds": round(dt, 1)})
-            print(f"  episode {ep + 1}/{args.episodes} ({st.task}, seed {ep}): "
+            print(f"  episode {ep + 1}/{args.episodes} ({st.task}, seed {seed}): "
                   f"{'SUCCESS' if success else 'no success'} after {dt:.1f} s; "
                   f"smoother {state}, {watch.chunks} chunks so far", flush=True)
     except Exception as e:  # report and still stop everything in order

@@ -86,7 +86,8 @@ pub struct SmootherConfig {
     /// Measured delays excluded at start (model warm-up / compile outliers)
     #[arg(long, default_value_t = 1)]
     pub delay_warmup: usize,
-    /// Natural-language task sent in the prompt
+    /// Natural-language task sent in the prompt (default: the instruction of the robot's
+    /// current episode, from the gateway's episode/status before every request)
     #[arg(long, default_value = "")]
     pub instruction: String,
     /// Spin (busy-wait) this many microseconds before each tick instead of sleeping

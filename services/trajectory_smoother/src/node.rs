@@ -96,9 +96,14 @@ fn spawn_worker(
 ) -> Result<()> {
     let key = topics::key("infer", &[("model", &cfg.model)]);
     let mut copy = bus.publisher::<v1::InferenceRequest>("request", &[("robot", &cfg.robot_id)])?;
+    let status_key = topics::key("episode_status", &[("robot", &cfg.robot_id)]);
     std::thread::Builder::new().name("request".into()).spawn(move || {
+        let mut instruction = cfg.instruction.clone();
         for spec in requests {
-            let mut req = build_request(&spec, &cfg, &desc, &latest);
+            if cfg.instruction.is_empty() {
+                follow_episode_instruction(&bus, &status_key, &mut instruction);
+            }
+            let mut req = build_request(&spec, &cfg, &desc, &latest, &instruction);
             let timeout = Duration::from_millis(cfg.policy_timeout_ms as u64);
             // The copy goes out first so that its stamp is the send time: recorders and the
             // demo measure request -> chunk latency on the robot's own clock from it.
@@ -116,6 +121,21 @@ fn spawn_worker(
         }
     })?;
     Ok(())
+}
+
+/// Without `--instruction`, the prompt says what the robot's current episode asks for: the
+/// gateway's episode/status (a reset changes it). Asked before every request, so the first
+/// request after a reset already carries the new task; a gateway that does not answer keeps
+/// the last instruction.
+fn follow_episode_instruction(bus: &Bus, key: &str, instruction: &mut String) {
+    match bus.query::<v1::ResetRequest, v1::EpisodeStatus>(key, None, Duration::from_millis(300)) {
+        Ok(st) if !st.instruction.is_empty() && st.instruction != *instruction => {
+            tracing::info!(instruction = %st.instruction, seed = st.seed, "instruction from the episode");
+            *instruction = st.instruction;
+        }
+        Ok(_) => {}
+        Err(e) => tracing::debug!("episode status not available ({e}); instruction unchanged"),
+    }
 }
 
 fn spawn_publisher(bus: &Bus, robot: &str, out: Receiver<Outgoing>) -> Result<()> {

@@ -48,6 +48,7 @@ pub fn build_request(
     cfg: &SmootherConfig,
     desc: &v1::EmbodimentDescription,
     latest: &Latest,
+    instruction: &str,
 ) -> v1::InferenceRequest {
     let rtc = v1::RtcFields {
         method: cfg.method.rtc_method() as i32,
@@ -65,7 +66,7 @@ pub fn build_request(
         step: spec.step,
         prompt: Some(v1::PromptFields {
             embodiment: desc.platform.clone(),
-            instruction: cfg.instruction.clone(),
+            instruction: instruction.to_string(),
             speed: 0,
             fps: desc.policy_rate_hz.round() as u32,
             camera_view_direction: desc.cameras.first().map(|c| c.view_direction.clone()).unwrap_or_default(),
