@@ -215,3 +215,59 @@ def test_sigterm_decelerates_and_reports_stopped(rig) -> None:
         commands = rec.commands[n0:]
     check_limits(commands, rig["desc"])
     assert np.abs(commands[-1][2]).max() < 1e-3
+
+
+def test_prompt_follows_the_episode_instruction(launch) -> None:
+    """Without --instruction the smoother asks the gateway for the episode's instruction before
+    every request: after a reset to another task the next requests carry the new wording. No
+    policy runs, so each request fails fast and the smoother asks again."""
+    from tether_schemas import EpisodeStatus, InferenceRequest, ResetRequest
+
+    robot, sim_ep, sm_ep = "r-instr", loopback_endpoint(), loopback_endpoint(find_free_port())
+    sim = launch.python_module("sim", "tether_sim", "--robot-id", robot, "--embodiment", "ur5e",
+                               "--no-cameras", "--listen", sim_ep)
+    assert sim.wait_for_log("ready", 60), sim.log_text()
+    from tether_bus import Bus, TransportConfig, open_session
+    session = open_session(TransportConfig(mode="peer", connect=(sim_ep,)))
+    bus = Bus(session, name="test")
+    seen: list[str] = []
+    lock = threading.Lock()
+
+    def on_request(m: InferenceRequest) -> None:
+        with lock:
+            seen.append(m.prompt.instruction)
+
+    sm_bus = sm_session = None
+    try:
+        first = bus.query("episode_reset", ResetRequest(seed=1, task="pick_red_cube"),
+                          EpisodeStatus, timeout_s=10.0, robot=robot)
+        smoother = launch("smoother", [
+            str(SMOOTHER), "--robot-id", robot, "--source", "policy", "--policy-timeout-ms",
+            "300", "--connect", sim_ep, "--listen", sm_ep], env={"RUST_LOG": "info"})
+        assert smoother.wait_for_log("described", 30), smoother.log_text()
+        # Peers do not forward for each other: hear the request copies from the smoother.
+        sm_session = open_session(TransportConfig(mode="peer", connect=(sm_ep,)))
+        sm_bus = Bus(sm_session, name="test-requests")
+        sm_bus.subscribe("request", InferenceRequest, on_request, robot=robot)
+
+        def wait_for(text: str, timeout_s: float = 15.0) -> bool:
+            end = time.monotonic() + timeout_s
+            while time.monotonic() < end:
+                with lock:
+                    if text in seen:
+                        return True
+                time.sleep(0.1)
+            return False
+
+        assert "red cube" in first.instruction
+        assert wait_for(first.instruction), (seen[-3:], smoother.log_text()[-2000:])
+        second = bus.query("episode_reset", ResetRequest(seed=2, task="pick_blue_cube"),
+                           EpisodeStatus, timeout_s=10.0, robot=robot)
+        assert "blue cube" in second.instruction
+        assert wait_for(second.instruction), (seen[-3:], smoother.log_text()[-2000:])
+        assert "instruction from the episode" in smoother.log_text()
+    finally:
+        for b in (sm_bus, bus):
+            if b is not None:
+                b.close()
+                b.session.close()
