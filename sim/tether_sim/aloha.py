@@ -8,6 +8,11 @@ Dynamics are retuned for position tracking: the file's joint frictionloss (30-60
 wrist servos miss a commanded pose by up to 0.6 rad; we keep the kinematics and geometry as in
 the file (what the server's Pinocchio loads) and change only friction, gains and gravity
 compensation, i.e. model a servo that tracks its setpoint.
+
+Contacts: the file gives the finger pads and the cube `solimp="2 1 0.01"`. MuJoCo clamps an
+impedance above 1 to 0.9999, so these contacts are nearly rigid; squeezed by the gripper servo
+(~17 N) the cube then stick-slips between the pads and the fingers never settle (the grasp gate
+timed out on most ALOHA demonstrations). We give those geoms MuJoCo's default impedance.
 """
 
 from __future__ import annotations
@@ -30,6 +35,9 @@ ARM_JOINTS = ("waist", "shoulder", "elbow", "forearm_roll", "wrist_angle", "wris
 GAINS = {"waist": (600, 15), "shoulder": (1200, 30), "elbow": (800, 20),
          "forearm_roll": (150, 3), "wrist_angle": (150, 3), "wrist_rotate": (80, 1.6)}
 GRIPPER_GAINS = (800.0, 10.0)   # N/m, N*s/m
+# MuJoCo's default solimp (dmin, dmax, width, midpoint, power), for the geoms the file gives
+# an out-of-range one (dmin > 1: the finger pads and the cube).
+CONTACT_SOLIMP = (0.9, 0.95, 0.001, 0.5, 2.0)
 HOME_ARM = (0.0, -0.96, 1.16, 0.0, -0.3, 0.0)
 HOME_GRIPPER = 0.044          # m, open (range 0.021 closed .. 0.057 wide open)
 ARM_LIMITS = (3.0, 10.0, 100.0)        # rad/s, rad/s^2, rad/s^3
@@ -98,6 +106,10 @@ def build() -> SimScene:
         freeze_camera(cam, target_local=(0.15, 0.0, 0.01))
         # The file's 20 deg sees only the gripper; ALOHA's wrist cameras are wide-angle.
         cam.fovy = WRIST_FOVY
+
+    for g in spec.geoms:
+        if g.solimp[0] > 1.0:
+            g.solimp = CONTACT_SOLIMP
 
     for a in list(spec.actuators):
         spec.delete(a)
