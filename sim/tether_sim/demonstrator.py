@@ -98,6 +98,7 @@ class Segment:
     joints: np.ndarray | None = None
     gate: tuple[int, ...] = ()
     free: bool = False                # joint-space path to the IK solution of the target
+    home_arms: tuple[int, ...] = ()   # free segments only: these arms go home meanwhile
 
 
 @dataclass
@@ -167,6 +168,9 @@ class Planner:
                 goal = self.kin.ik(i, pos, rot_z(yaw) @ self.rot0[i], goal, iters=1000)
             for i, g in seg.grip.items():
                 goal[self.kin.arms[i].gripper] = g
+            for i in seg.home_arms:
+                idx = [*self.kin.arms[i].joints, self.kin.arms[i].gripper]
+                goal[idx] = self.kin.scene.home[idx]
             return [q0 + si * (goal - q0) for si in s]
         if seg.joints is not None:
             return [q0 + si * (seg.joints - q0) for si in s]
@@ -191,9 +195,15 @@ def grasp_yaw(cube_yaw: float) -> float:
 
 def pick_place_segments(cube: Obj, target: Obj, rng: np.random.Generator, *, arm: int,
                         open_grip: float, closed_grip: float, home: np.ndarray,
-                        lift: float = 0.15, grasp_dz: float = 0.0) -> list[Segment]:
+                        lift: float = 0.15, grasp_dz: float = 0.0, clearance: float = 0.1,
+                        close_s: float = 1.6, open_s: float = 1.6, release_grip: float | None = None,
+                        go_home: bool = True,
+                        home_arms: tuple[int, ...] = ()) -> list[Segment]:
     """Approach above the cube, descend, close, lift, carry above the target, lower, open,
-    retreat, return home. Seeded variety: approach height, speed, grasp offsets, drop point."""
+    retreat, return home. Seeded variety: approach height, speed, grasp offsets, drop point.
+    `clearance`: carry height above the drop point, and the retreat. `release_grip`: the
+    gripper target of the release (default `open_grip`). `go_home=False` ends
+    after the retreat; `home_arms` go home during the approach (another arm's hand-off)."""
     speed = rng.uniform(0.15, 0.3)                 # m/s, free Cartesian moves
     slow = 0.5 * speed                             # near the cube and the target
     approach = rng.uniform(0.06, 0.12)             # m above the grasp point
@@ -205,20 +215,21 @@ def pick_place_segments(cube: Obj, target: Obj, rng: np.random.Generator, *, arm
     # Release with the cube's bottom a little above the target's floor (its box bottom).
     floor = target.pos[2] - target.half[2]
     drop = np.array([*drop_xy, floor + cube.half[2] + rng.uniform(0.01, 0.025)])
-    carry_z = max(lift, drop[2] + 0.1)
+    carry_z = max(lift, drop[2] + clearance)
     lifted = np.array([*grasp[:2], carry_z])
-    return [
+    segs = [
         Segment("approach", 1.5, speed, ee={arm: (grasp + (0, 0, approach), yaw)},
-                grip={arm: open_grip}, free=True),
+                grip={arm: open_grip}, free=True, home_arms=home_arms),
         Segment("descend", 0.8, slow, ee={arm: (grasp, yaw)}),
-        Segment("close", 1.6, grip={arm: closed_grip}, gate=(arm,)),
+        Segment("close", close_s, grip={arm: closed_grip}, gate=(arm,)),
         Segment("lift", 0.8, slow, ee={arm: (lifted, yaw)}),
         Segment("carry", 1.0, speed, ee={arm: (np.array([*drop[:2], carry_z]), 0.0)}),
         Segment("lower", 0.8, slow, ee={arm: (drop, 0.0)}),
-        Segment("open", 1.6, grip={arm: open_grip}),
-        Segment("retreat", 0.8, slow, ee={arm: (drop + (0, 0, 0.1), 0.0)}),
-        Segment("home", 2.0, joints=home),
+        Segment("open", open_s, grip={arm: open_grip if release_grip is None
+                                      else release_grip}),
+        Segment("retreat", 0.8, slow, ee={arm: (drop + (0, 0, clearance), 0.0)}),
     ]
+    return segs + [Segment("home", 2.0, joints=home)] if go_home else segs
 
 
 def plan_recovery(desc: EmbodimentDescription, kin: Kinematics, q: np.ndarray) -> Plan:
@@ -253,6 +264,7 @@ def rot_y(a: float) -> np.ndarray:
 
 
 ALOHA_HANDOFF = (0.0, 0.5)    # m, table midline: both arms reach it top-down
+ALOHA_RELEASE = 0.05          # m, gripper target of a release (0.021 closed .. 0.057 open)
 
 
 def plan_aloha_transfer(desc: EmbodimentDescription, kin: Kinematics, status: EpisodeStatus,
@@ -271,13 +283,21 @@ def plan_aloha_transfer(desc: EmbodimentDescription, kin: Kinematics, status: Ep
                   np.array([cube.half[0] + 0.02, cube.half[1] + 0.02, 0.0]))
     # Set down on the midline the cube's faces are square to the base (its grasp yaw -> 0).
     placed = Obj("red_cube", np.array([*ALOHA_HANDOFF, cube.pos[2]]), 0.0, cube.half)
-    kw = dict(home=kin.scene.home, grasp_dz=0.008, lift=0.12)
+    # Shorter than UR5e's defaults so that an episode fits `tether demos`' 20 s timeout: 6 cm
+    # clearance over the drop point, a release that opens to 0.05 (the fingers, stopped on the
+    # cube at ~0.0425, clear it by 7 mm a side), joint speeds up to 0.7 of the limits, and
+    # the right arm goes home while the left arm approaches the hand-off.
+    kw = dict(home=kin.scene.home, grasp_dz=0.008, lift=0.08, clearance=0.06, close_s=1.1,
+              open_s=1.0,
+              release_grip=ALOHA_RELEASE)
     segs = []
-    for arm, obj, target in ((right, cube, handoff), (left, placed, objs["target_zone"])):
+    for arm, obj, target, extra in ((right, cube, handoff, dict(go_home=False)),
+                                    (left, placed, objs["target_zone"],
+                                     dict(home_arms=(right,)))):
         g = desc.joints[kin.arms[arm].gripper]
         segs += pick_place_segments(obj, target, rng, arm=arm, open_grip=g.max_position,
-                                    closed_grip=g.min_position, **kw)
-    return Planner(desc, kin, rot0=rot0).build(q_start, segs)
+                                    closed_grip=g.min_position, **kw, **extra)
+    return Planner(desc, kin, speed_fraction=0.7, rot0=rot0).build(q_start, segs)
 
 
 PLANNERS = {("robot_ur5e", "pick"): plan_ur5e_pick,
