@@ -27,7 +27,8 @@ def _json_lines(text: str) -> list[dict]:
     return [json.loads(line) for line in text.splitlines() if line.startswith("{")]
 
 
-def run_demo(launch, embodiment: str, task: str, seed: int) -> dict:
+def run_demo(launch, embodiment: str, task: str, seed: int, episodes: int = 1,
+             timeout_s: float = EPISODE_TIMEOUT_S) -> dict:
     sim_ep, sm_ep = loopback_endpoint(), loopback_endpoint(find_free_port())
     sim = launch.python_module(
         "sim", "tether_sim", "--robot-id", ROBOT, "--embodiment", embodiment, "--task", task,
@@ -46,14 +47,13 @@ def run_demo(launch, embodiment: str, task: str, seed: int) -> dict:
         desc = bus.query("describe", None, EmbodimentDescription, timeout_s=5.0, robot=ROBOT)
         source = launch.python_module(
             "demo", "tether_sim.scripted", "--robot-id", ROBOT, "--pattern", "pick",
-            "--episodes", "1", "--seed", str(seed), "--horizon", "32",
+            "--episodes", str(episodes), "--seed", str(seed), "--horizon", "32",
             "--connect", sim_ep, "--connect", sm_ep)
         t0 = time.monotonic()
-        while source.alive() and time.monotonic() - t0 < EPISODE_TIMEOUT_S:
+        while source.alive() and time.monotonic() - t0 < timeout_s:
             time.sleep(0.2)
         elapsed = time.monotonic() - t0
-        assert not source.alive(), \
-            f"no result in {EPISODE_TIMEOUT_S} s: {source.log_text()[-3000:]}"
+        assert not source.alive(), f"no result in {timeout_s} s: {source.log_text()[-3000:]}"
         assert source.proc.returncode == 0, source.log_text()[-3000:]
         lines = _json_lines(source.log_text())
         status = bus.query("episode_status", None, EpisodeStatus, timeout_s=5.0, robot=ROBOT)
@@ -67,19 +67,30 @@ def run_demo(launch, embodiment: str, task: str, seed: int) -> dict:
         session.close()
 
 
-def assert_demo_ok(r: dict, seed: int) -> None:
-    assert len(r["lines"]) == 1, r["log"][-3000:]
-    line = r["lines"][0]
-    assert line["seed"] == seed and line["result"] == "done", line
-    assert line["success"] and r["status"].success, (line, r["log"][-3000:])
+def assert_demo_ok(r: dict, seed: int, episodes: int = 1) -> None:
+    assert len(r["lines"]) == episodes, r["log"][-3000:]
+    for i, line in enumerate(r["lines"]):
+        assert line["seed"] == seed + i and line["result"] == "done", line
+        assert line["success"], (line, r["log"][-3000:])
+    assert r["status"].success, r["log"][-3000:]
     assert len(r["commands"]) > 2000, "the smoother streamed setpoints the whole episode"
     check_limits(r["commands"], r["desc"])
     assert r["last"].limit_violations == 0 and r["last"].chunks_rejected == 0, r["last"]
     q = np.stack([c[1] for c in r["commands"]])
     assert np.ptp(q, axis=0).max() > 0.3, "the arm moved"
-    print(f"seed {seed}: success in {r['elapsed']:.1f} s, {len(r['commands'])} setpoints")
+    print(f"seeds {seed}..{seed + episodes - 1}: success in {r['elapsed']:.1f} s, "
+          f"{len(r['commands'])} setpoints")
 
 
 def test_ur5e_pick_succeeds_within_limits(launch) -> None:
     seed = 3
     assert_demo_ok(run_demo(launch, "ur5e", "pick_cube", seed), seed)
+
+
+def test_aloha_transfer_succeeds_within_limits(launch) -> None:
+    """Two hand-off episodes in one demonstrator run (~19 s each): both grasp gates settle
+    (the chatter of docs/demonstrator.md is gone) and the cube ends in the target zone."""
+    seed = 0
+    r = run_demo(launch, "aloha", "transfer_cube", seed, episodes=2, timeout_s=60.0)
+    assert_demo_ok(r, seed, episodes=2)
+    assert "grasp failed" not in r["log"], r["log"][-3000:]
