@@ -1,20 +1,29 @@
-"""Closed-loop evaluation of a checkpoint through the full distributed stack (`tether eval`).
+"""Closed-loop evaluation of a checkpoint through the full distributed stack (`tether eval`,
+`tether bench closed-loop`).
 
 Processes over loopback Zenoh: MuJoCo gateway, VLM encoder, action expert (the checkpoint),
 optionally the link emulator between the smoother and the policy, and the Rust smoother with
 `--source policy`. The smoother takes the instruction on its command line only, so it is
 restarted for every episode (which also re-anchors it at the reset pose: a reset teleports
-the arm home). Per episode: reset with a seed, start the smoother with the wording, poll
+the arm home); so is the link emulator, so that each episode's link report is its own. The
+VLM encoder and the expert start once (`EvalStack`) and serve every episode. Per episode:
+reset with a seed, start the link and the smoother with the wording and method, poll
 episode/status until success or the timeout. Reported per task and per wording kind (the
 recorded instruction, seen training paraphrases, held-out paraphrases): success rate with a
 95 % Wilson interval, and time to success.
+
+Every process gets a Zenoh config with multicast and gossip off: with gossip a smoother
+learns the expert's own locator through the link and can connect around it.
 """
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 import random
+import statistics
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,6 +35,8 @@ from tether_training.procs import Stack, loopback, smoother_binary
 log = logging.getLogger("tether.training.eval")
 
 KINDS = ("original", "seen", "held_out")
+METHODS = ("sync", "naive", "hard", "rtc_vjp", "rtc_identity")
+ZENOH_CONFIG = "{ scouting: { multicast: { enabled: false }, gossip: { enabled: false } } }\n"
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
@@ -57,6 +68,9 @@ class EvalConfig:
     model_id: str = "tiny"
     robot_id: str = "eval0"
     log_dir: Path = Path("runs/eval-logs")
+    execution_horizon: int = 10
+    d_init: int = 3
+    camera_rate_hz: float = 30.0    # the gateway's default
 
     def __post_init__(self) -> None:
         for t in self.tasks:
@@ -66,6 +80,26 @@ class EvalConfig:
             raise ValueError(f"kinds {bad}: expected some of {KINDS}")
         if self.episodes < 1 or self.timeout_s <= 0:
             raise ValueError("episodes >= 1 and timeout_s > 0 required")
+        if self.method not in METHODS:
+            raise ValueError(f"method {self.method!r}: expected one of {METHODS}")
+
+
+@dataclass(frozen=True)
+class LinkSpec:
+    """The link emulator between the smoother and the policy (one per episode).
+    `rtt_ms` overrides the profile's delay with a ROUND TRIP: each direction gets rtt/2,
+    with uniform jitter of +- `jitter_frac` of that half."""
+    profile: str = "none"
+    rtt_ms: float | None = None
+    jitter_frac: float = 0.1
+    seed: int = 1
+
+    def argv(self) -> list[str]:
+        a = ["--profile", self.profile, "--seed", str(self.seed)]
+        if self.rtt_ms is not None:
+            one_way = self.rtt_ms / 2.0
+            a += ["--delay-ms", f"{one_way:g}", "--jitter-ms", f"{one_way * self.jitter_frac:g}"]
+        return a
 
 
 @dataclass
@@ -76,6 +110,16 @@ class EpisodeResult:
     seed: int
     success: bool
     time_to_success_s: float | None
+    method: str = "rtc_identity"                  # the smoother's --method
+    rtt_ms: float | None = None                   # injected round trip (None: no override)
+    # what the smoother published (tether/<robot>/status), last status of the episode
+    chunks_received: int = 0
+    stale_chunks: int = 0
+    limit_violations: int = 0
+    measured_delay_steps_p50: float | None = None  # one sample per answer (last_delay_steps)
+    # the link emulator's own report: requests up, answers down
+    link_up_bytes: int | None = None
+    link_one_way_ms_p50: float | None = None
 
 
 @dataclass
@@ -104,92 +148,236 @@ def pick_wording(instruction: str, kind: str, rng: random.Random) -> str:
     return rng.choice(ws) if ws else instruction
 
 
-def _start_policy(stack: Stack, cfg: EvalConfig) -> str:
-    """VLM encoder + action expert; returns the endpoint the smoother must connect to."""
-    vlm_ep, pol_ep = loopback(), loopback()
-    ck = str(cfg.checkpoint)
-    vlm = stack.python("vlm_encoder", "tether_vlm", "--model", cfg.model_id, "--checkpoint", ck,
+class StatusWatch:
+    """Keeps the smoother's last SmootherStatus and one measured delay per answer (when
+    chunks_received grew by exactly one between two statuses)."""
+
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.last = None
+        self.delays: list[float] = []
+
+    def chunks(self) -> int:
+        with self.lock:
+            return int(self.last.chunks_received) if self.last is not None else 0
+
+    def __call__(self, st) -> None:
+        with self.lock:
+            if self.last is not None and st.chunks_received - self.last.chunks_received == 1:
+                self.delays.append(float(st.last_delay_steps))
+            self.last = st
+
+
+class EvalStack:
+    """VLM encoder + action expert once for the whole run; a gateway per task (`use_task`);
+    per `episode` a fresh link emulator (when asked) and smoother."""
+
+    def __init__(self, cfg: EvalConfig) -> None:
+        self.cfg = cfg
+        self.log_dir = Path(cfg.log_dir)
+        self.sm_bin = smoother_binary()
+        self.stack = Stack(self.log_dir)
+        self.zenoh_config = self.log_dir / "zenoh.json5"
+        self.policy_ep = ""
+        self.task = ""
+        self.sim = self.sim_ep = self.session = self.bus = None
+        self._early = None   # (task, proc, endpoint): the first gateway, started early
+
+    def __enter__(self) -> "EvalStack":
+        if not self.sm_bin.exists():
+            raise FileNotFoundError(f"{self.sm_bin}: build the smoother (cargo build --release)")
+        if not (Path(self.cfg.checkpoint) / "config.json").exists():
+            raise FileNotFoundError(f"{self.cfg.checkpoint}: not a checkpoint (no config.json)")
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        self.zenoh_config.write_text(ZENOH_CONFIG)
+        try:
+            if self.cfg.tasks:   # the first gateway starts while the policy loads
+                self._early = (self.cfg.tasks[0], *self._spawn_gateway(self.cfg.tasks[0]))
+            self._start_policy()
+        except BaseException:
+            self.close()
+            raise
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        self.stop_gateway()
+        self.stack.close()
+
+    def _py(self, name: str, module: str, *args: str):
+        return self.stack.python(name, module, *args, "--config", str(self.zenoh_config))
+
+    def _session(self, endpoint: str):
+        from tether_bus import TransportConfig, open_session
+
+        return open_session(TransportConfig(mode="peer", connect=(endpoint,),
+                                            config_file=str(self.zenoh_config)))
+
+    def _start_policy(self) -> None:
+        """VLM encoder + action expert; the smoother (or a link) connects to `policy_ep`."""
+        cfg, ck = self.cfg, str(self.cfg.checkpoint)
+        vlm_ep, self.policy_ep = loopback(), loopback()
+        vlm = self._py("vlm_encoder", "tether_vlm", "--model", cfg.model_id, "--checkpoint", ck,
                        "--threads", "1", "--listen", vlm_ep)
-    stack.need(vlm, "ready", 120)
-    exp = stack.python("action_expert", "tether_expert", "--model", cfg.model_id,
+        self.stack.need(vlm, "ready", 120)
+        exp = self._py("action_expert", "tether_expert", "--model", cfg.model_id,
                        "--checkpoint", ck, "--vlm-model", cfg.model_id, "--threads", "1",
-                       "--connect", vlm_ep, "--listen", pol_ep)
-    stack.need(exp, "ready", 120)
-    if not cfg.link_profile:
-        return pol_ep
-    link_port = loopback().rsplit(":", 1)[1]
-    stack.python("linkemu", "tether_orchestration.linkemu", "--listen", f"127.0.0.1:{link_port}",
-                 "--forward", pol_ep.removeprefix("tcp/"), "--profile", cfg.link_profile)
-    time.sleep(0.5)
-    return f"tcp/127.0.0.1:{link_port}"
+                       "--connect", vlm_ep, "--listen", self.policy_ep)
+        self.stack.need(exp, "ready", 120)
+
+    def _spawn_gateway(self, task: str):
+        cfg, ep = self.cfg, loopback()
+        proc = self._py(f"sim-{task}", "tether_sim", "--robot-id", cfg.robot_id, "--embodiment",
+                        embodiment_for(task), "--task", task, "--seed", str(cfg.seed),
+                        "--camera-rate", f"{cfg.camera_rate_hz:g}", "--listen", ep)
+        return proc, ep
+
+    def use_task(self, task: str) -> None:
+        """The gateway for `task` (the previous task's gateway is stopped)."""
+        from tether_bus import Bus
+
+        if task == self.task:
+            return
+        self.stop_gateway()
+        early, self._early = self._early, None
+        if early is not None and early[0] == task and early[1].alive:
+            self.sim, self.sim_ep = early[1], early[2]
+        else:
+            if early is not None:
+                self.stack.stop(early[1])
+            self.sim, self.sim_ep = self._spawn_gateway(task)
+        self.stack.need(self.sim, "ready", 90)
+        cfg = self.cfg
+        self.session = self._session(self.sim_ep)
+        self.bus = Bus(self.session, name="eval", robot_id=cfg.robot_id)
+        self.task = task
+
+    def stop_gateway(self) -> None:
+        """Stop the current gateway (the next episode starts its task's gateway again)."""
+        if self.bus is not None:
+            self.bus.close()
+            self.session.close()
+        if self.sim is not None:
+            self.stack.stop(self.sim)
+        self.sim = self.sim_ep = self.session = self.bus = None
+        self.task = ""
+
+    def _start_link(self, name: str, link: LinkSpec):
+        report = self.log_dir / f"{name}.json"
+        report.unlink(missing_ok=True)
+        port = loopback().rsplit(":", 1)[1]
+        proc = self.stack.python(name, "tether_orchestration.linkemu", "--listen",
+                                 f"127.0.0.1:{port}", "--forward",
+                                 self.policy_ep.removeprefix("tcp/"), *link.argv(),
+                                 "--report", str(report))
+        self.stack.need(proc, "link ready", 30)
+        return proc, f"tcp/127.0.0.1:{port}", report
+
+    def episode(self, task: str, seed: int, *, kind: str = "original", method: str | None = None,
+                link: LinkSpec | None = None, rng: random.Random | None = None,
+                tag: str | None = None, timeout_s: float | None = None,
+                until_chunks: int | None = None) -> EpisodeResult:
+        """Reset to `seed`, run the smoother (through `link` when given) until success, the
+        timeout (default cfg.timeout_s) or, with `until_chunks`, that many chunks received.
+        `tag` names the logs (default: the wording kind)."""
+        from tether_bus import Bus
+        from tether_schemas import EpisodeStatus, ResetRequest, SmootherStatus
+
+        cfg, rid = self.cfg, self.cfg.robot_id
+        method = method or cfg.method
+        self.use_task(task)
+        bus = self.bus
+        st = bus.query("episode_reset", ResetRequest(seed=seed, task=task), EpisodeStatus,
+                       timeout_s=10.0, robot=rid)
+        wording = pick_wording(st.instruction, kind, rng or random.Random(seed))
+        name = f"{task}-{tag or kind}-{seed}"
+        link_proc = report = None
+        watch, sm_session, sm_bus, sm = StatusWatch(), None, None, None
+        ok, tts = False, None
+        try:
+            policy_ep = self.policy_ep
+            if link is not None:
+                link_proc, policy_ep, report = self._start_link(f"link-{name}", link)
+            sm_ep = loopback()
+            # One log per episode: the smoother's log is the record of what the policy did.
+            sm = self.stack.start(f"smoother-{name}", [
+                str(self.sm_bin), "--robot-id", rid, "--source", "policy", "--model",
+                cfg.model_id, "--method", method, "--execution-horizon",
+                str(cfg.execution_horizon), "--d-init", str(cfg.d_init),
+                "--policy-timeout-ms", "2000", "--instruction", wording, "--connect",
+                self.sim_ep, "--connect", policy_ep, "--listen", sm_ep, "--config",
+                str(self.zenoh_config)], env={"RUST_LOG": "info"})
+            self.stack.need(sm, "described", 30)
+            t0 = time.monotonic()
+            sm_session = self._session(sm_ep)
+            sm_bus = Bus(sm_session, name="eval-status", robot_id=rid)
+            sm_bus.subscribe("status", SmootherStatus, watch, robot=rid)
+            while time.monotonic() - t0 < (timeout_s or cfg.timeout_s):
+                if until_chunks is not None and watch.chunks() >= until_chunks:
+                    break
+                s = bus.query("episode_status", None, EpisodeStatus, timeout_s=5.0, robot=rid)
+                if s.success:
+                    ok, tts = True, time.monotonic() - t0
+                    break
+                if not sm.alive:
+                    log.warning("smoother exited during the episode: %s", sm.text()[-1000:])
+                    break
+                time.sleep(0.25)
+        finally:
+            if sm_bus is not None:
+                sm_bus.close()
+                sm_session.close()
+            if sm is not None:
+                self.stack.stop(sm)
+            if link_proc is not None:
+                self.stack.stop(link_proc)   # writes its report on SIGTERM
+        r = EpisodeResult(task, kind, wording, seed, ok, tts, method=method,
+                          rtt_ms=link.rtt_ms if link is not None else None)
+        with watch.lock:
+            if watch.last is not None:
+                r.chunks_received = int(watch.last.chunks_received)
+                r.stale_chunks = int(watch.last.stale_chunks)
+                r.limit_violations = int(watch.last.limit_violations)
+            if watch.delays:
+                r.measured_delay_steps_p50 = float(statistics.median(watch.delays))
+        if report is not None and report.exists():
+            up = json.loads(report.read_text()).get("up", {})
+            r.link_up_bytes = int(up.get("bytes", 0))
+            r.link_one_way_ms_p50 = up.get("delay_ms_p50")
+        log.info("%s seed %d [%s %s] %r: %s (%d chunks)", task, seed, tag or kind, method,
+                 wording, f"success after {tts:.1f} s" if ok else "no success",
+                 r.chunks_received)
+        return r
+
+    def warm_up(self, task: str, chunks: int = 2, timeout_s: float = 90.0) -> EpisodeResult:
+        """One uncounted episode (no link) until the policy has answered `chunks` times. The
+        expert's first requests pay lazy imports and allocations (seconds on a loaded host,
+        past the smoother's 2 s policy timeout), which would otherwise fall on the first
+        counted episode."""
+        r = self.episode(task, self.cfg.seed, tag="warmup", timeout_s=timeout_s,
+                         until_chunks=chunks)
+        if r.chunks_received < 1:
+            raise RuntimeError(f"warm-up: the policy sent no chunk in {timeout_s:.0f} s "
+                               f"(logs in {self.log_dir})")
+        return r
 
 
 def evaluate(cfg: EvalConfig) -> list[Cell]:
-    from tether_bus import Bus, TransportConfig, open_session
-
-    sm_bin = smoother_binary()
-    if not sm_bin.exists():
-        raise FileNotFoundError(f"{sm_bin}: build the smoother (cargo build --release)")
-    rid = cfg.robot_id
     cells: list[Cell] = []
     rng = random.Random(cfg.seed)
-    with Stack(Path(cfg.log_dir)) as stack:
-        policy_ep = _start_policy(stack, cfg)
+    link = LinkSpec(profile=cfg.link_profile) if cfg.link_profile else None
+    with EvalStack(cfg) as es:
         for task in cfg.tasks:
-            sim_ep = loopback()
-            sim = stack.python(f"sim-{task}", "tether_sim", "--robot-id", rid, "--embodiment",
-                               embodiment_for(task), "--task", task, "--seed", str(cfg.seed),
-                               "--listen", sim_ep)
-            stack.need(sim, "ready", 90)
-            session = open_session(TransportConfig(mode="peer", connect=(sim_ep,)))
-            bus = Bus(session, name="eval", robot_id=rid)
-            try:
-                for kind in cfg.kinds:
-                    cell = Cell(task, kind)
-                    cells.append(cell)
-                    for i in range(cfg.episodes):
-                        seed = cfg.seed + i   # the same scenes for every wording kind
-                        cell.results.append(_episode(stack, bus, sm_bin, cfg, task, kind, seed,
-                                                     sim_ep, policy_ep, rng))
-            finally:
-                bus.close()
-                session.close()
-                stack.stop(sim)
+            es.use_task(task)
+            for kind in cfg.kinds:
+                cell = Cell(task, kind)
+                cells.append(cell)
+                for i in range(cfg.episodes):
+                    seed = cfg.seed + i   # the same scenes for every wording kind
+                    cell.results.append(es.episode(task, seed, kind=kind, link=link, rng=rng))
     return cells
-
-
-def _episode(stack: Stack, bus, sm_bin: Path, cfg: EvalConfig, task: str, kind: str, seed: int,
-             sim_ep: str, policy_ep: str, rng: random.Random) -> EpisodeResult:
-    from tether_schemas import EpisodeStatus, ResetRequest
-
-    rid = cfg.robot_id
-    st = bus.query("episode_reset", ResetRequest(seed=seed, task=task), EpisodeStatus,
-                   timeout_s=10.0, robot=rid)
-    wording = pick_wording(st.instruction, kind, rng)
-    # One log per episode: the smoother's log is the record of what the policy did.
-    sm = stack.start(f"smoother-{task}-{kind}-{seed}", [
-        str(sm_bin), "--robot-id", rid, "--source", "policy", "--model", cfg.model_id,
-        "--method", cfg.method, "--execution-horizon", "10", "--d-init", "3",
-        "--policy-timeout-ms", "2000", "--instruction", wording, "--connect", sim_ep,
-        "--connect", policy_ep], env={"RUST_LOG": "info"})
-    ok, tts = False, None
-    try:
-        stack.need(sm, "described", 30)
-        t0 = time.monotonic()
-        while time.monotonic() - t0 < cfg.timeout_s:
-            s = bus.query("episode_status", None, EpisodeStatus, timeout_s=5.0, robot=rid)
-            if s.success:
-                ok, tts = True, time.monotonic() - t0
-                break
-            if not sm.alive:
-                log.warning("smoother exited during the episode: %s", sm.text()[-1000:])
-                break
-            time.sleep(0.25)
-    finally:
-        stack.stop(sm)
-    log.info("%s seed %d [%s] %r: %s", task, seed, kind, wording,
-             f"success after {tts:.1f} s" if ok else "no success")
-    return EpisodeResult(task, kind, wording, seed, ok, tts)
 
 
 def format_table(cells: list[Cell]) -> str:
