@@ -371,6 +371,7 @@ def evaluate(cfg: EvalConfig) -> list[Cell]:
     with EvalStack(cfg) as es:
         for task in cfg.tasks:
             es.use_task(task)
+            es.warm_up(task)   # the expert's cold first requests must not fail episode 1
             for kind in cfg.kinds:
                 cell = Cell(task, kind)
                 cells.append(cell)
