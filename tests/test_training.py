@@ -173,7 +173,23 @@ def test_training_lowers_loss_and_checkpoint_serves(recording, tmp_path) -> None
     _serve_one_request(out, recording)
 
 
-def _serve_one_request(ck: Path, recording: Path) -> None:
+def test_shipped_checkpoint_loads_and_serves(recording, tmp_path) -> None:
+    """checkpoints/tiny (what `./tether demo` uses) is a trained UR5e policy that both services
+    load and answer with."""
+    from tether_expert.checkpoint import load_checkpoint
+
+    ck = Path(__file__).resolve().parents[1] / "checkpoints" / "tiny"
+    assert (ck / "config.json").exists(), f"{ck}: the shipped checkpoint is missing"
+    size = sum(f.stat().st_size for f in ck.rglob("*") if f.is_file())
+    assert size < 20e6, f"{ck} is {size / 1e6:.1f} MB"
+    pol = load_checkpoint(ck, expert=True, vlm=True)
+    assert "robot_ur5e" in pol.cfg.embodiments
+    s = pol.stats["robot_ur5e"]
+    assert np.all(s.q99 > s.q01) and not np.all(s.q01 == -1)
+    _serve_one_request(ck, recording, tmp_path / "logs")
+
+
+def _serve_one_request(ck: Path, recording: Path, log_dir: Path | None = None) -> None:
     from tether_bus import Bus, TransportConfig, open_session
     from tether_recorder.reader import open_episodes
     from tether_schemas.tensors import from_tensor
@@ -191,7 +207,7 @@ def _serve_one_request(ck: Path, recording: Path) -> None:
                                             width=224, height=224, data=jpeg))
     req.prompt.embodiment, req.prompt.instruction, req.prompt.fps = desc.platform, ep.instruction, 30
     vlm_ep, pol_ep = loopback(), loopback()
-    with Stack(ck / "logs") as stack:
+    with Stack(log_dir or ck / "logs") as stack:
         env = {"HF_HUB_OFFLINE": "1"}
         vlm = stack.python("vlm", "tether_vlm", "--model", "tiny", "--checkpoint", str(ck),
                            "--listen", vlm_ep, env=env)
@@ -216,7 +232,13 @@ def _serve_one_request(ck: Path, recording: Path) -> None:
             session.close()
     wp = from_tensor(reply.waypoints)
     assert wp.shape == (32, len(desc.joints)) and np.isfinite(wp).all()
-    assert from_tensor(reply.canonical).shape == (32, 80)
+    canonical = from_tensor(reply.canonical)
+    assert canonical.shape == (32, 80)
+    # Served like trained: in joint mode the ee slots are masked out (training never fills
+    # them), not left holding the sampler's noise.
+    from tether_expert.codec import layout as L
+    for sl in (L.block(0, L.EE_POS), L.block(0, L.EE_ROTVEC)):
+        assert np.all(canonical[:, sl] == 0), canonical[:, sl]
 
 
 @pytest.mark.parametrize("preset", ["tiny", "tiny-context"])

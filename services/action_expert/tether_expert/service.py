@@ -299,7 +299,9 @@ class PolicyService:
             vis = expect(feats.visual_tokens, field="visual_tokens", dtype=DType.DTYPE_FLOAT32,
                          shape=(None, self.policy.cfg.expert.d_vlm))
             inp = PolicyInputs(
-                state=state, mask=codec.action_mask, state_mask=codec.mask,
+                # The dims of the decoding mode, as in training (dataset: mask_for(mode)):
+                # in joint mode the ee slots stay masked, never left as noise.
+                state=state, mask=codec.mask_for(self.cfg.action_mode), state_mask=codec.mask,
                 ee_types=tuple(int(t) for t in codec.ee_types),
                 # Token order = the codec's arm order, which ee_types and refs follow too.
                 blocks=tuple(int(i) for i in codec.arm_indices),
