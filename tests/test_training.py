@@ -293,3 +293,19 @@ def test_context_dataset_history_is_the_executed_past(recording, dataset) -> Non
         past = dataset[[dataset[i].step for i in range(len(dataset))].index(start)]
         assert np.allclose(s.history_actions[j], past.actions[:16])
         assert np.allclose(s.history_states[j], past.state)
+
+
+def test_target_object_is_the_named_cube() -> None:
+    from tether_schemas import EpisodeStatus
+    from tether_training.evaluate import Progress, target_object
+
+    st = EpisodeStatus(instruction="pick up the green cube and place it in the grey bin")
+    for name, z in (("red_cube", 0.025), ("green_cube", 0.025), ("bin", 0.015)):
+        o = st.objects.add(name=name)
+        o.pose.translation.z = z
+    assert target_object(st).name == "green_cube"
+    assert target_object(EpisodeStatus(instruction="wave")) is None
+    p = Progress(None, st)          # no kinematics: lift only
+    st.objects[1].pose.translation.z = 0.1
+    p.update(st, None)
+    assert p.lift == pytest.approx(0.075) and p.d_min is None

@@ -28,6 +28,8 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
+
 from tether_training.demos import embodiment_for
 from tether_training.paraphrase import held_out_wordings, training_wordings
 from tether_training.procs import Stack, loopback, smoother_binary
@@ -120,6 +122,46 @@ class EpisodeResult:
     # the link emulator's own report: requests up, answers down
     link_up_bytes: int | None = None
     link_one_way_ms_p50: float | None = None
+    # progress short of success (privileged sim state, polled with episode/status): the
+    # closest any gripper came to the named object, and how high that object got lifted
+    min_target_distance_m: float | None = None
+    target_lift_m: float | None = None
+
+
+LIFTED_M = 0.03      # a target raised this much off its start has been grasped
+
+
+def target_object(status):
+    """The object the instruction names (the first whose colour word it contains), else None."""
+    words = set(status.instruction.lower().replace(",", " ").split())
+    for o in status.objects:
+        colour = o.name.split("_")[0]
+        if o.name.endswith("cube") and colour in words:
+            return o
+    return None
+
+
+class Progress:
+    """Closest gripper-to-target distance and target lift over one episode."""
+
+    def __init__(self, kin, instruction_status) -> None:
+        self.kin = kin
+        t = target_object(instruction_status)
+        self.name = t.name if t is not None else None
+        self.z0 = t.pose.translation.z if t is not None else None
+        self.d_min: float | None = None
+        self.lift = 0.0
+
+    def update(self, status, q) -> None:
+        obj = next((o for o in status.objects if o.name == self.name), None)
+        if obj is None:
+            return
+        p = np.array([obj.pose.translation.x, obj.pose.translation.y, obj.pose.translation.z])
+        self.lift = max(self.lift, float(p[2] - self.z0))
+        if q is None or self.kin is None:
+            return
+        d = min(float(np.linalg.norm(self.kin.fk(i, q)[0] - p)) for i in self.kin.arms)
+        self.d_min = d if self.d_min is None else min(self.d_min, d)
 
 
 @dataclass
@@ -133,9 +175,14 @@ class Cell:
         k = sum(r.success for r in self.results)
         lo, hi = wilson_interval(k, n)
         times = sorted(r.time_to_success_s for r in self.results if r.success)
+        dists = [r.min_target_distance_m for r in self.results
+                 if r.min_target_distance_m is not None]
         return {"task": self.task, "wording": self.kind, "episodes": n, "successes": k,
                 "rate": k / n if n else 0.0, "ci95": [round(lo, 4), round(hi, 4)],
-                "time_to_success_s_median": times[len(times) // 2] if times else None}
+                "time_to_success_s_median": times[len(times) // 2] if times else None,
+                "lifted": sum((r.target_lift_m or 0.0) >= LIFTED_M for r in self.results),
+                "min_target_distance_m_median":
+                    round(statistics.median(dists), 4) if dists else None}
 
 
 def pick_wording(instruction: str, kind: str, rng: random.Random) -> str:
@@ -181,6 +228,8 @@ class EvalStack:
         self.policy_ep = ""
         self.task = ""
         self.sim = self.sim_ep = self.session = self.bus = None
+        self.kin = None
+        self._q = None       # the gateway's latest joint positions (for Progress)
         self._early = None   # (task, proc, endpoint): the first gateway, started early
 
     def __enter__(self) -> "EvalStack":
@@ -237,6 +286,7 @@ class EvalStack:
     def use_task(self, task: str) -> None:
         """The gateway for `task` (the previous task's gateway is stopped)."""
         from tether_bus import Bus
+        from tether_schemas import JointState
 
         if task == self.task:
             return
@@ -253,6 +303,25 @@ class EvalStack:
         self.session = self._session(self.sim_ep)
         self.bus = Bus(self.session, name="eval", robot_id=cfg.robot_id)
         self.task = task
+        self.kin, self._q = self._kinematics(), None
+        self.bus.subscribe("state", JointState, self._on_state, robot=cfg.robot_id)
+
+    def _on_state(self, m) -> None:
+        self._q = np.asarray(m.position, float)
+
+    def _kinematics(self):
+        """The sim's own FK for progress metrics; None where it has none (no metric)."""
+        from tether_schemas import EmbodimentDescription
+
+        try:
+            from tether_sim.ik import Kinematics
+
+            desc = self.bus.query("describe", None, EmbodimentDescription, timeout_s=10.0,
+                                  robot=self.cfg.robot_id)
+            return Kinematics(desc)
+        except Exception as e:  # progress is optional; success is what counts
+            log.warning("no kinematics for progress metrics: %s", e)
+            return None
 
     def stop_gateway(self) -> None:
         """Stop the current gateway (the next episode starts its task's gateway again)."""
@@ -292,6 +361,7 @@ class EvalStack:
         st = bus.query("episode_reset", ResetRequest(seed=seed, task=task), EpisodeStatus,
                        timeout_s=10.0, robot=rid)
         wording = pick_wording(st.instruction, kind, rng or random.Random(seed))
+        progress = Progress(self.kin, st)
         name = f"{task}-{tag or kind}-{seed}"
         link_proc = report = None
         watch, sm_session, sm_bus, sm = StatusWatch(), None, None, None
@@ -318,6 +388,7 @@ class EvalStack:
                 if until_chunks is not None and watch.chunks() >= until_chunks:
                     break
                 s = bus.query("episode_status", None, EpisodeStatus, timeout_s=5.0, robot=rid)
+                progress.update(s, self._q)
                 if s.success:
                     ok, tts = True, time.monotonic() - t0
                     break
@@ -334,7 +405,10 @@ class EvalStack:
             if link_proc is not None:
                 self.stack.stop(link_proc)   # writes its report on SIGTERM
         r = EpisodeResult(task, kind, wording, seed, ok, tts, method=method,
-                          rtt_ms=link.rtt_ms if link is not None else None)
+                          rtt_ms=link.rtt_ms if link is not None else None,
+                          min_target_distance_m=None if progress.d_min is None
+                          else round(progress.d_min, 4),
+                          target_lift_m=round(progress.lift, 4))
         with watch.lock:
             if watch.last is not None:
                 r.chunks_received = int(watch.last.chunks_received)
@@ -397,12 +471,15 @@ def evaluate(cfg: EvalConfig) -> list[Cell]:
 
 
 def format_table(cells: list[Cell]) -> str:
-    rows = [("task", "wording", "n", "success", "rate", "95% CI", "t_success (median)")]
+    rows = [("task", "wording", "n", "success", "rate", "95% CI", "t_success (median)",
+             "lifted", "closest (median)")]
     for c in cells:
         s = c.summary()
         t = s["time_to_success_s_median"]
+        d = s["min_target_distance_m_median"]
         rows.append((s["task"], s["wording"], str(s["episodes"]), str(s["successes"]),
                      f"{s['rate']:.2f}", f"[{s['ci95'][0]:.2f}, {s['ci95'][1]:.2f}]",
-                     "-" if t is None else f"{t:.1f} s"))
+                     "-" if t is None else f"{t:.1f} s", str(s["lifted"]),
+                     "-" if d is None else f"{100 * d:.1f} cm"))
     w = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
     return "\n".join("  ".join(v.ljust(w[i]) for i, v in enumerate(r)) for r in rows)
