@@ -309,3 +309,12 @@ def test_target_object_is_the_named_cube() -> None:
     st.objects[1].pose.translation.z = 0.1
     p.update(st, None)
     assert p.lift == pytest.approx(0.075) and p.d_min is None
+
+
+def test_paraphrase_cells_only_for_tasks_with_paraphrases() -> None:
+    from tether_training.evaluate import KINDS, _kinds_for
+
+    assert _kinds_for("pick_cube", INSTRUCTIONS[0], KINDS) == KINDS
+    assert _kinds_for("transfer_cube", "transfer the red cube to the green square", KINDS) == \
+        ("original",)
+    assert _kinds_for("transfer_cube", "transfer the red cube", ("held_out",)) == ()

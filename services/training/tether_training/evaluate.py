@@ -438,17 +438,13 @@ class EvalStack:
         return r
 
 
-def _kinds_for(es: EvalStack, task: str, kinds: tuple[str, ...]) -> tuple[str, ...]:
+def _kinds_for(task: str, instruction: str, kinds: tuple[str, ...]) -> tuple[str, ...]:
     """Paraphrase kinds only where the task's instruction has paraphrases (the pick tasks);
     for the others a `seen` or `held_out` cell would repeat the original wording."""
-    from tether_schemas import EpisodeStatus, ResetRequest
-
-    st = es.bus.query("episode_reset", ResetRequest(seed=es.cfg.seed, task=task), EpisodeStatus,
-                      timeout_s=10.0, robot=es.cfg.robot_id)
-    if held_out_wordings(st.instruction):
+    if held_out_wordings(instruction):
         return kinds
     out = tuple(k for k in kinds if k == "original")
-    log.info("%s: %r has no paraphrases; wording kinds %s only", task, st.instruction,
+    log.info("%s: %r has no paraphrases; wording kinds %s only", task, instruction,
              ", ".join(out) or "none")
     return out
 
@@ -460,8 +456,10 @@ def evaluate(cfg: EvalConfig) -> list[Cell]:
     with EvalStack(cfg) as es:
         for task in cfg.tasks:
             es.use_task(task)
-            es.warm_up(task)   # the expert's cold first requests must not fail episode 1
-            for kind in _kinds_for(es, task, cfg.kinds):
+            # The expert's cold first requests must not fail episode 1; the warm-up episode
+            # (seed cfg.seed, original wording) also tells the task's instruction.
+            warm = es.warm_up(task)
+            for kind in _kinds_for(task, warm.instruction, cfg.kinds):
                 cell = Cell(task, kind)
                 cells.append(cell)
                 for i in range(cfg.episodes):
