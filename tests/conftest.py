@@ -131,3 +131,17 @@ def open_bus(connect: str, name: str = "test"):
 def close_bus(bus) -> None:
     bus.close()
     bus.session.close()
+
+
+def remote_deployment(tmp: Path, gpu_addr: str, router_port: int):
+    """Certificates (CA, router for `gpu_addr`, robot/gpu/intruder clients) under tmp/certs and
+    orchestration/deployments/remote.yaml loaded against them: (certs dir, Deployment)."""
+    from tether_orchestration import load
+    from tether_orchestration.certs import CertSpec, create
+
+    certs = tmp / "certs"
+    create(CertSpec(out=certs, router_ips=(gpu_addr,), clients=("robot-aloha0", "gpu", "intruder"),
+                    stems=("robot", "gpu", "intruder")))
+    env = {**os.environ, "TETHER_CERTS": str(certs), "TETHER_GPU_ADDR": gpu_addr,
+           "TETHER_ROUTER_PORT": str(router_port)}
+    return certs, load(REPO / "orchestration" / "deployments" / "remote.yaml", env=env)

@@ -19,10 +19,9 @@ import time
 from pathlib import Path
 
 import pytest
-from conftest import PYTHON, REPO, Launcher
+from conftest import PYTHON, REPO, Launcher, remote_deployment
 
-from tether_orchestration import load, zenoh_config
-from tether_orchestration.certs import CertSpec, create
+from tether_orchestration import zenoh_config
 from tether_orchestration.deployment import Tls, UsrPwd
 from tether_orchestration.netns import NetnsPair, NetnsUnavailable, check
 
@@ -43,13 +42,7 @@ def remote(tmp_path_factory):
     pair.create()
     procs = Launcher(tmp)
     try:
-        certs = tmp / "certs"
-        create(CertSpec(out=certs, router_ips=(pair.addr_a,),
-                        clients=("robot-aloha0", "gpu", "intruder"),
-                        stems=("robot", "gpu", "intruder")))
-        env = {**os.environ, "TETHER_CERTS": str(certs), "TETHER_GPU_ADDR": pair.addr_a,
-               "TETHER_ROUTER_PORT": str(ROUTER_PORT)}
-        dep = load(REPO / "orchestration" / "deployments" / "remote.yaml", env=env)
+        certs, dep = remote_deployment(tmp, pair.addr_a, ROUTER_PORT)
         via_link = [f"tls/{pair.addr_a}:{LINK_PORT}"]
         direct = [f"tls/{pair.addr_a}:{ROUTER_PORT}"]
         robot_z = dep.model.hosts["robot"].zenoh.model_copy(update={"connect": via_link})
