@@ -137,23 +137,25 @@ class MujocoGateway(RobotGateway, EpisodeControl):
     def reset_episode(self, seed: int, task: str) -> EpisodeStatus:
         if self._scene is None:
             raise NotStartedError("MujocoGateway", "reset_episode")
-        self._reset_locked(seed, task or self._task)
-        return self.episode_status()
+        return self._reset_locked(seed, task or self._task)
 
     def episode_status(self) -> EpisodeStatus:
-        scene = self._scene
-        if scene is None:
+        if self._scene is None:
             raise NotStartedError("MujocoGateway", "episode_status")
-        t = scene.tasks[self._task]
         with self._lock:
-            ok = t.success(self._model, self._data)
-            sim_time = float(self._data.time)
-            objects = t.objects(self._model, self._data)
-        return EpisodeStatus(task=self._task, instruction=t.instruction(), seed=self._seed,
-                             success=ok, sim_time=sim_time, episode=self._episode,
-                             objects=objects)
+            return self._status_held()
 
-    def _reset_locked(self, seed: int, task: str) -> None:
+    def _status_held(self) -> EpisodeStatus:
+        """The episode's status; the caller holds the physics lock."""
+        t = self._scene.tasks[self._task]
+        return EpisodeStatus(task=self._task, instruction=t.instruction(), seed=self._seed,
+                             success=t.success(self._model, self._data),
+                             sim_time=float(self._data.time), episode=self._episode,
+                             objects=t.objects(self._model, self._data))
+
+    def _reset_locked(self, seed: int, task: str) -> EpisodeStatus:
+        """Reset the scene and return its status as placed: the status is built under the same
+        lock, so the physics thread cannot step the objects in between."""
         scene = self._scene
         if task not in scene.tasks:
             raise UnknownTaskError(task, sorted(scene.tasks))
@@ -165,10 +167,12 @@ class MujocoGateway(RobotGateway, EpisodeControl):
             mujoco.mj_forward(m, d)
             self._ctrl = d.ctrl.copy()
             self._snapshot()
-        self._task, self._seed = task, seed
-        self._episode += 1
+            self._task, self._seed = task, seed
+            self._episode += 1
+            status = self._status_held()
         log.info("episode %d: task %s seed %d: %s", self._episode, task, seed,
                  scene.tasks[task].instruction())
+        return status
 
     # -- threads -------------------------------------------------------------------------
     def _snapshot(self) -> None:
