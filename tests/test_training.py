@@ -295,6 +295,64 @@ def test_context_dataset_history_is_the_executed_past(recording, dataset) -> Non
         assert np.allclose(s.history_states[j], past.state)
 
 
+def test_aux_target_is_where_the_reset_put_the_named_cube(recording, dataset) -> None:
+    """The auxiliary target of every sample is the named cube as the seed placed it (an
+    in-process reset of the same scene), valid from the start up to the first gripper close."""
+    from dataclasses import replace
+
+    import mujoco
+    from tether_recorder.reader import open_episodes
+    from tether_sim.gateway import build_scene
+    from tether_training.dataset import first_grasp_ns, named_object, object_target
+
+    ep = [e for e in open_episodes(recording, decode_images=False) if e.description][-1]
+    scene = build_scene("ur5e")
+    d = mujoco.MjData(scene.model)
+    scene.set_joints(d, scene.home)
+    scene.tasks[ep.task].reset(scene.model, d, np.random.default_rng(ep.seed))
+    mujoco.mj_forward(scene.model, d)
+    want = object_target(named_object(ep.instruction, scene.tasks[ep.task].objects(scene.model, d)))
+    assert named_object(ep.instruction, ep.objects).name == "red_cube"
+    for i in (0, len(dataset) - 1):
+        np.testing.assert_allclose(dataset[i].target, want, atol=2e-3)
+    # The sinusoid's gripper swing (a quarter of its range) is no grasp: valid throughout.
+    assert first_grasp_ns(ep, ep.description) is None
+    assert all(dataset[i].target_valid for i in range(len(dataset)))
+    # A gripper command that closes at command m is the first grasp.
+    g = list(ep.joint_names).index(ep.description.arms[0].gripper_joint)
+    m = len(ep.command_time_ns) // 3
+    cmd = ep.command_position.copy()
+    cmd[m:, g] = 0.0
+    assert first_grasp_ns(replace(ep, command_position=cmd), ep.description) == \
+        ep.command_time_ns[m]
+
+
+def test_aux_loss_trains_the_vlm_and_can_be_turned_off(recording, tmp_path) -> None:
+    import torch
+
+    from tether_training.train import TrainError, Trainer
+
+    with pytest.raises(TrainError, match="aux_weight"):
+        _small_cfg(recording, tmp_path / "bad", aux_weight=-1.0)
+    tr = Trainer(_small_cfg(recording, tmp_path / "aux", batch=2))
+    batch = tr.make_batch([0, 1], train=False)
+    from tether_training.forward import vlm_features
+
+    feats = vlm_features(tr.vlm, batch.images, batch.prompts)
+    aux = tr.aux_loss(batch, feats)
+    assert aux is not None and torch.isfinite(aux) and float(aux.detach()) > 0
+    aux.backward()
+    vision = [p for n, p in tr.vlm.named_parameters() if "visual" in n]
+    assert vision and any(p.grad is not None and p.grad.abs().sum() > 0 for p in vision), \
+        "the auxiliary loss must reach the vision tower"
+    tr.step()
+    assert np.isfinite(tr.aux_losses[-1]) and tr.summary()["aux_loss_last"] is not None
+    off = Trainer(_small_cfg(recording, tmp_path / "off", batch=2, aux_weight=0.0))
+    assert off.aux is None and off.aux_loss(batch, feats) is None
+    off.step()
+    assert np.isnan(off.aux_losses[-1]) and off.summary()["aux_loss_last"] is None
+
+
 def test_target_object_is_the_named_cube() -> None:
     from tether_schemas import EpisodeStatus
     from tether_training.evaluate import Progress, target_object

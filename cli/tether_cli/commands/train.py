@@ -23,6 +23,12 @@ def add_arguments(p) -> None:
     p.add_argument("--max-minutes", type=float, default=0.0, metavar="M",
                    help="stop and save after M minutes of training even if steps remain "
                         "(0: no limit)")
+    p.add_argument("--aux-weight", type=float, default=0.5, metavar="W",
+                   help="weight of the auxiliary localisation loss (where the named object "
+                        "is, from the recordings' privileged object poses; 0: off)")
+    p.add_argument("--image-size", type=int, default=0, metavar="PX",
+                   help="VLM image size when starting from a preset (multiple of 32; "
+                        "0: the preset's, 160 for tiny)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -39,7 +45,8 @@ def run(args) -> int:
                           seed=args.seed, init=args.init, batch=args.batch, lr=args.lr,
                           warmup_steps=args.warmup_steps, k_repeat=args.k_repeat,
                           stride=args.stride, checkpoint_every=args.checkpoint_every,
-                          max_minutes=args.max_minutes,
+                          max_minutes=args.max_minutes, aux_weight=args.aux_weight,
+                          image_size=args.image_size,
                           progress=not args.no_progress)
         tr = train(cfg)
     except (TrainError, DatasetError) as e:
@@ -47,8 +54,11 @@ def run(args) -> int:
         return 2
     s = tr.summary()
     s.pop("losses")
+    s.pop("aux_losses")
     s.pop("config")
     print(f"checkpoint {args.out}: {s['steps_done']} steps, loss {s['loss_first']:.4f} -> "
-          f"{s['loss_last']:.4f}, {s['step_s_median']:.2f} s/step (median)")
+          f"{s['loss_last']:.4f}, {s['step_s_median']:.2f} s/step (median)"
+          + (f", auxiliary loss {s['aux_loss_last']:.4f}" if s["aux_loss_last"] is not None
+             else ""))
     print(json.dumps({"out": args.out, **s}), file=sys.stdout)
     return 0

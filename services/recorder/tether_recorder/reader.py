@@ -184,6 +184,9 @@ class Episode:
     instruction: str
     seed: int
     success: bool                  # last reported success predicate
+    # Privileged object poses as the episode's first status reported them (sim gateways only;
+    # empty otherwise): training targets, never policy inputs.
+    objects: tuple
     start_ns: int
     end_ns: int
     robot_id: str
@@ -210,18 +213,20 @@ class Episode:
         return (self.end_ns - self.start_ns) / 1e9
 
 
-def _boundaries(rec: Recording) -> list[tuple[int, Message]]:
-    """(start time, EpisodeStatus) of each new episode, in time order."""
-    out: list[tuple[int, Message]] = []
+def _boundaries(rec: Recording) -> list[tuple[int, Message, tuple]]:
+    """(start time, latest EpisodeStatus, first object poses) of each new episode, in time
+    order. The first status that lists objects holds them as the reset placed them."""
+    out: list[tuple[int, Message, tuple]] = []
     last = None
     for m in rec.of("EpisodeStatus"):
         st = m.message
         ident = (st.episode, st.seed, st.task, st.instruction)
         if ident != last:
-            out.append((m.publish_time_ns, st))
+            out.append((m.publish_time_ns, st, tuple(st.objects)))
             last = ident
-        elif out:
-            out[-1] = (out[-1][0], st)   # keep the latest status (success) of the episode
+        elif out:   # keep the latest status (success) of the episode
+            start, _, objs = out[-1]
+            out[-1] = (start, st, objs or tuple(st.objects))
     return out
 
 
@@ -303,18 +308,18 @@ def open_episodes(path: str | Path, *, decode_images: bool = True) -> list[Episo
     last = max(max(m.publish_time_ns, m.log_time_ns) for m in rec.messages)
     bounds = _boundaries(rec)
     if not bounds:
-        segments = [(first, last + 1, None)]
+        segments = [(first, last + 1, None, ())]
     else:
         starts = [first] + [b[0] for b in bounds[1:]]
         ends = [b[0] for b in bounds[1:]] + [last + 1]
-        segments = [(s, e, b[1]) for s, e, b in zip(starts, ends, bounds)]
+        segments = [(s, e, b[1], b[2]) for s, e, b in zip(starts, ends, bounds)]
 
     requests: dict[int, int] = {}
     for m in rec.of("InferenceRequest"):
         requests.setdefault(m.message.step, m.publish_time_ns)
 
     episodes = []
-    for i, (start, end, st) in enumerate(segments):
+    for i, (start, end, st, objects) in enumerate(segments):
         def within(ms: list[RecordedMessage]) -> list[RecordedMessage]:
             return [m for m in ms if start <= m.publish_time_ns < end]
 
@@ -337,7 +342,7 @@ def open_episodes(path: str | Path, *, decode_images: bool = True) -> list[Episo
         episodes.append(Episode(
             index=i, episode=st.episode if st else 0, task=st.task if st else "",
             instruction=st.instruction if st else "", seed=st.seed if st else 0,
-            success=bool(st.success) if st else False, start_ns=start,
+            success=bool(st.success) if st else False, objects=objects, start_ns=start,
             end_ns=min(end, last + 1), robot_id=robot_id, description=desc,
             joint_names=names,
             time_ns=np.array([m.publish_time_ns for m in states], np.int64),

@@ -12,6 +12,12 @@ recorded EmbodimentDescription):
   binned to 500 by the prompt renderer), fps (policy rate), camera view direction (of the first
   described camera, like the smoother sends it).
 
+Auxiliary target (training only, from privileged sim state): where the object the instruction
+names sits, as the episode's first status reported it: (x, y) in the robot base frame and
+(cos 4 yaw, sin 4 yaw) (a cube looks the same every quarter turn). It is valid up to the first
+gripper closing, while the object still rests where the reset put it; recordings without
+object poses (real robots) have none.
+
 JPEG frames stay encoded in memory and are decoded when a sample is drawn: a 20 s two-camera
 episode is ~1 MB encoded and ~90 MB decoded at 160x160.
 """
@@ -56,6 +62,41 @@ class DatasetConfig:
             raise DatasetError(f"action_mode {self.action_mode!r}: only 'joint' is trained")
 
 
+def named_object(instruction: str, objects):
+    """The object the instruction names: the first cube whose colour word it contains."""
+    words = set(instruction.lower().replace(",", " ").split())
+    for o in objects:
+        colour = o.name.split("_")[0]
+        if o.name.endswith("cube") and colour in words:
+            return o
+    return None
+
+
+def object_target(o) -> np.ndarray:
+    """(x, y, cos 4 yaw, sin 4 yaw) of an ObjectPose."""
+    t, q = o.pose.translation, o.pose.rotation
+    yaw = np.arctan2(2 * (q.w * q.z + q.x * q.y), 1 - 2 * (q.y * q.y + q.z * q.z))
+    return np.array([t.x, t.y, np.cos(4 * yaw), np.sin(4 * yaw)], np.float32)
+
+
+def first_grasp_ns(ep, desc) -> int | None:
+    """When a gripper command first closes by a quarter of its range from where it started."""
+    names = list(ep.joint_names)
+    joints = {j.name: j for j in desc.joints}
+    first = None
+    for arm in desc.arms:
+        g = arm.gripper_joint
+        if not g or g not in names:
+            continue
+        j = joints[g]
+        c = ep.command_position[:, names.index(g)]
+        hit = np.flatnonzero(c < c[0] - 0.25 * (j.max_position - j.min_position))
+        if len(hit):
+            t = int(ep.command_time_ns[hit[0]])
+            first = t if first is None else min(first, t)
+    return first
+
+
 @dataclass(frozen=True)
 class PromptFields:
     embodiment: str
@@ -89,6 +130,8 @@ class Sample:
     history_states: np.ndarray | None = None   # float32 [C, 80] canonical
     history_actions: np.ndarray | None = None  # float32 [C, K, 80] canonical, executed
     history_present: np.ndarray | None = None  # bool [C]
+    target: np.ndarray | None = None           # float32 [4] auxiliary target (module doc)
+    target_valid: bool = False
 
 
 @dataclass
@@ -120,6 +163,8 @@ class _Episode:
     hist_actions: np.ndarray | None = None   # [K, C, Kc, 80]
     hist_frames: list[list[bytes | None]] | None = None
     hist_present: np.ndarray | None = None   # [K, C]
+    target: np.ndarray | None = None         # [4] the named object's auxiliary target
+    target_valid: np.ndarray | None = None   # bool [K]: before the first grasp
 
 
 def expand_episodes(pattern: str | list[str]) -> list[str]:
@@ -206,6 +251,13 @@ def _episode_samples(ep, path: str, index: int, cfg: DatasetConfig, codec) -> _E
     amask = np.asarray(codec.mask_for(cfg.action_mode), bool)
     hist = _history(ep, cfg, codec, cams[0], t_first, steps, dt_ns, amask) \
         if cfg.context_chunks else {}
+    named = named_object(ep.instruction, getattr(ep, "objects", ()))
+    if named is not None:
+        t_grasp = first_grasp_ns(ep, desc)
+        hist["target"] = object_target(named)
+        # No grasp at all: the object rests where the reset put it all episode long.
+        hist["target_valid"] = (t_obs <= t_grasp if t_grasp is not None
+                                else np.ones(len(steps), bool))
     return _Episode(
         path=path, index=index, task=ep.task, instruction=ep.instruction,
         platform=desc.platform, cameras=cams, steps=steps,
@@ -307,7 +359,9 @@ class EpisodeDataset:
             camera_poses=e.camera_poses[k], reference_poses=e.reference_poses[k],
             ee_types=e.ee_types, blocks=e.blocks, calibrated=e.calibrated,
             prompt=PromptFields(e.platform, e.instruction, e.speed, e.fps, e.view_direction),
-            task=e.task, episode=ei, step=int(e.steps[k]), **hist)
+            task=e.task, episode=ei, step=int(e.steps[k]), target=e.target,
+            target_valid=bool(e.target_valid[k]) if e.target_valid is not None else False,
+            **hist)
 
     def norm_values(self, platform: str) -> tuple[np.ndarray, np.ndarray]:
         """(values [N, 80], valid [N, 80]) of every state and valid action row of a platform:

@@ -132,13 +132,10 @@ LIFTED_M = 0.03      # a target raised this much off its start has been grasped
 
 
 def target_object(status):
-    """The object the instruction names (the first whose colour word it contains), else None."""
-    words = set(status.instruction.lower().replace(",", " ").split())
-    for o in status.objects:
-        colour = o.name.split("_")[0]
-        if o.name.endswith("cube") and colour in words:
-            return o
-    return None
+    """The object the status's instruction names, else None."""
+    from tether_training.dataset import named_object
+
+    return named_object(status.instruction, status.objects)
 
 
 class Progress:

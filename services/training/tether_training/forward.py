@@ -123,6 +123,8 @@ class Batch:
     camera_poses: torch.Tensor    # [B, N_cam, 4, 4]
     reference_poses: torch.Tensor  # [B, N_ee, 4, 4]
     history: tuple | None = None  # (frames, states, actions) normalised; see vlm_features
+    target: torch.Tensor | None = None        # [B, 4] auxiliary target (dataset doc), raw
+    target_valid: torch.Tensor | None = None  # [B] bool
 
 
 def collate(samples, stats: dict[str, NormStats], token_dim: int, prompts: list[Prompt],
@@ -166,7 +168,10 @@ def collate(samples, stats: dict[str, NormStats], token_dim: int, prompts: list[
         ee_types=t([np.asarray(s.ee_types, np.int64) for s in samples], torch.long),
         calibrated=t([int(s.calibrated) for s in samples], torch.long),
         camera_poses=t([s.camera_poses for s in samples]),
-        reference_poses=t([s.reference_poses for s in samples]), history=history)
+        reference_poses=t([s.reference_poses for s in samples]), history=history,
+        target=t([s.target if s.target is not None else np.zeros(4, np.float32)
+                  for s in samples]),
+        target_valid=t([s.target is not None and s.target_valid for s in samples], torch.bool))
 
 
 def expert_context(batch: Batch, feats: Features) -> ExpertContext:

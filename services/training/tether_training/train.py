@@ -4,6 +4,13 @@ Recipe (MODEL.md sections 4 and 6): masked flow-matching loss, t ~ Beta(1, 1.5),
 draws per VLM forward; prompt-field dropout 0.15 (embodiment, speed, fps); colour jitter
 (brightness, contrast, saturation; no hue shift, because the instructions name colours);
 instruction paraphrases from training parts only; AdamW, linear warm-up then cosine decay.
+
+One addition to the report's recipe, for a from-scratch VLM on a small dataset: an auxiliary
+localisation loss (`aux_weight`). A training-only head reads the mean of the VLM's language
+tokens (which follow the images in the causal sequence, so they can attend to them) and
+predicts where the named object rests (x, y and its quarter-turn yaw; `dataset.py`), on samples
+before the first grasp. Without it the tiny policy learned the motion but reached for the
+average cube position (median 10 cm off); the head is not part of the checkpoint.
 Everything random is drawn from generators seeded by `seed`, and the data order is a seeded
 permutation, so a run is reproducible on the same machine and thread count.
 """
@@ -49,6 +56,8 @@ class TrainConfig:
     max_minutes: float = 0.0       # > 0: stop (and save) after this much wall time
     threads: int = 2
     progress: bool = True
+    aux_weight: float = 0.5        # auxiliary localisation loss (module doc); 0 = off
+    image_size: int = 0            # > 0: the VLM's image size for a preset (0 = the preset's)
 
     def __post_init__(self) -> None:
         if not self.episodes:
@@ -59,6 +68,11 @@ class TrainConfig:
             raise TrainError("steps, batch and k_repeat must be >= 1")
         if not (0 <= self.prompt_dropout <= 1 and 0 <= self.jitter < 1 and self.lr > 0):
             raise TrainError("prompt_dropout in [0, 1], jitter in [0, 1), lr > 0 required")
+        if self.image_size < 0 or self.image_size % 32:
+            raise TrainError(f"image_size {self.image_size}: a multiple of 32 (patch 16 x "
+                             f"merge 2), or 0 for the preset's")
+        if self.aux_weight < 0:
+            raise TrainError(f"aux_weight {self.aux_weight}: must be >= 0 (0 = off)")
 
     @classmethod
     def from_dict(cls, d: dict) -> "TrainConfig":
@@ -155,17 +169,25 @@ class Augmenter:
         return colour_jitter(images, self.rng, self.cfg.jitter)
 
 
-def initial_policy(init: str, seed: int):
-    """A preset name builds an untrained policy from `seed`; a directory loads a checkpoint."""
+def initial_policy(init: str, seed: int, image_size: int = 0):
+    """A preset name builds an untrained policy from `seed` (at `image_size` when > 0); a
+    directory loads a checkpoint (whose image size cannot change)."""
     from tether_expert.checkpoint import POLICY_PRESETS, build_policy, load_checkpoint, policy_preset
 
     if init in POLICY_PRESETS:
-        return build_policy(policy_preset(init), seed=seed)
+        pc = policy_preset(init)
+        if image_size:
+            pc = replace(pc, vlm=replace(pc.vlm, image_size=image_size))
+        return build_policy(pc, seed=seed)
     path = Path(init)
     if not (path / "config.json").exists():
         raise TrainError(f"--init {init!r}: neither a policy preset ({', '.join(POLICY_PRESETS)}) "
                          f"nor a checkpoint directory")
-    return load_checkpoint(path, expert=True, vlm=True)
+    pol = load_checkpoint(path, expert=True, vlm=True)
+    if image_size and image_size != pol.cfg.vlm.image_size:
+        raise TrainError(f"--image-size {image_size}: checkpoint {init} was trained at "
+                         f"{pol.cfg.vlm.image_size} (its vision weights fix it)")
+    return pol
 
 
 def compute_stats(ds, platforms: list[str]) -> dict:
@@ -188,6 +210,30 @@ def compute_stats(ds, platforms: list[str]) -> dict:
     return out
 
 
+def target_norms(ds) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Per platform (offset, scale) of the auxiliary targets: x and y standardised over the
+    episodes' named objects, the yaw features already in [-1, 1]."""
+    out = {}
+    for p in ds.platforms:
+        t = np.array([e.target for e in ds.episodes if e.platform == p and e.target is not None])
+        off, scale = np.zeros(4, np.float32), np.ones(4, np.float32)
+        if len(t):
+            off[:2] = t[:, :2].mean(0)
+            scale[:2] = np.maximum(t[:, :2].std(0), 0.01)
+        out[p] = (off, scale)
+    return out
+
+
+def aux_head(width: int, seed: int):
+    """Mean language token -> auxiliary target (4 numbers)."""
+    import torch
+
+    with torch.random.fork_rng():
+        torch.manual_seed(seed)
+        return torch.nn.Sequential(torch.nn.Linear(width, 128), torch.nn.GELU(),
+                                   torch.nn.Linear(128, 4))
+
+
 def _is_identity(s) -> bool:
     return bool(np.all(s.q01 == -1) and np.all(s.q99 == 1))
 
@@ -203,7 +249,7 @@ class Trainer:
         self.cfg = cfg
         torch.set_num_threads(cfg.threads)
         seed_everything(cfg.seed)
-        self.policy = initial_policy(cfg.init, cfg.seed)
+        self.policy = initial_policy(cfg.init, cfg.seed, cfg.image_size)
         pc = self.policy.cfg
         self.ds = EpisodeDataset(list(cfg.episodes), DatasetConfig(
             chunk_len=pc.chunk_len, image_size=pc.vlm.image_size, stride=cfg.stride,
@@ -216,7 +262,10 @@ class Trainer:
         self.policy.stats = stats
         self.policy.cfg = replace(pc, embodiments=tuple(sorted(stats)), seed=cfg.seed)
         self.vlm, self.expert = self.policy.vlm, self.policy.expert
-        params = [p for m in (self.vlm, self.expert) for p in m.parameters()]
+        self.target_norm = target_norms(self.ds)
+        self.aux = aux_head(self.vlm.cfg.hidden, cfg.seed + 5) if cfg.aux_weight else None
+        params = [p for m in (self.vlm, self.expert, self.aux) if m is not None
+                  for p in m.parameters()]
         for p in params:
             p.requires_grad_(True)
         decay = [p for p in params if p.ndim >= 2]
@@ -229,7 +278,9 @@ class Trainer:
         self.aug = Augmenter(cfg, cfg.seed)
         self.gen = torch.Generator().manual_seed(cfg.seed + 3)
         self.losses: list[float] = []
+        self.aux_losses: list[float] = []
         self.step_s: list[float] = []
+        self._aux_last = float("nan")
 
     def make_batch(self, idx: list[int], train: bool = True):
         from tether_training.forward import collate
@@ -251,8 +302,33 @@ class Trainer:
         feats = vlm_features(self.vlm, batch.images, batch.prompts, batch.history)
         ctx = expert_context(batch, feats)
         mask = loss_mask(batch.token_mask, batch.step_valid)
-        return flow_matching_loss(self.expert, ctx, batch.actions, mask, k_repeat=self.cfg.k_repeat,
-                                  generator=generator, t=t, noise=noise)
+        flow = flow_matching_loss(self.expert, ctx, batch.actions, mask,
+                                  k_repeat=self.cfg.k_repeat, generator=generator, t=t,
+                                  noise=noise)
+        aux = self.aux_loss(batch, feats)
+        self._aux_last = float(aux.detach()) if aux is not None else float("nan")
+        return flow if aux is None else flow + self.cfg.aux_weight * aux
+
+    def aux_loss(self, batch, feats):
+        """Mean squared error of the normalised auxiliary target over the valid samples;
+        None when the head is off or no sample of the batch has a target."""
+        import torch
+
+        if self.aux is None or batch.target_valid is None or not bool(batch.target_valid.any()):
+            return None
+        valid = feats.language_valid.to(feats.language.dtype)
+        pooled = (feats.language * valid[..., None]).sum(1) / valid.sum(1, keepdim=True)
+        off, scale = (torch.as_tensor(a) for a in self._platform_norm(batch))
+        want = (batch.target - off) / scale
+        err = ((self.aux(pooled) - want) ** 2).mean(1)
+        return err[batch.target_valid].mean()
+
+    def _platform_norm(self, batch):
+        # Prompt-field dropout can blank the embodiment; a batch holds one platform, so any
+        # sample that kept it (or the only platform) names it.
+        names = {p.embodiment for p in batch.prompts} & set(self.target_norm)
+        name = names.pop() if names else next(iter(self.target_norm))
+        return self.target_norm[name]
 
     def fixed_loss(self, batch, seed: int = 12345) -> float:
         """The loss of `batch` with fixed noise and times (comparable across steps)."""
@@ -280,6 +356,7 @@ class Trainer:
         if not math.isfinite(v):
             raise TrainError(f"loss is {v} at step {len(self.losses)}")
         self.losses.append(v)
+        self.aux_losses.append(self._aux_last)
         self.step_s.append(time.perf_counter() - t0)
         return v
 
@@ -291,7 +368,7 @@ class Trainer:
         self.expert.eval()
         save_checkpoint(d, self.policy)
         (d / "train.json").write_text(json.dumps(self.summary(), indent=1))
-        write_loss_plot(self.losses, d / "loss.png")
+        write_loss_plot(self.losses, d / "loss.png", self.aux_losses)
         return d
 
     def summary(self) -> dict:
@@ -302,10 +379,18 @@ class Trainer:
                 "loss_first": self.losses[0] if self.losses else None,
                 "loss_last": self.losses[-1] if self.losses else None,
                 "step_s_median": float(np.median(st)) if len(st) else None,
-                "losses": self.losses}
+                "aux_loss_last": _last_finite(self.aux_losses),
+                "losses": self.losses,
+                "aux_losses": [None if math.isnan(a) else a for a in self.aux_losses]}
 
 
-def write_loss_plot(losses: list[float], path: Path) -> None:
+def _last_finite(xs: list[float]) -> float | None:
+    return next((x for x in reversed(xs) if math.isfinite(x)), None)
+
+
+def write_loss_plot(losses: list[float], path: Path, aux: list[float] | None = None) -> None:
+    """Total loss per step (and its running mean); the auxiliary loss's running mean when
+    there is one."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -318,8 +403,16 @@ def write_loss_plot(losses: list[float], path: Path) -> None:
         w = max(5, len(losses) // 50)
         sm = np.convolve(losses, np.ones(w) / w, mode="valid")
         ax.plot(x[w - 1:], sm, lw=1.5, label=f"mean of {w}")
+    a = np.asarray(aux if aux is not None else [], float)
+    if len(a) == len(losses) and np.isfinite(a).sum() >= 10:
+        w = max(5, len(a) // 50)
+        ok = np.isfinite(a)
+        sm = np.convolve(np.where(ok, a, 0), np.ones(w), "valid") / np.maximum(
+            np.convolve(ok, np.ones(w), "valid"), 1)
+        ax.plot(x[w - 1:], sm, lw=1.2, label=f"auxiliary localisation (mean of {w})")
     ax.set_xlabel("step")
-    ax.set_ylabel("masked flow-matching loss")
+    ax.set_ylabel("loss (flow matching + weighted auxiliary)" if aux and any(
+        math.isfinite(v) for v in aux) else "masked flow-matching loss")
     ax.set_yscale("log")
     ax.grid(alpha=0.3)
     ax.legend()
@@ -346,7 +439,8 @@ def train(cfg: TrainConfig) -> Trainer:
                         cfg.steps, cfg.max_minutes)
             break
         v = tr.step()
-        bar.set_postfix(loss=f"{v:.4f}", lr=f"{tr.sched.get_last_lr()[0]:.2e}")
+        bar.set_postfix(loss=f"{v:.4f}", aux=f"{tr._aux_last:.3f}",
+                        lr=f"{tr.sched.get_last_lr()[0]:.2e}")
         if cfg.checkpoint_every and (i + 1) % cfg.checkpoint_every == 0 and i + 1 < cfg.steps:
             tr.save(Path(cfg.out) / f"step-{i + 1:06d}")
     bar.close()
