@@ -336,6 +336,8 @@ def test_aux_loss_trains_the_vlm_and_can_be_turned_off(recording, tmp_path) -> N
         _small_cfg(recording, tmp_path / "bad", aux_weight=-1.0)
     tr = Trainer(_small_cfg(recording, tmp_path / "aux", batch=2))
     batch = tr.make_batch([0, 1], train=False)
+    assert batch.platform == "robot_ur5e" and bool(batch.cubes_mask.all()), "three cubes"
+    assert set(tr.aux) == {"named", "cubes_robot_ur5e"}
     from tether_training.forward import vlm_features
 
     feats = vlm_features(tr.vlm, batch.images, batch.prompts)
@@ -345,6 +347,8 @@ def test_aux_loss_trains_the_vlm_and_can_be_turned_off(recording, tmp_path) -> N
     vision = [p for n, p in tr.vlm.named_parameters() if "visual" in n]
     assert vision and any(p.grad is not None and p.grad.abs().sum() > 0 for p in vision), \
         "the auxiliary loss must reach the vision tower"
+    for name, head in tr.aux.items():
+        assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in head.parameters()), name
     tr.step()
     assert np.isfinite(tr.aux_losses[-1]) and tr.summary()["aux_loss_last"] is not None
     off = Trainer(_small_cfg(recording, tmp_path / "off", batch=2, aux_weight=0.0))

@@ -24,8 +24,9 @@ def add_arguments(p) -> None:
                    help="stop and save after M minutes of training even if steps remain "
                         "(0: no limit)")
     p.add_argument("--aux-weight", type=float, default=0.5, metavar="W",
-                   help="weight of the auxiliary localisation loss (where the named object "
-                        "is, from the recordings' privileged object poses; 0: off)")
+                   help="weight of the auxiliary localisation losses (where the named "
+                        "object and every cube are, from the recordings' privileged object "
+                        "poses; 0: off)")
     p.add_argument("--image-size", type=int, default=0, metavar="PX",
                    help="VLM image size when starting from a preset (multiple of 32; "
                         "0: the preset's, 160 for tiny)")

@@ -16,7 +16,8 @@ Auxiliary target (training only, from privileged sim state): where the object th
 names sits, as the episode's first status reported it: (x, y) in the robot base frame and
 (cos 4 yaw, sin 4 yaw) (a cube looks the same every quarter turn). It is valid up to the first
 gripper closing, while the object still rests where the reset put it; recordings without
-object poses (real robots) have none.
+object poses (real robots) have none. A second target, valid at the same samples, lists every
+cube on the table: (x, y) per colour of `CUBE_COLOURS`, with a mask for colours the scene lacks.
 
 JPEG frames stay encoded in memory and are decoded when a sample is drawn: a 20 s two-camera
 episode is ~1 MB encoded and ~90 MB decoded at 160x160.
@@ -60,6 +61,21 @@ class DatasetConfig:
             raise DatasetError("context_chunks >= 0 and context_steps >= 1 required")
         if self.action_mode != "joint":
             raise DatasetError(f"action_mode {self.action_mode!r}: only 'joint' is trained")
+
+
+CUBE_COLOURS = ("red", "green", "blue")
+
+
+def cube_targets(objects) -> tuple[np.ndarray, np.ndarray]:
+    """(x, y) of each colour's cube in CUBE_COLOURS order [6], and which are present [6]."""
+    xy, mask = np.zeros(2 * len(CUBE_COLOURS), np.float32), np.zeros(2 * len(CUBE_COLOURS), bool)
+    for o in objects:
+        colour = o.name.split("_")[0]
+        if o.name.endswith("cube") and colour in CUBE_COLOURS:
+            i = 2 * CUBE_COLOURS.index(colour)
+            xy[i:i + 2] = (o.pose.translation.x, o.pose.translation.y)
+            mask[i:i + 2] = True
+    return xy, mask
 
 
 def named_object(instruction: str, objects):
@@ -132,6 +148,8 @@ class Sample:
     history_present: np.ndarray | None = None  # bool [C]
     target: np.ndarray | None = None           # float32 [4] auxiliary target (module doc)
     target_valid: bool = False
+    cubes: np.ndarray | None = None            # float32 [6] every cube's (x, y) (module doc)
+    cubes_mask: np.ndarray | None = None       # bool [6]
 
 
 @dataclass
@@ -165,6 +183,8 @@ class _Episode:
     hist_present: np.ndarray | None = None   # [K, C]
     target: np.ndarray | None = None         # [4] the named object's auxiliary target
     target_valid: np.ndarray | None = None   # bool [K]: before the first grasp
+    cubes: np.ndarray | None = None          # [6] every cube's (x, y); see cube_targets
+    cubes_mask: np.ndarray | None = None     # bool [6]
 
 
 def expand_episodes(pattern: str | list[str]) -> list[str]:
@@ -258,6 +278,7 @@ def _episode_samples(ep, path: str, index: int, cfg: DatasetConfig, codec) -> _E
         # No grasp at all: the object rests where the reset put it all episode long.
         hist["target_valid"] = (t_obs <= t_grasp if t_grasp is not None
                                 else np.ones(len(steps), bool))
+        hist["cubes"], hist["cubes_mask"] = cube_targets(ep.objects)
     return _Episode(
         path=path, index=index, task=ep.task, instruction=ep.instruction,
         platform=desc.platform, cameras=cams, steps=steps,
@@ -361,6 +382,7 @@ class EpisodeDataset:
             prompt=PromptFields(e.platform, e.instruction, e.speed, e.fps, e.view_direction),
             task=e.task, episode=ei, step=int(e.steps[k]), target=e.target,
             target_valid=bool(e.target_valid[k]) if e.target_valid is not None else False,
+            cubes=e.cubes, cubes_mask=e.cubes_mask,
             **hist)
 
     def norm_values(self, platform: str) -> tuple[np.ndarray, np.ndarray]:

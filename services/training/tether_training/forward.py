@@ -125,6 +125,9 @@ class Batch:
     history: tuple | None = None  # (frames, states, actions) normalised; see vlm_features
     target: torch.Tensor | None = None        # [B, 4] auxiliary target (dataset doc), raw
     target_valid: torch.Tensor | None = None  # [B] bool
+    cubes: torch.Tensor | None = None         # [B, 6] every cube's (x, y), raw
+    cubes_mask: torch.Tensor | None = None    # [B, 6] bool
+    platform: str = ""            # the recorded platform of every sample of the batch
 
 
 def collate(samples, stats: dict[str, NormStats], token_dim: int, prompts: list[Prompt],
@@ -171,7 +174,11 @@ def collate(samples, stats: dict[str, NormStats], token_dim: int, prompts: list[
         reference_poses=t([s.reference_poses for s in samples]), history=history,
         target=t([s.target if s.target is not None else np.zeros(4, np.float32)
                   for s in samples]),
-        target_valid=t([s.target is not None and s.target_valid for s in samples], torch.bool))
+        target_valid=t([s.target is not None and s.target_valid for s in samples], torch.bool),
+        cubes=t([s.cubes if s.cubes is not None else np.zeros(6, np.float32) for s in samples]),
+        cubes_mask=t([s.cubes_mask if s.cubes_mask is not None else np.zeros(6, bool)
+                      for s in samples], torch.bool),
+        platform=s0.prompt.embodiment)
 
 
 def expert_context(batch: Batch, feats: Features) -> ExpertContext:

@@ -5,12 +5,13 @@ draws per VLM forward; prompt-field dropout 0.15 (embodiment, speed, fps); colou
 (brightness, contrast, saturation; no hue shift, because the instructions name colours);
 instruction paraphrases from training parts only; AdamW, linear warm-up then cosine decay.
 
-One addition to the report's recipe, for a from-scratch VLM on a small dataset: an auxiliary
-localisation loss (`aux_weight`). A training-only head reads the mean of the VLM's language
-tokens (which follow the images in the causal sequence, so they can attend to them) and
-predicts where the named object rests (x, y and its quarter-turn yaw; `dataset.py`), on samples
-before the first grasp. Without it the tiny policy learned the motion but reached for the
-average cube position (median 10 cm off); the head is not part of the checkpoint.
+One addition to the report's recipe, for a from-scratch VLM on a small dataset: auxiliary
+localisation losses (`aux_weight`, `aux_heads`), on samples before the first grasp. One head
+reads the mean language token and predicts where the named object rests (x, y and its
+quarter-turn yaw; `dataset.py`); one reads the first camera's visual tokens and predicts every
+cube's (x, y). Without them the tiny policy learned the motion but reached for the average cube
+position (median 10 cm off). The heads are not part of the checkpoint.
+
 Everything random is drawn from generators seeded by `seed`, and the data order is a seeded
 permutation, so a run is reproducible on the same machine and thread count.
 """
@@ -210,28 +211,42 @@ def compute_stats(ds, platforms: list[str]) -> dict:
     return out
 
 
-def target_norms(ds) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """Per platform (offset, scale) of the auxiliary targets: x and y standardised over the
-    episodes' named objects, the yaw features already in [-1, 1]."""
+def target_norms(ds) -> dict[str, dict[str, tuple[np.ndarray, np.ndarray]]]:
+    """Per platform (offset, scale) of the auxiliary targets: "named" standardises x and y
+    over the episodes' named objects (the yaw features are already in [-1, 1]); "cubes"
+    standardises every cube coordinate over the episodes where that cube exists."""
     out = {}
     for p in ds.platforms:
-        t = np.array([e.target for e in ds.episodes if e.platform == p and e.target is not None])
+        eps = [e for e in ds.episodes if e.platform == p and e.target is not None]
         off, scale = np.zeros(4, np.float32), np.ones(4, np.float32)
-        if len(t):
-            off[:2] = t[:, :2].mean(0)
-            scale[:2] = np.maximum(t[:, :2].std(0), 0.01)
-        out[p] = (off, scale)
+        c_off, c_scale = np.zeros(6, np.float32), np.ones(6, np.float32)
+        if eps:
+            t = np.array([e.target for e in eps])
+            off[:2], scale[:2] = t[:, :2].mean(0), np.maximum(t[:, :2].std(0), 0.01)
+            c, m = np.array([e.cubes for e in eps]), np.array([e.cubes_mask for e in eps])
+            for d in range(6):
+                if m[:, d].any():
+                    c_off[d] = c[m[:, d], d].mean()
+                    c_scale[d] = max(c[m[:, d], d].std(), 0.01)
+        out[p] = {"named": (off, scale), "cubes": (c_off, c_scale)}
     return out
 
 
-def aux_head(width: int, seed: int):
-    """Mean language token -> auxiliary target (4 numbers)."""
+def aux_heads(width: int, tokens_per_view: int, platforms: list[str], seed: int):
+    """"named": mean language token -> the named object's target (4 numbers), so the language
+    tokens must find the instruction's object in the images. "cubes_<platform>": the first
+    camera's visual tokens, flattened -> every cube's (x, y) (6 numbers): a direct, spatial
+    readout that gives the vision tower a localisation signal before the language side can
+    route one (one per platform, since the camera geometry differs)."""
     import torch
 
     with torch.random.fork_rng():
         torch.manual_seed(seed)
-        return torch.nn.Sequential(torch.nn.Linear(width, 128), torch.nn.GELU(),
-                                   torch.nn.Linear(128, 4))
+        heads = {"named": torch.nn.Sequential(torch.nn.Linear(width, 128), torch.nn.GELU(),
+                                              torch.nn.Linear(128, 4))}
+        for p in platforms:
+            heads[f"cubes_{p}"] = torch.nn.Linear(tokens_per_view * width, 6)
+        return torch.nn.ModuleDict(heads)
 
 
 def _is_identity(s) -> bool:
@@ -263,7 +278,8 @@ class Trainer:
         self.policy.cfg = replace(pc, embodiments=tuple(sorted(stats)), seed=cfg.seed)
         self.vlm, self.expert = self.policy.vlm, self.policy.expert
         self.target_norm = target_norms(self.ds)
-        self.aux = aux_head(self.vlm.cfg.hidden, cfg.seed + 5) if cfg.aux_weight else None
+        self.aux = aux_heads(self.vlm.cfg.hidden, self.vlm.cfg.tokens_per_view,
+                             self.ds.platforms, cfg.seed + 5) if cfg.aux_weight else None
         params = [p for m in (self.vlm, self.expert, self.aux) if m is not None
                   for p in m.parameters()]
         for p in params:
@@ -310,25 +326,29 @@ class Trainer:
         return flow if aux is None else flow + self.cfg.aux_weight * aux
 
     def aux_loss(self, batch, feats):
-        """Mean squared error of the normalised auxiliary target over the valid samples;
-        None when the head is off or no sample of the batch has a target."""
+        """Named-object plus every-cube mean squared error of the normalised auxiliary
+        targets over the valid samples (aux_heads); None when the heads are off or no sample
+        of the batch has a target."""
         import torch
 
-        if self.aux is None or batch.target_valid is None or not bool(batch.target_valid.any()):
+        ok = batch.target_valid
+        if self.aux is None or ok is None or not bool(ok.any()) or \
+                batch.platform not in self.target_norm:
             return None
+        norms = self.target_norm[batch.platform]
         valid = feats.language_valid.to(feats.language.dtype)
         pooled = (feats.language * valid[..., None]).sum(1) / valid.sum(1, keepdim=True)
-        off, scale = (torch.as_tensor(a) for a in self._platform_norm(batch))
-        want = (batch.target - off) / scale
-        err = ((self.aux(pooled) - want) ** 2).mean(1)
-        return err[batch.target_valid].mean()
-
-    def _platform_norm(self, batch):
-        # Prompt-field dropout can blank the embodiment; a batch holds one platform, so any
-        # sample that kept it (or the only platform) names it.
-        names = {p.embodiment for p in batch.prompts} & set(self.target_norm)
-        name = names.pop() if names else next(iter(self.target_norm))
-        return self.target_norm[name]
+        off, scale = (torch.as_tensor(a) for a in norms["named"])
+        named = ((self.aux["named"](pooled) - (batch.target - off) / scale) ** 2).mean(1)
+        loss = named[ok].mean()
+        m = batch.cubes_mask[ok]
+        if bool(m.any()):
+            tpv = self.vlm.cfg.tokens_per_view
+            flat = feats.visual[ok, :tpv].flatten(1)        # the first camera's tokens
+            off, scale = (torch.as_tensor(a) for a in norms["cubes"])
+            err = (self.aux[f"cubes_{batch.platform}"](flat) - (batch.cubes[ok] - off) / scale) ** 2
+            loss = loss + err[m].mean()
+        return loss
 
     def fixed_loss(self, batch, seed: int = 12345) -> float:
         """The loss of `batch` with fixed noise and times (comparable across steps)."""
