@@ -29,7 +29,8 @@ def add_arguments(p) -> None:
     p.add_argument("--seconds", type=float, default=20.0,
                    help="time limit of one episode in s (default 20)")
     p.add_argument("--embodiment", choices=["aloha", "ur5e"], default=None,
-                   help="sim robot (default: the one the checkpoint was trained for; aloha for "
+                   help="sim robot (default: ur5e if the checkpoint was trained for it, the "
+                        "task the shipped policy does best; else its other platform; aloha for "
                         "an untrained policy)")
     p.add_argument("--seed", type=int, default=1000,
                    help="scene seed of the first episode, then +1 (default 1000: scenes the "
@@ -64,8 +65,9 @@ def _checkpoint(args, out: Path) -> tuple[Path, bool]:
 
 
 def _embodiment(args, ck: Path) -> str:
-    """--embodiment, else the first platform the checkpoint was trained on (config.json
-    `embodiments`), else ALOHA."""
+    """--embodiment, else a platform the checkpoint was trained on (config.json `embodiments`;
+    UR5e first: the shipped policy succeeds at its pick_cube and not yet at ALOHA's
+    transfer, docs/training.md), else ALOHA."""
     if args.embodiment:
         return args.embodiment
     try:
@@ -73,7 +75,7 @@ def _embodiment(args, ck: Path) -> str:
     except (OSError, ValueError):
         trained = []
     names = {"robot_aloha": "aloha", "robot_ur5e": "ur5e"}
-    return next((names[p] for p in trained if p in names), "aloha")
+    return next((names[p] for p in ("robot_ur5e", "robot_aloha") if p in trained), "aloha")
 
 
 def _pct(xs: list[float], q: float) -> float | None:

@@ -388,7 +388,7 @@ class Trainer:
         self.expert.eval()
         save_checkpoint(d, self.policy)
         (d / "train.json").write_text(json.dumps(self.summary(), indent=1))
-        write_loss_plot(self.losses, d / "loss.png", self.aux_losses)
+        write_loss_plot(self.losses, d / "loss.png", self.aux_losses, self.cfg.aux_weight)
         return d
 
     def summary(self) -> dict:
@@ -408,34 +408,41 @@ def _last_finite(xs: list[float]) -> float | None:
     return next((x for x in reversed(xs) if math.isfinite(x)), None)
 
 
-def write_loss_plot(losses: list[float], path: Path, aux: list[float] | None = None) -> None:
-    """Total loss per step (and its running mean); the auxiliary loss's running mean when
-    there is one."""
+def _running_mean(v: np.ndarray, w: int) -> np.ndarray:
+    """Mean of the finite values in each window of w (NaN marks a step without a value)."""
+    ok = np.isfinite(v)
+    return np.convolve(np.where(ok, v, 0), np.ones(w), "valid") / np.maximum(
+        np.convolve(ok, np.ones(w), "valid"), 1)
+
+
+def write_loss_plot(losses: list[float], path: Path, aux: list[float] | None = None,
+                    aux_weight: float = 0.0) -> None:
+    """Total loss per step and its running mean; with auxiliary losses, also the running means
+    of the flow-matching part (total - aux_weight * aux) and of the auxiliary loss."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6, 3.5), dpi=100)
-    x = np.arange(1, len(losses) + 1)
-    ax.plot(x, losses, lw=0.6, alpha=0.4, label="per step")
-    if len(losses) >= 10:
-        w = max(5, len(losses) // 50)
-        sm = np.convolve(losses, np.ones(w) / w, mode="valid")
-        ax.plot(x[w - 1:], sm, lw=1.5, label=f"mean of {w}")
+    total = np.asarray(losses, float)
+    x = np.arange(1, len(total) + 1)
+    w = max(5, len(total) // 50)
     a = np.asarray(aux if aux is not None else [], float)
-    if len(a) == len(losses) and np.isfinite(a).sum() >= 10:
-        w = max(5, len(a) // 50)
-        ok = np.isfinite(a)
-        sm = np.convolve(np.where(ok, a, 0), np.ones(w), "valid") / np.maximum(
-            np.convolve(ok, np.ones(w), "valid"), 1)
-        ax.plot(x[w - 1:], sm, lw=1.2, label=f"auxiliary localisation (mean of {w})")
+    has_aux = len(a) == len(total) and np.isfinite(a).sum() >= 10
+    ax.plot(x, total, lw=0.6, alpha=0.4, label="total, per step")
+    if len(total) >= 10:
+        ax.plot(x[w - 1:], _running_mean(total, w), lw=1.5, label=f"total (mean of {w})")
+    if has_aux:
+        flow = total - aux_weight * np.where(np.isfinite(a), a, 0.0)
+        ax.plot(x[w - 1:], _running_mean(flow, w), lw=1.2, label="flow matching")
+        ax.plot(x[w - 1:], _running_mean(a, w), lw=1.2, label="auxiliary localisation")
     ax.set_xlabel("step")
-    ax.set_ylabel("loss (flow matching + weighted auxiliary)" if aux and any(
-        math.isfinite(v) for v in aux) else "masked flow-matching loss")
+    ax.set_ylabel(f"loss (flow + {aux_weight:g} x auxiliary)" if has_aux
+                  else "masked flow-matching loss")
     ax.set_yscale("log")
     ax.grid(alpha=0.3)
-    ax.legend()
+    ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
