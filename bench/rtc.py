@@ -116,7 +116,7 @@ class ChunkRec:
 @dataclass
 class Trace:
     """Everything one configuration published, in arrival order per key."""
-    commands: list = field(default_factory=list)   # (tick, position ndarray, recv_s)
+    commands: list = field(default_factory=list)   # (tick, position, recv_s, sent_s)
     statuses: list = field(default_factory=list)   # SmootherStatus
     status_recv_s: list = field(default_factory=list)
     chunks: list[ChunkRec] = field(default_factory=list)
@@ -138,7 +138,10 @@ class Recorder:
         if self.recording:
             q = np.array(m.position)
             with self.lock:
-                self.trace.commands.append((m.tick, q, time.monotonic()))
+                # sent_s: the smoother's publish stamp (wall clock), to tell its own gaps
+                # from a late callback here.
+                self.trace.commands.append((m.tick, q, time.monotonic(),
+                                            m.header.stamp_ns / 1e9))
 
     def _status(self, m) -> None:
         with self.lock:

@@ -110,12 +110,18 @@ def test_no_stall(run) -> None:
         assert cur.delay + nxt.delay >= rtc.H - 1, \
             f"HOLDING at step {st.policy_step} though chunks were feasible: {cur} {nxt}"
     # Commands keep flowing at the control rate: the smoother's tick counter against this
-    # side's clock, and what arrived here (a Python callback on a loaded host may miss a few).
+    # side's clock, what arrived here (a Python callback on a loaded host may miss a few), and
+    # the smoother's own publish stamps. A gap is judged on the stamps: on CI a 0.5 s gap in
+    # what this process received (its callback thread starved) was not one in what was sent.
     ticks, _ = rtc.command_array(trace)
     recv = np.array(sorted(c[2] for c in trace.commands))
+    sent = np.array([c[3] for c in sorted(trace.commands, key=lambda c: c[0])])
     rate = (len(recv) - 1) / (recv[-1] - recv[0])
+    print(f"largest gap: {np.diff(sent).max() * 1e3:.1f} ms sent, "
+          f"{np.diff(recv).max() * 1e3:.1f} ms received")
     assert rate > 400, f"commands arrive at {rate:.0f} Hz"
-    assert np.diff(recv).max() < 0.25, f"a {np.diff(recv).max() * 1e3:.0f} ms gap in commands"
+    assert np.diff(sent).max() < 0.25, f"the smoother sent nothing for " \
+        f"{np.diff(sent).max() * 1e3:.0f} ms"
     assert (ticks[-1] - ticks[0]) / (recv[-1] - recv[0]) > 450, "the smoother's tick keeps up"
     assert trace.statuses[-1].loop.rate_hz > 450, trace.statuses[-1].loop
 
