@@ -153,7 +153,9 @@ def test_training_lowers_loss_and_checkpoint_serves(recording, tmp_path) -> None
     from tether_expert.checkpoint import load_checkpoint
     from tether_training.train import Trainer
 
-    cfg = _small_cfg(recording, tmp_path / "ck")
+    # The flow-matching loss alone: the auxiliary heads start from random weights (their
+    # loss is far above the mean-predictor's for the first steps) and have their own test.
+    cfg = _small_cfg(recording, tmp_path / "ck", aux_weight=0.0)
     tr = Trainer(cfg)
     fixed = tr.make_batch([0, len(tr.ds) // 2], train=False)
     before = tr.fixed_loss(fixed)
