@@ -153,12 +153,16 @@ def test_crashed_recording_reads_up_to_its_last_chunk(run, tmp_path) -> None:
     from tether_recorder.reader import read_recording
 
     def count_plain(path: Path) -> tuple[int, bool]:
+        # the plain mcap reader's own error for a cut depends on where the cut lands:
+        # McapError / ValueError in a record body, struct.error inside a chunk header
+        import struct
+
         n, cut = 0, False
         with open(path, "rb") as f:
             try:
                 for r in StreamReader(f).records:
                     n += isinstance(r, Message)
-            except (McapError, ValueError):
+            except (McapError, ValueError, EOFError, struct.error):
                 cut = True
         return n, cut
 
@@ -176,6 +180,12 @@ def test_crashed_recording_reads_up_to_its_last_chunk(run, tmp_path) -> None:
     assert was_cut and 0 < n_cut < n_full
     rec = read_recording(cut)
     assert rec.truncated and len(rec.messages) == n_cut
+    # 3) cuts anywhere (record bodies, chunk headers, chunk lengths) read quietly up to the cut
+    for frac in (0.11, 0.23, 0.37, 0.52, 0.68, 0.81, 0.93):
+        cut.write_bytes(data[: int(len(data) * frac)])
+        n_cut, _ = count_plain(cut)
+        rec = read_recording(cut)
+        assert rec.truncated and len(rec.messages) == n_cut, frac
 
 
 def test_reader_api_returns_consistent_arrays(run) -> None:

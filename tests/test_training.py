@@ -302,17 +302,14 @@ def test_aux_target_is_where_the_reset_put_the_named_cube(recording, dataset) ->
     in-process reset of the same scene), valid from the start up to the first gripper close."""
     from dataclasses import replace
 
-    import mujoco
+    from test_sim_gateway import _reset
     from tether_recorder.reader import open_episodes
     from tether_sim.gateway import build_scene
     from tether_training.dataset import first_grasp_ns, named_object, object_target
 
     ep = [e for e in open_episodes(recording, decode_images=False) if e.description][-1]
     scene = build_scene("ur5e")
-    d = mujoco.MjData(scene.model)
-    scene.set_joints(d, scene.home)
-    scene.tasks[ep.task].reset(scene.model, d, np.random.default_rng(ep.seed))
-    mujoco.mj_forward(scene.model, d)
+    d = _reset(scene, ep.task, ep.seed)
     want = object_target(named_object(ep.instruction, scene.tasks[ep.task].objects(scene.model, d)))
     assert named_object(ep.instruction, ep.objects).name == "red_cube"
     for i in (0, len(dataset) - 1):

@@ -271,7 +271,7 @@ def _episode_samples(ep, path: str, index: int, cfg: DatasetConfig, codec) -> _E
     amask = np.asarray(codec.mask_for(cfg.action_mode), bool)
     hist = _history(ep, cfg, codec, cams[0], t_first, steps, dt_ns, amask) \
         if cfg.context_chunks else {}
-    named = named_object(ep.instruction, getattr(ep, "objects", ()))
+    named = named_object(ep.instruction, ep.objects)
     if named is not None:
         t_grasp = first_grasp_ns(ep, desc)
         hist["target"] = object_target(named)
