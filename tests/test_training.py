@@ -326,6 +326,29 @@ def test_aux_target_is_where_the_reset_put_the_named_cube(recording, dataset) ->
         ep.command_time_ns[m]
 
 
+def test_cube_pixels_land_on_the_cube_in_the_rendered_image(dataset) -> None:
+    """The projection of each cube's centre (recorded intrinsics, camera pose from the codec's
+    FK) falls on pixels of that cube's colour in the frame MuJoCo rendered, and on the token
+    grid `token_index` picks the merged token that covers it."""
+    import torch
+
+    from tether_training.dataset import CUBE_COLOURS
+    from tether_training.train import token_index
+
+    s = dataset[0]
+    assert s.cube_uv.shape == (3, 2) and bool(s.cube_uv_mask.all()), "three cubes in view"
+    img = s.images[0].astype(int)
+    size = img.shape[0]
+    for c, (u, v) in enumerate(s.cube_uv):
+        x, y = int(u * size), int(v * size)
+        patch = img[max(y - 1, 0):y + 2, max(x - 1, 0):x + 2].reshape(-1, 3).mean(0)
+        assert int(np.argmax(patch)) == c and patch[c] > 1.5 * np.delete(patch, c).max(), \
+            (CUBE_COLOURS[c], patch)
+    assert s.named_cube == CUBE_COLOURS.index("red")
+    uv = torch.tensor([[0.0, 0.0], [0.999, 0.999], [0.5, 0.0], [0.0, 0.2], [1.0, 1.0]])
+    assert token_index(uv, 7).tolist() == [0, 48, 3, 7, 48]
+
+
 def test_aux_loss_trains_the_vlm_and_can_be_turned_off(recording, tmp_path) -> None:
     import torch
 
@@ -333,15 +356,19 @@ def test_aux_loss_trains_the_vlm_and_can_be_turned_off(recording, tmp_path) -> N
 
     with pytest.raises(TrainError, match="aux_weight"):
         _small_cfg(recording, tmp_path / "bad", aux_weight=-1.0)
-    tr = Trainer(_small_cfg(recording, tmp_path / "aux", batch=2))
+    tr = Trainer(_small_cfg(recording, tmp_path / "aux", batch=2, aux_point=True))
     batch = tr.make_batch([0, 1], train=False)
     assert batch.platform == "robot_ur5e" and bool(batch.cubes_mask.all()), "three cubes"
-    assert set(tr.aux) == {"named", "cubes_robot_ur5e"}
+    assert set(tr.aux) == {"named", "cubes_robot_ur5e", "point_robot_ur5e", "named_query",
+                           "named_key"}
+    assert bool(batch.cube_uv_mask.all()) and batch.named_cube.tolist() == [0, 0], "red"
     from tether_training.forward import vlm_features
 
     feats = vlm_features(tr.vlm, batch.images, batch.prompts)
     aux = tr.aux_loss(batch, feats)
     assert aux is not None and torch.isfinite(aux) and float(aux.detach()) > 0
+    assert set(tr.aux_parts) == {"named", "point", "named_point"}
+    assert tr.aux_parts["point"] > 0 and tr.aux_parts["named_point"] > 0
     aux.backward()
     vision = [p for n, p in tr.vlm.named_parameters() if "visual" in n]
     assert vision and any(p.grad is not None and p.grad.abs().sum() > 0 for p in vision), \
@@ -350,6 +377,9 @@ def test_aux_loss_trains_the_vlm_and_can_be_turned_off(recording, tmp_path) -> N
         assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in head.parameters()), name
     tr.step()
     assert np.isfinite(tr.aux_losses[-1]) and tr.summary()["aux_loss_last"] is not None
+    plain = Trainer(_small_cfg(recording, tmp_path / "plain", batch=2))   # the default
+    assert set(plain.aux) == {"named", "cubes_robot_ur5e"}
+    assert plain.aux_loss(batch, feats) is not None and set(plain.aux_parts) == {"named"}
     off = Trainer(_small_cfg(recording, tmp_path / "off", batch=2, aux_weight=0.0))
     assert off.aux is None and off.aux_loss(batch, feats) is None
     off.step()
@@ -379,3 +409,22 @@ def test_paraphrase_cells_only_for_tasks_with_paraphrases() -> None:
     assert _kinds_for("transfer_cube", "transfer the red cube to the green square", KINDS) == \
         ("original",)
     assert _kinds_for("transfer_cube", "transfer the red cube", ("held_out",)) == ()
+
+
+def test_colour_jitter_is_brightness_then_contrast_then_saturation() -> None:
+    """The fused per-view affine map equals the three steps applied one after another
+    (within one grey level of rounding), keeps uint8 and shape, and 0 is off."""
+    from tether_training.train import colour_jitter
+
+    im = np.random.default_rng(0).integers(0, 256, (3, 2, 32, 32, 3), dtype=np.uint8)
+    assert colour_jitter(im, np.random.default_rng(1), 0.0) is im
+    got = colour_jitter(im, np.random.default_rng(1), 0.3)
+    rng = np.random.default_rng(1)
+    b, c, s = (rng.uniform(0.7, 1.3, (3, 2, 1, 1, 1)) for _ in range(3))
+    x = im.astype(np.float64) * b
+    m = x.mean(axis=(2, 3, 4), keepdims=True)
+    x = (x - m) * c + m
+    g = x.mean(axis=4, keepdims=True)
+    want = np.clip(np.rint((x - g) * s + g), 0, 255)
+    assert got.dtype == np.uint8 and got.shape == im.shape
+    assert np.abs(got.astype(int) - want).max() <= 1 and (got != im).mean() > 0.5

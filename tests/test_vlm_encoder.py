@@ -73,6 +73,22 @@ def test_patch_layout_matches_transformers_processor():
     torch.testing.assert_close(ours, ref["pixel_values"].float(), atol=1e-5, rtol=0)
 
 
+def test_linear_patch_embed_equals_the_conv3d_it_replaces(enc):
+    """The patch embedding runs as a matmul (model.linear_patch_embed); the Conv3d it stands
+    for, with the same weights, gives the same tokens, and gradients reach the same weights."""
+    embed = enc.backbone.visual.patch_embed
+    pixels, _ = to_patches(views(np.random.default_rng(3), 2), S, 16, 2)
+    conv = embed.proj
+    want = conv(pixels.view(-1, conv.in_channels, *conv.kernel_size)).view(-1, conv.out_channels)
+    got = embed(pixels)
+    torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
+    with torch.enable_grad():
+        conv.weight.grad = None
+        embed(pixels).square().sum().backward()
+        assert conv.weight.grad is not None and float(conv.weight.grad.abs().sum()) > 0
+        conv.weight.grad = None
+
+
 def test_encode_shapes_camera_index_and_coords(enc):
     rng = np.random.default_rng(1)
     out = enc.encode(views(rng, 3), PROMPT)

@@ -27,6 +27,9 @@ def add_arguments(p) -> None:
                    help="weight of the auxiliary localisation losses (where the named "
                         "object and every cube are, from the recordings' privileged object "
                         "poses; 0: off)")
+    p.add_argument("--aux-point", action="store_true",
+                   help="also train the token-pointing localisation heads (which first-camera "
+                        "token shows each cube and the named one; see docs/training.md)")
     p.add_argument("--image-size", type=int, default=0, metavar="PX",
                    help="VLM image size when starting from a preset (multiple of 32; "
                         "0: the preset's, 160 for tiny)")
@@ -47,6 +50,7 @@ def run(args) -> int:
                           warmup_steps=args.warmup_steps, k_repeat=args.k_repeat,
                           stride=args.stride, checkpoint_every=args.checkpoint_every,
                           max_minutes=args.max_minutes, aux_weight=args.aux_weight,
+                          aux_point=args.aux_point,
                           image_size=args.image_size,
                           progress=not args.no_progress)
         tr = train(cfg)

@@ -18,6 +18,9 @@ names sits, as the episode's first status reported it: (x, y) in the robot base 
 gripper closing, while the object still rests where the reset put it; recordings without
 object poses (real robots) have none. A second target, valid at the same samples, lists every
 cube on the table: (x, y) per colour of `CUBE_COLOURS`, with a mask for colours the scene lacks.
+A third says where each cube's centre appears in the first camera's image (`cube_pixels`:
+normalised (u, v) through the recorded intrinsics and extrinsics, with a mask for cubes outside
+the view), so a loss can point at the visual token that shows it.
 
 JPEG frames stay encoded in memory and are decoded when a sample is drawn: a 20 s two-camera
 episode is ~1 MB encoded and ~90 MB decoded at 160x160.
@@ -76,6 +79,29 @@ def cube_targets(objects) -> tuple[np.ndarray, np.ndarray]:
             xy[i:i + 2] = (o.pose.translation.x, o.pose.translation.y)
             mask[i:i + 2] = True
     return xy, mask
+
+
+def cube_pixels(objects, t_base_cam: np.ndarray, intr) -> tuple[np.ndarray, np.ndarray]:
+    """Normalised image coordinates (u, v) in [0, 1) of each CUBE_COLOURS cube's centre in a
+    camera (T_base_cam in OpenCV axes, CameraIntrinsics), [3, 2], and which are in view [3]."""
+    uv = np.zeros((len(CUBE_COLOURS), 2), np.float32)
+    ok = np.zeros(len(CUBE_COLOURS), bool)
+    t_cam_base = np.linalg.inv(np.asarray(t_base_cam, np.float64))
+    for o in objects:
+        colour = o.name.split("_")[0]
+        if not (o.name.endswith("cube") and colour in CUBE_COLOURS):
+            continue
+        t = o.pose.translation
+        x, y, z = t_cam_base[:3, :3] @ (t.x, t.y, t.z) + t_cam_base[:3, 3]
+        if z <= 1e-3:
+            continue   # behind the camera
+        # pixel centres sit at integers (OpenCV), so pixel i spans [i - 0.5, i + 0.5)
+        u = (intr.fx * x / z + intr.cx + 0.5) / intr.width
+        v = (intr.fy * y / z + intr.cy + 0.5) / intr.height
+        i = CUBE_COLOURS.index(colour)
+        uv[i] = (u, v)
+        ok[i] = 0.0 <= u < 1.0 and 0.0 <= v < 1.0
+    return uv, ok
 
 
 def named_object(instruction: str, objects):
@@ -150,6 +176,9 @@ class Sample:
     target_valid: bool = False
     cubes: np.ndarray | None = None            # float32 [6] every cube's (x, y) (module doc)
     cubes_mask: np.ndarray | None = None       # bool [6]
+    cube_uv: np.ndarray | None = None          # float32 [3, 2] first-camera (u, v) (module doc)
+    cube_uv_mask: np.ndarray | None = None     # bool [3]
+    named_cube: int = -1                       # CUBE_COLOURS index of the named cube, or -1
 
 
 @dataclass
@@ -185,6 +214,9 @@ class _Episode:
     target_valid: np.ndarray | None = None   # bool [K]: before the first grasp
     cubes: np.ndarray | None = None          # [6] every cube's (x, y); see cube_targets
     cubes_mask: np.ndarray | None = None     # bool [6]
+    cube_uv: np.ndarray | None = None        # [K, 3, 2] see cube_pixels (first camera)
+    cube_uv_mask: np.ndarray | None = None   # bool [K, 3]
+    named_cube: int = -1                     # CUBE_COLOURS index of the named cube, -1: none
 
 
 def expand_episodes(pattern: str | list[str]) -> list[str]:
@@ -279,6 +311,12 @@ def _episode_samples(ep, path: str, index: int, cfg: DatasetConfig, codec) -> _E
         hist["target_valid"] = (t_obs <= t_grasp if t_grasp is not None
                                 else np.ones(len(steps), bool))
         hist["cubes"], hist["cubes_mask"] = cube_targets(ep.objects)
+        intr = desc.cameras[0].intrinsics
+        pix = [cube_pixels(ep.objects, cposes[k][0], intr) for k in range(len(steps))]
+        hist["cube_uv"] = np.stack([p[0] for p in pix])
+        hist["cube_uv_mask"] = np.stack([p[1] for p in pix])
+        colour = named.name.split("_")[0]
+        hist["named_cube"] = CUBE_COLOURS.index(colour) if colour in CUBE_COLOURS else -1
     return _Episode(
         path=path, index=index, task=ep.task, instruction=ep.instruction,
         platform=desc.platform, cameras=cams, steps=steps,
@@ -383,6 +421,9 @@ class EpisodeDataset:
             task=e.task, episode=ei, step=int(e.steps[k]), target=e.target,
             target_valid=bool(e.target_valid[k]) if e.target_valid is not None else False,
             cubes=e.cubes, cubes_mask=e.cubes_mask,
+            cube_uv=e.cube_uv[k] if e.cube_uv is not None else None,
+            cube_uv_mask=e.cube_uv_mask[k] if e.cube_uv_mask is not None else None,
+            named_cube=e.named_cube,
             **hist)
 
     def norm_values(self, platform: str) -> tuple[np.ndarray, np.ndarray]:

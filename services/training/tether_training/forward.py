@@ -127,6 +127,9 @@ class Batch:
     target_valid: torch.Tensor | None = None  # [B] bool
     cubes: torch.Tensor | None = None         # [B, 6] every cube's (x, y), raw
     cubes_mask: torch.Tensor | None = None    # [B, 6] bool
+    cube_uv: torch.Tensor | None = None       # [B, 3, 2] first-camera image coords (dataset)
+    cube_uv_mask: torch.Tensor | None = None  # [B, 3] bool
+    named_cube: torch.Tensor | None = None    # [B] long, CUBE_COLOURS index or -1
     platform: str = ""            # the recorded platform of every sample of the batch
 
 
@@ -178,6 +181,11 @@ def collate(samples, stats: dict[str, NormStats], token_dim: int, prompts: list[
         cubes=t([s.cubes if s.cubes is not None else np.zeros(6, np.float32) for s in samples]),
         cubes_mask=t([s.cubes_mask if s.cubes_mask is not None else np.zeros(6, bool)
                       for s in samples], torch.bool),
+        cube_uv=t([s.cube_uv if s.cube_uv is not None else np.zeros((3, 2), np.float32)
+                   for s in samples]),
+        cube_uv_mask=t([s.cube_uv_mask if s.cube_uv_mask is not None else np.zeros(3, bool)
+                        for s in samples], torch.bool),
+        named_cube=t([s.named_cube for s in samples], torch.long),
         platform=s0.prompt.embodiment)
 
 

@@ -10,7 +10,12 @@ localisation losses (`aux_weight`, `aux_heads`), on samples before the first gra
 reads the mean language token and predicts where the named object rests (x, y and its
 quarter-turn yaw; `dataset.py`); one reads the first camera's visual tokens and predicts every
 cube's (x, y). Without them the tiny policy learned the motion but reached for the average cube
-position (median 10 cm off). The heads are not part of the checkpoint.
+position (median 10 cm off). With `aux_point`, two more point at tokens: per cube colour, a
+score on every first-camera visual token, trained (softmax over the tokens) to peak at the
+token that shows the cube; and the same for the named cube with a query from the mean language
+token, which is the look-up the action expert's cross-attention has to make. They learn fast,
+but a run with them did not succeed more in closed loop (docs/training.md), so they are
+opt-in. The heads are not part of the checkpoint.
 
 Everything random is drawn from generators seeded by `seed`, and the data order is a seeded
 permutation, so a run is reproducible on the same machine and thread count.
@@ -58,6 +63,7 @@ class TrainConfig:
     threads: int = 2
     progress: bool = True
     aux_weight: float = 0.5        # auxiliary localisation loss (module doc); 0 = off
+    aux_point: bool = False        # also the token-pointing heads (module doc); opt-in
     image_size: int = 0            # > 0: the VLM's image size for a preset (0 = the preset's)
 
     def __post_init__(self) -> None:
@@ -106,18 +112,22 @@ def lr_factor(step: int, cfg: TrainConfig) -> float:
 
 
 def colour_jitter(images: np.ndarray, rng: np.random.Generator, amount: float) -> np.ndarray:
-    """uint8 [B, N_cam, H, W, 3]; one brightness, contrast and saturation factor per view."""
+    """uint8 [B, N_cam, H, W, 3]; one brightness, contrast and saturation factor per view.
+    The factors come from `rng`; the arithmetic runs in torch (numpy took 0.1-0.3 s a batch)."""
+    import torch
+
     if amount <= 0:
         return images
-    x = images.astype(np.float32)
     shape = images.shape[:2] + (1, 1, 1)
-    b, c, s = (rng.uniform(1 - amount, 1 + amount, shape) for _ in range(3))
-    x = x * b
-    mean = x.mean(axis=(2, 3, 4), keepdims=True)
-    x = (x - mean) * c + mean
-    grey = x.mean(axis=4, keepdims=True)
-    x = (x - grey) * s + grey
-    return np.clip(np.rint(x), 0, 255).astype(np.uint8)
+    b, c, s = (torch.from_numpy(rng.uniform(1 - amount, 1 + amount, shape).astype(np.float32))
+               for _ in range(3))
+    # brightness b, contrast c about the view's mean m, saturation s about the pixel's grey g,
+    # folded into one affine map per view: x -> b*c*s*x + b*c*(1-s)*g(x) + (1-c)*b*m(x)
+    x = torch.from_numpy(np.ascontiguousarray(images)).to(torch.float32)
+    grey = x.mean(dim=4, keepdim=True)
+    mean = grey.mean(dim=(2, 3, 4), keepdim=True)
+    x.mul_(b * c * s).add_(grey.mul_(b * c * (1 - s))).add_(mean * (b * (1 - c)))
+    return x.round_().clamp_(0, 255).to(torch.uint8).numpy()
 
 
 class BatchPlan:
@@ -232,7 +242,8 @@ def target_norms(ds) -> dict[str, dict[str, tuple[np.ndarray, np.ndarray]]]:
     return out
 
 
-def aux_heads(width: int, tokens_per_view: int, platforms: list[str], seed: int):
+def aux_heads(width: int, tokens_per_view: int, platforms: list[str], seed: int,
+              point: bool = False):
     """"named": mean language token -> the named object's target (4 numbers), so the language
     tokens must find the instruction's object in the images. "cubes_<platform>": the first
     camera's visual tokens, flattened -> every cube's (x, y) (6 numbers): a direct, spatial
@@ -246,7 +257,24 @@ def aux_heads(width: int, tokens_per_view: int, platforms: list[str], seed: int)
                                               torch.nn.Linear(128, 4))}
         for p in platforms:
             heads[f"cubes_{p}"] = torch.nn.Linear(tokens_per_view * width, 6)
+        if point:   # after the others, so they draw the same initial weights either way
+            for p in platforms:
+                heads[f"point_{p}"] = torch.nn.Linear(width, 3)
+            heads["named_query"] = torch.nn.Linear(width, POINT_DIM)
+            heads["named_key"] = torch.nn.Linear(width, POINT_DIM)
         return torch.nn.ModuleDict(heads)
+
+
+POINT_DIM = 64
+
+
+def token_index(uv, side: int):
+    """Normalised image coordinates [..., 2] -> the merged visual token that covers them
+    (row-major over the side x side grid, as `patch_coords` orders them)."""
+    import torch
+
+    cell = torch.clamp((uv * side).long(), 0, side - 1)
+    return cell[..., 1] * side + cell[..., 0]
 
 
 def _is_identity(s) -> bool:
@@ -279,7 +307,8 @@ class Trainer:
         self.vlm, self.expert = self.policy.vlm, self.policy.expert
         self.target_norm = target_norms(self.ds)
         self.aux = aux_heads(self.vlm.cfg.hidden, self.vlm.cfg.tokens_per_view,
-                             self.ds.platforms, cfg.seed + 5) if cfg.aux_weight else None
+                             self.ds.platforms, cfg.seed + 5, cfg.aux_point) \
+            if cfg.aux_weight else None
         params = [p for m in (self.vlm, self.expert, self.aux) if m is not None
                   for p in m.parameters()]
         for p in params:
@@ -297,6 +326,7 @@ class Trainer:
         self.aux_losses: list[float] = []
         self.step_s: list[float] = []
         self._aux_last = float("nan")
+        self.aux_parts: dict[str, float] = {}
 
     def make_batch(self, idx: list[int], train: bool = True):
         from tether_training.forward import collate
@@ -334,6 +364,7 @@ class Trainer:
         ok = batch.target_valid
         if self.aux is None or ok is None or not bool(ok.any()) or \
                 batch.platform not in self.target_norm:
+            self.aux_parts = {}
             return None
         norms = self.target_norm[batch.platform]
         valid = feats.language_valid.to(feats.language.dtype)
@@ -348,7 +379,46 @@ class Trainer:
             off, scale = (torch.as_tensor(a) for a in norms["cubes"])
             err = (self.aux[f"cubes_{batch.platform}"](flat) - (batch.cubes[ok] - off) / scale) ** 2
             loss = loss + err[m].mean()
+        parts = {"named": float(named[ok].mean().detach())}
+        point = self.point_losses(batch, feats, pooled)
+        for k, v in point.items():
+            loss = loss + v
+            parts[k] = float(v.detach())
+        self.aux_parts = parts
         return loss
+
+    def point_losses(self, batch, feats, pooled) -> dict:
+        """Cross-entropy over the first camera's visual tokens of the token showing each cube
+        ("point") and the named cube ("named_point"; query from the mean language token)."""
+        import torch
+        import torch.nn.functional as F
+
+        if batch.cube_uv is None or "named_query" not in self.aux:
+            return {}
+        ok = batch.target_valid
+        tpv = self.vlm.cfg.tokens_per_view
+        side = int(round(math.sqrt(tpv)))
+        vis = feats.visual[:, :tpv]                                   # [B, T, D]
+        idx = token_index(batch.cube_uv, side)                         # [B, 3]
+        seen = batch.cube_uv_mask & ok[:, None]
+        out = {}
+        if bool(seen.any()):
+            scores = self.aux[f"point_{batch.platform}"](vis).transpose(1, 2)   # [B, 3, T]
+            out["point"] = F.cross_entropy(scores[seen], idx[seen])
+        # the recorded instruction's cube (the prompt may be a paraphrase: "scarlet block")
+        named_t = batch.named_cube
+        has = ok & (named_t >= 0)
+        if bool(has.any()):
+            b = torch.nonzero(has).squeeze(1)
+            c = named_t[b]
+            has_view = batch.cube_uv_mask[b, c]
+            b, c = b[has_view], c[has_view]
+            if len(b):
+                q = self.aux["named_query"](pooled[b])                         # [n, P]
+                k = self.aux["named_key"](vis[b])                              # [n, T, P]
+                logits = (k @ q[:, :, None]).squeeze(2) / math.sqrt(POINT_DIM)
+                out["named_point"] = F.cross_entropy(logits, idx[b, c])
+        return out
 
     def fixed_loss(self, batch, seed: int = 12345) -> float:
         """The loss of `batch` with fixed noise and times (comparable across steps)."""

@@ -95,6 +95,21 @@ class HistoryTokens(nn.Module):
         return torch.cat([ts, ta], 1).reshape(c * (1 + self.kp), self.d)
 
 
+def linear_patch_embed(embed: nn.Module) -> None:
+    """Run the vision patch embedding as the matmul it is. Its Conv3d has kernel == stride ==
+    one pixel row (2 x 16 x 16 x 3), so each output is a dot product with the flattened kernel;
+    on CPU, mkldnn's Conv3d took ~55 ms forward and ~100 ms backward per training batch, the
+    matmul a fraction of that. Same weights (`proj.weight`, `proj.bias`), same checkpoints."""
+    conv = embed.proj
+
+    def forward(hidden_states: torch.Tensor) -> torch.Tensor:
+        w = conv.weight
+        x = hidden_states.to(w.dtype).reshape(-1, w[0].numel())
+        return nn.functional.linear(x, w.reshape(w.shape[0], -1), conv.bias)
+
+    embed.forward = forward
+
+
 class VlmEncoder(nn.Module):
     """Qwen3.5 backbone (transformers) + history MLPs. `encode` is the whole request path."""
 
@@ -105,6 +120,7 @@ class VlmEncoder(nn.Module):
         self.cfg = cfg
         self.tokenizer = tokenizer or Tokenizer.byte_level()
         self.backbone = Qwen3_5Model(qwen_config(cfg, self.tokenizer))
+        linear_patch_embed(self.backbone.visual.patch_embed)
         self.history = HistoryTokens(cfg) if cfg.context_chunks > 0 else None
         self._coords = patch_coords(cfg.image_size, cfg.patch_size, cfg.spatial_merge)
 
