@@ -67,7 +67,7 @@ def _csv(text: str) -> list[str]:
 
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="tether bench closed-loop",
-                                 description=__doc__.splitlines()[0])
+                                 description=" ".join(__doc__.split("\n\n")[0].split()))
     ap.add_argument("--checkpoint", type=Path, default=None,
                     help="policy checkpoint directory (default checkpoints/tiny)")
     ap.add_argument("--task", action="append", default=None,

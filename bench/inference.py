@@ -25,7 +25,7 @@ def pct(xs, q) -> float:
 
 
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=" ".join(__doc__.split("\n\n")[0].split()))
     ap.add_argument("--preset", default="tiny", choices=["tiny"],
                     help="policy preset (only tiny runs on this CPU)")
     ap.add_argument("-n", type=int, default=50, help="timed requests (default 50)")

@@ -527,7 +527,7 @@ def plots(results: list[dict], out: Path) -> list[str]:
 
 
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=" ".join(__doc__.split("\n\n")[0].split()))
     ap.add_argument("--quick", action="store_true",
                     help="smoke run: delays 0,200, methods sync,naive,rtc_identity, 6 s each")
     ap.add_argument("--delays", default="0,100,200,300", help="round-trip ms, comma-separated")
