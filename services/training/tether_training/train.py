@@ -248,7 +248,9 @@ def aux_heads(width: int, tokens_per_view: int, platforms: list[str], seed: int,
     tokens must find the instruction's object in the images. "cubes_<platform>": the first
     camera's visual tokens, flattened -> every cube's (x, y) (6 numbers): a direct, spatial
     readout that gives the vision tower a localisation signal before the language side can
-    route one (one per platform, since the camera geometry differs)."""
+    route one (one per platform, since the camera geometry differs). With `point`: also
+    "point_<platform>" (a score per cube colour on every first-camera visual token) and
+    "named_query"/"named_key" (language-query over visual-key scores); `point_losses`."""
     import torch
 
     with torch.random.fork_rng():
