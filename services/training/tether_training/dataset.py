@@ -69,13 +69,18 @@ class DatasetConfig:
 CUBE_COLOURS = ("red", "green", "blue")
 
 
+def cube_index(name: str) -> int:
+    """CUBE_COLOURS index of an object named "<colour>_cube", -1 for anything else."""
+    colour = name.split("_")[0]
+    return CUBE_COLOURS.index(colour) if name.endswith("cube") and colour in CUBE_COLOURS else -1
+
+
 def cube_targets(objects) -> tuple[np.ndarray, np.ndarray]:
     """(x, y) of each colour's cube in CUBE_COLOURS order [6], and which are present [6]."""
     xy, mask = np.zeros(2 * len(CUBE_COLOURS), np.float32), np.zeros(2 * len(CUBE_COLOURS), bool)
     for o in objects:
-        colour = o.name.split("_")[0]
-        if o.name.endswith("cube") and colour in CUBE_COLOURS:
-            i = 2 * CUBE_COLOURS.index(colour)
+        if (c := cube_index(o.name)) >= 0:
+            i = 2 * c
             xy[i:i + 2] = (o.pose.translation.x, o.pose.translation.y)
             mask[i:i + 2] = True
     return xy, mask
@@ -88,8 +93,8 @@ def cube_pixels(objects, t_base_cam: np.ndarray, intr) -> tuple[np.ndarray, np.n
     ok = np.zeros(len(CUBE_COLOURS), bool)
     t_cam_base = np.linalg.inv(np.asarray(t_base_cam, np.float64))
     for o in objects:
-        colour = o.name.split("_")[0]
-        if not (o.name.endswith("cube") and colour in CUBE_COLOURS):
+        i = cube_index(o.name)
+        if i < 0:
             continue
         t = o.pose.translation
         x, y, z = t_cam_base[:3, :3] @ (t.x, t.y, t.z) + t_cam_base[:3, 3]
@@ -98,7 +103,6 @@ def cube_pixels(objects, t_base_cam: np.ndarray, intr) -> tuple[np.ndarray, np.n
         # pixel centres sit at integers (OpenCV), so pixel i spans [i - 0.5, i + 0.5)
         u = (intr.fx * x / z + intr.cx + 0.5) / intr.width
         v = (intr.fy * y / z + intr.cy + 0.5) / intr.height
-        i = CUBE_COLOURS.index(colour)
         uv[i] = (u, v)
         ok[i] = 0.0 <= u < 1.0 and 0.0 <= v < 1.0
     return uv, ok
@@ -315,8 +319,7 @@ def _episode_samples(ep, path: str, index: int, cfg: DatasetConfig, codec) -> _E
         pix = [cube_pixels(ep.objects, cposes[k][0], intr) for k in range(len(steps))]
         hist["cube_uv"] = np.stack([p[0] for p in pix])
         hist["cube_uv_mask"] = np.stack([p[1] for p in pix])
-        colour = named.name.split("_")[0]
-        hist["named_cube"] = CUBE_COLOURS.index(colour) if colour in CUBE_COLOURS else -1
+        hist["named_cube"] = cube_index(named.name)
     return _Episode(
         path=path, index=index, task=ep.task, instruction=ep.instruction,
         platform=desc.platform, cameras=cams, steps=steps,

@@ -392,10 +392,9 @@ class Trainer:
     def point_losses(self, batch, feats, pooled) -> dict:
         """Cross-entropy over the first camera's visual tokens of the token showing each cube
         ("point") and the named cube ("named_point"; query from the mean language token)."""
-        import torch
         import torch.nn.functional as F
 
-        if batch.cube_uv is None or "named_query" not in self.aux:
+        if "named_query" not in self.aux:
             return {}
         ok = batch.target_valid
         tpv = self.vlm.cfg.tokens_per_view
@@ -407,19 +406,15 @@ class Trainer:
         if bool(seen.any()):
             scores = self.aux[f"point_{batch.platform}"](vis).transpose(1, 2)   # [B, 3, T]
             out["point"] = F.cross_entropy(scores[seen], idx[seen])
-        # the recorded instruction's cube (the prompt may be a paraphrase: "scarlet block")
-        named_t = batch.named_cube
-        has = ok & (named_t >= 0)
+        # the recorded instruction's cube (the prompt may be a paraphrase: "scarlet block"),
+        # where the instruction names one and the first camera sees it
+        c = batch.named_cube.clamp(min=0)[:, None]
+        has = (batch.named_cube >= 0) & seen.gather(1, c).squeeze(1)
         if bool(has.any()):
-            b = torch.nonzero(has).squeeze(1)
-            c = named_t[b]
-            has_view = batch.cube_uv_mask[b, c]
-            b, c = b[has_view], c[has_view]
-            if len(b):
-                q = self.aux["named_query"](pooled[b])                         # [n, P]
-                k = self.aux["named_key"](vis[b])                              # [n, T, P]
-                logits = (k @ q[:, :, None]).squeeze(2) / math.sqrt(POINT_DIM)
-                out["named_point"] = F.cross_entropy(logits, idx[b, c])
+            q = self.aux["named_query"](pooled[has])                           # [n, P]
+            k = self.aux["named_key"](vis[has])                                # [n, T, P]
+            logits = (k @ q[:, :, None]).squeeze(2) / math.sqrt(POINT_DIM)
+            out["named_point"] = F.cross_entropy(logits, idx.gather(1, c).squeeze(1)[has])
         return out
 
     def fixed_loss(self, batch, seed: int = 12345) -> float:
