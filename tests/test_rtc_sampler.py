@@ -194,3 +194,33 @@ def test_bad_rtc_inputs_rejected():
     with pytest.raises(SamplingError):
         RtcConfig(prefix=np.zeros((3, 80)), prefix_start_step=0, delay_steps=1,
                   execution_horizon=4, schedule="cosine")
+
+
+def test_relative_joints_are_measured_from_the_state(model):
+    """An expert with relative_joints models joint slots as (action - state): with zero
+    velocity and zero noise it serves the state itself there (hold still), where the
+    absolute expert serves the middle of the range; other dims stay absolute."""
+    import dataclasses
+
+    rng = np.random.default_rng(11)
+    mask = bimanual_mask()
+    inp = make_inputs(rng, mask, 2)
+    still = {}
+    for rel in (False, True):
+        m = ActionExpert(dataclasses.replace(CFG, relative_joints=rel)).eval()
+        torch.nn.init.zeros_(m.out.weight)
+        torch.nn.init.zeros_(m.out.bias)
+        still[rel] = sample(m, inp, NormStats.identity(), noise=np.zeros((H, 80)))
+    joints = np.zeros(80, bool)
+    joints[0:7] = joints[29:36] = True
+    np.testing.assert_allclose(still[True][:, joints], np.broadcast_to(inp.state[joints],
+                                                                       (H, joints.sum())), atol=1e-6)
+    assert (still[True][:, ~joints] == 0).all() and (still[False] == 0).all()
+    # RTC guidance runs in the model's (relative) space: the absolute prefix still holds.
+    rel = ActionExpert(dataclasses.replace(CFG, relative_joints=True)).eval()
+    rel.load_state_dict(model.state_dict())
+    old = smooth_chunk(rng, mask, H)
+    noise = rng.normal(size=(H, 80))
+    new = _run(rel, inp, NormStats.identity(), 203, 203, old[3:], noise, jacobian="identity")
+    err = np.abs(new[:D] - align_prefix(old[3:], 203, 203, H)[:D])[:, mask].max()
+    assert err < PREFIX_TOL, f"prefix error {err:.3f}"

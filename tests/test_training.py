@@ -428,3 +428,85 @@ def test_colour_jitter_is_brightness_then_contrast_then_saturation() -> None:
     want = np.clip(np.rint((x - g) * s + g), 0, 255)
     assert got.dtype == np.uint8 and got.shape == im.shape
     assert np.abs(got.astype(int) - want).max() <= 1 and (got != im).mean() > 0.5
+
+
+# -- offline fit (`tether eval-offline`) ----------------------------------------------------
+def test_offline_metrics_measure_the_chunk_against_the_recording(dataset) -> None:
+    """The recorded chunk scores 0; the held state scores the hold-still baseline; a pan offset
+    of d rad moves the gripper by the chord 2 r sin(d / 2), r its distance from the pan axis."""
+    from tether_training.offline import frame_metrics, phase_of
+
+    s = max((dataset[i] for i in range(len(dataset))),
+            key=lambda s: np.ptp(s.actions[s.step_valid][:, :6], axis=0).max())
+    codec = dataset.codec(s.episode)
+    exact = frame_metrics(s, s.actions[None], codec)
+    assert exact["joint_err"] == 0.0 and exact["ee_err_m"] < 1e-9 and exact["spread"] == 0.0
+    assert exact["hold_joint_err"] > 1e-3 and exact["hold_ee_err_m"] > 1e-3, exact
+    hold = np.broadcast_to(np.where(s.action_mask, s.state, 0.0), s.actions.shape)
+    held = frame_metrics(s, hold[None], codec)
+    assert held["joint_err"] == pytest.approx(exact["hold_joint_err"], rel=1e-6)
+    assert held["ee_err_m"] == pytest.approx(exact["hold_ee_err_m"], rel=1e-6)
+    d = 0.02
+    off = s.actions.copy()
+    off[:, 0] += d                               # shoulder pan, about the base z axis
+    moved = frame_metrics(s, off[None], codec)
+    q = codec.decode_chunk(s.actions[s.step_valid], s.joints)
+    r = np.array([np.linalg.norm(codec.ee_poses(qi)[0][:2, 3]) for qi in q])
+    assert moved["ee_err_m"] == pytest.approx(np.mean(2 * r * np.sin(d / 2)), rel=1e-3)
+    assert moved["joint_err"] == pytest.approx(d / s.action_mask.sum(), rel=1e-4)
+    assert [phase_of(0, True), phase_of(3, True), phase_of(3, False)] == ["start", "reach", "rest"]
+
+
+def test_eval_offline_command_reports_the_fit_per_phase(recording, capsys) -> None:
+    """`tether eval-offline` serves the recording's observations with the shipped checkpoint:
+    a table and a JSON last line with per-phase rows; bad arguments get a clear error."""
+    import json
+
+    from tether_cli.main import main
+
+    ck = Path(__file__).resolve().parents[1] / "checkpoints" / "tiny"
+    rc = main(["eval-offline", "--checkpoint", str(ck), "--episodes", str(recording),
+               "--every", "45", "--draws", "2", "--no-progress"])
+    out = capsys.readouterr().out.strip().splitlines()
+    assert rc == 0, out
+    rows = json.loads(out[-1])["results"]
+    assert any(line.startswith("task | phase") for line in out[:-1])
+    by_phase = {r["phase"]: r for r in rows}
+    assert {r["task"] for r in rows} == {"pick_red_cube"}
+    # A 5 s sinusoid: steps 0, 45, 90, ... ; the gripper never closes, so no "rest" phase.
+    assert set(by_phase) == {"start", "reach", "all"}, by_phase
+    assert by_phase["start"]["observations"] == 1 and by_phase["all"]["observations"] >= 3
+    assert by_phase["all"]["observations"] == sum(by_phase[p]["observations"]
+                                                  for p in ("start", "reach"))
+    for r in rows:
+        assert np.isfinite([r["joint_err"], r["ee_err_cm"], r["hold_ee_err_cm"]]).all(), r
+        assert r["spread"] > 0 and r["joint_err"] > 0, r
+        # The first chunk may be the smoother's start-up hold: no motion, no ratio.
+        assert (r["ratio_to_hold"] is None) == (r["hold_joint_err"] == 0), r
+    assert by_phase["all"]["hold_joint_err"] > 0 and by_phase["all"]["ratio_to_hold"] > 0
+    assert main(["eval-offline", "--checkpoint", str(ck), "--episodes", str(recording),
+                 "--every", "0"]) == 2
+    assert main(["eval-offline", "--checkpoint", str(ck), "--episodes", "/nonexistent/*.mcap",
+                 "--no-progress"]) == 2
+
+
+def test_relative_joint_targets_are_action_minus_state(dataset) -> None:
+    """collate(relative_joints=True) subtracts the normalised state from the joint-slot
+    targets only; the gripper and every other dim keep the absolute normalised action."""
+    from tether_expert.model.packing import unpack
+    from tether_expert.normalize import NormStats
+    from tether_training.forward import collate
+    from tether_vlm.prompt import Prompt
+
+    samples = [dataset[0], dataset[len(dataset) // 2]]
+    stats = {"robot_ur5e": NormStats(np.full(80, -4.0), np.full(80, 4.0))}  # no clipping
+    prompts = [Prompt()] * 2
+    a = collate(samples, stats, 40, prompts)
+    r = collate(samples, stats, 40, prompts, relative_joints=True)
+    blocks = list(samples[0].blocks)
+    da = unpack(a.actions, blocks).numpy() - unpack(r.actions, blocks).numpy()  # [B, H, 80]
+    for s, d in zip(samples, da):
+        want = np.zeros(80, np.float32)
+        want[:6] = s.state[:6] / 4.0                # normalised: half-span 4 around 0
+        np.testing.assert_allclose(d, np.broadcast_to(want, d.shape), atol=1e-6)
+    assert np.array_equal(a.state, r.state)

@@ -29,6 +29,8 @@ COMMANDS: list[tuple[str, str, str]] = [
     ("demos", "demos", "record scripted demonstrations to MCAP through the real stack"),
     ("train", "train", "train the tiny policy on recorded episodes (checkpoint + loss curve)"),
     ("eval", "eval", "closed-loop success rate of a checkpoint through the distributed stack"),
+    ("eval-offline", "eval_offline",
+     "offline fit of a checkpoint: served chunks vs recorded demonstrations, in seconds"),
 ]
 
 

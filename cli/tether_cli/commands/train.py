@@ -33,6 +33,9 @@ def add_arguments(p) -> None:
     p.add_argument("--image-size", type=int, default=0, metavar="PX",
                    help="VLM image size when starting from a preset (multiple of 32; "
                         "0: the preset's, 160 for tiny)")
+    p.add_argument("--relative-joints", action="store_true",
+                   help="model the joint targets as action - observed state (a preset only; "
+                        "see docs/training.md)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -51,7 +54,7 @@ def run(args) -> int:
                           stride=args.stride, checkpoint_every=args.checkpoint_every,
                           max_minutes=args.max_minutes, aux_weight=args.aux_weight,
                           aux_point=args.aux_point,
-                          image_size=args.image_size,
+                          image_size=args.image_size, relative_joints=args.relative_joints,
                           progress=not args.no_progress)
         tr = train(cfg)
     except (TrainError, DatasetError) as e:

@@ -9,7 +9,9 @@ from pathlib import Path
 
 import numpy as np
 
-from tether_expert.model.packing import CANONICAL_DIM, GRIPPER_DIMS
+from tether_expert.model.packing import ARM_DIMS, CANONICAL_DIM, GRIPPER_DIMS
+
+JOINT_DIMS = 7  # joint slots at the start of each arm block (MODEL.md section 2)
 
 _EPS = 1e-6
 
@@ -57,6 +59,15 @@ class NormStats:
     def from_data(cls, x: np.ndarray) -> "NormStats":
         x = np.asarray(x, np.float64).reshape(-1, CANONICAL_DIM)
         return cls(np.quantile(x, 0.01, axis=0), np.quantile(x, 0.99, axis=0))
+
+
+def relative_dims(action_mask: np.ndarray, state_mask: np.ndarray) -> np.ndarray:
+    """bool [80]: the joint slots (0-6 of each arm block) that both the action and the state
+    populate. An expert with `relative_joints` models these as action - state (normalised)."""
+    joints = np.zeros(CANONICAL_DIM, bool)
+    for b in range(CANONICAL_DIM // ARM_DIMS):
+        joints[b * ARM_DIMS:b * ARM_DIMS + JOINT_DIMS] = True
+    return joints & np.asarray(action_mask, bool) & np.asarray(state_mask, bool)
 
 
 def clip_normalized(y: np.ndarray) -> np.ndarray:

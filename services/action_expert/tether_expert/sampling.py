@@ -19,7 +19,7 @@ import torch
 
 from tether_expert.model.dit import ActionExpert, ExpertContext
 from tether_expert.model.packing import CANONICAL_DIM, arm_blocks, pack, unpack
-from tether_expert.normalize import NormStats, clip_normalized
+from tether_expert.normalize import NormStats, clip_normalized, relative_dims
 
 SCHEDULES = ("exp", "linear", "hard")
 JACOBIANS = ("vjp", "identity")
@@ -105,7 +105,10 @@ def align_prefix(prefix: np.ndarray, prefix_start_step: int, chunk_step: int, h:
 
 
 def build_context(inp: PolicyInputs, stats: NormStats, token_dim: int,
-                  dtype: torch.dtype = torch.float32) -> tuple[ExpertContext, list[int]]:
+                  dtype: torch.dtype = torch.float32, relative: bool = False
+                  ) -> tuple[ExpertContext, list[int], np.ndarray | None]:
+    """The expert's context, its arm blocks, and (with `relative`) the normalised offset [80]
+    that the model's relative joint slots are measured from: the state there, 0 elsewhere."""
     mask = np.asarray(inp.mask, bool).reshape(-1)
     smask = mask if inp.state_mask is None else np.asarray(inp.state_mask, bool).reshape(-1)
     state = np.asarray(inp.state, np.float64).reshape(-1)
@@ -123,6 +126,7 @@ def build_context(inp: PolicyInputs, stats: NormStats, token_dim: int,
     if refs.shape != (len(blocks), 4, 4):
         raise SamplingError(f"reference_poses must be [{len(blocks)}, 4, 4], got {list(refs.shape)}")
     state_n = np.where(smask, stats.normalize(np.where(smask, state, 0.0)), 0.0)
+    offset = np.where(relative_dims(mask, smask), state_n, 0.0) if relative else None
 
     def t(x, dt=dtype):
         return torch.as_tensor(np.array(x), dtype=dt)[None]  # copy: inputs may be read-only
@@ -138,7 +142,7 @@ def build_context(inp: PolicyInputs, stats: NormStats, token_dim: int,
         visual_camera=t(np.asarray(inp.visual_camera_index, np.int64), torch.long),
         camera_poses=t(inp.camera_poses), reference_poses=t(refs),
         language=t(inp.language_tokens))
-    return ctx, blocks
+    return ctx, blocks, offset
 
 
 def sample(model: ActionExpert, inp: PolicyInputs, stats: NormStats, *, num_steps: int = 4,
@@ -151,7 +155,8 @@ def sample(model: ActionExpert, inp: PolicyInputs, stats: NormStats, *, num_step
     cfg = model.cfg
     h = cfg.chunk_len
     dtype = next(model.parameters()).dtype
-    ctx, blocks = build_context(inp, stats, cfg.token_dim, dtype)
+    ctx, blocks, offset = build_context(inp, stats, cfg.token_dim, dtype,
+                                        relative=cfg.relative_joints)
     mask80 = np.asarray(inp.mask, bool)
     if noise is None:
         g = torch.Generator().manual_seed(seed) if seed is not None else None
@@ -165,6 +170,8 @@ def sample(model: ActionExpert, inp: PolicyInputs, stats: NormStats, *, num_step
     if rtc is not None:
         y80 = align_prefix(rtc.prefix, rtc.prefix_start_step, chunk_step, h)
         y_n = np.where(mask80, stats.normalize(np.where(mask80, y80, 0.0)), 0.0)
+        if offset is not None:
+            y_n = y_n - offset
         y = pack(torch.as_tensor(y_n, dtype=dtype)[None], blocks, cfg.token_dim) * tmask
         w = soft_mask(h, rtc.delay_steps, rtc.execution_horizon, rtc.schedule)
         w_idx = torch.as_tensor(w, dtype=dtype)[None, :, None, None] * tmask
@@ -197,5 +204,7 @@ def sample(model: ActionExpert, inp: PolicyInputs, stats: NormStats, *, num_step
             v, g = v.detach(), g.detach()
         a = (a + dt * (v + wt * g)) * tmask
     out_n = unpack(a, blocks)[0].detach().cpu().numpy().astype(np.float64)
+    if offset is not None:
+        out_n = out_n + offset
     out = stats.unnormalize(clip_normalized(out_n))
     return np.where(mask80, out, 0.0).astype(np.float32)

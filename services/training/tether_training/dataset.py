@@ -183,6 +183,7 @@ class Sample:
     cube_uv: np.ndarray | None = None          # float32 [3, 2] first-camera (u, v) (module doc)
     cube_uv_mask: np.ndarray | None = None     # bool [3]
     named_cube: int = -1                       # CUBE_COLOURS index of the named cube, or -1
+    joints: np.ndarray | None = None           # float64 [n_joints] native q(t_k), measured
 
 
 @dataclass
@@ -221,6 +222,8 @@ class _Episode:
     cube_uv: np.ndarray | None = None        # [K, 3, 2] see cube_pixels (first camera)
     cube_uv_mask: np.ndarray | None = None   # bool [K, 3]
     named_cube: int = -1                     # CUBE_COLOURS index of the named cube, -1: none
+    joints: np.ndarray | None = None         # [K, n_joints] native q(t_k)
+    codec: object = None                     # the EmbodimentCodec of the description
 
 
 def expand_episodes(pattern: str | list[str]) -> list[str]:
@@ -330,7 +333,8 @@ def _episode_samples(ep, path: str, index: int, cfg: DatasetConfig, codec) -> _E
         ee_types=tuple(int(t) for t in codec.ee_types),
         blocks=tuple(int(i) for i in codec.arm_indices), calibrated=bool(codec.calibrated()),
         speed=int(round(ep.duration_s * rate)), fps=int(round(rate)),
-        view_direction=desc.cameras[0].view_direction, **hist)
+        view_direction=desc.cameras[0].view_direction,
+        joints=np.asarray(ep.joint_position[i_state], np.float64), codec=codec, **hist)
 
 
 def _history(ep, cfg: DatasetConfig, codec, camera: str, t_first: int, steps: np.ndarray,
@@ -426,8 +430,12 @@ class EpisodeDataset:
             cubes=e.cubes, cubes_mask=e.cubes_mask,
             cube_uv=e.cube_uv[k] if e.cube_uv is not None else None,
             cube_uv_mask=e.cube_uv_mask[k] if e.cube_uv_mask is not None else None,
-            named_cube=e.named_cube,
+            named_cube=e.named_cube, joints=e.joints[k] if e.joints is not None else None,
             **hist)
+
+    def codec(self, episode: int):
+        """The EmbodimentCodec of episode `episode` (Sample.episode): its kinematics."""
+        return self.episodes[episode].codec
 
     def norm_values(self, platform: str) -> tuple[np.ndarray, np.ndarray]:
         """(values [N, 80], valid [N, 80]) of every state and valid action row of a platform:

@@ -17,7 +17,7 @@ import torch
 
 from tether_expert.model.dit import ExpertContext
 from tether_expert.model.packing import pack
-from tether_expert.normalize import NormStats
+from tether_expert.normalize import NormStats, relative_dims
 from tether_vlm.images import to_patches
 from tether_vlm.prompt import Prompt, prompt_text
 
@@ -134,8 +134,9 @@ class Batch:
 
 
 def collate(samples, stats: dict[str, NormStats], token_dim: int, prompts: list[Prompt],
-            images: np.ndarray | None = None) -> Batch:
-    """Normalise (per-platform quantiles, gripper unclipped) and pack into expert tokens."""
+            images: np.ndarray | None = None, relative_joints: bool = False) -> Batch:
+    """Normalise (per-platform quantiles, gripper unclipped) and pack into expert tokens.
+    `relative_joints`: the joint-slot targets are action - state, normalised (ExpertConfig)."""
     s0 = samples[0]
     blocks = list(s0.blocks)
     st, ac = [], []
@@ -144,6 +145,8 @@ def collate(samples, stats: dict[str, NormStats], token_dim: int, prompts: list[
         st.append(np.where(s.state_mask, n.normalize(np.where(s.state_mask, s.state, 0.0)), 0.0))
         ac.append(np.where(s.action_mask, n.normalize(np.where(s.action_mask, s.actions, 0.0)),
                            0.0))
+        if relative_joints:
+            ac[-1] = ac[-1] - np.where(relative_dims(s.action_mask, s.state_mask), st[-1], 0.0)
 
     def t(x, dtype=torch.float32):
         return torch.as_tensor(np.ascontiguousarray(np.stack(x)), dtype=dtype)

@@ -65,6 +65,7 @@ class TrainConfig:
     aux_weight: float = 0.5        # auxiliary localisation loss (module doc); 0 = off
     aux_point: bool = False        # also the token-pointing heads (module doc); opt-in
     image_size: int = 0            # > 0: the VLM's image size for a preset (0 = the preset's)
+    relative_joints: bool = False  # a preset's expert models joints relative to the state
 
     def __post_init__(self) -> None:
         if not self.episodes:
@@ -180,15 +181,18 @@ class Augmenter:
         return colour_jitter(images, self.rng, self.cfg.jitter)
 
 
-def initial_policy(init: str, seed: int, image_size: int = 0):
-    """A preset name builds an untrained policy from `seed` (at `image_size` when > 0); a
-    directory loads a checkpoint (whose image size cannot change)."""
+def initial_policy(init: str, seed: int, image_size: int = 0, relative_joints: bool = False):
+    """A preset name builds an untrained policy from `seed` (at `image_size` when > 0, with
+    relative joint targets if asked); a directory loads a checkpoint (whose image size and
+    target parameterisation its weights fix)."""
     from tether_expert.checkpoint import POLICY_PRESETS, build_policy, load_checkpoint, policy_preset
 
     if init in POLICY_PRESETS:
         pc = policy_preset(init)
         if image_size:
             pc = replace(pc, vlm=replace(pc.vlm, image_size=image_size))
+        if relative_joints:
+            pc = replace(pc, expert=replace(pc.expert, relative_joints=True))
         return build_policy(pc, seed=seed)
     path = Path(init)
     if not (path / "config.json").exists():
@@ -198,6 +202,9 @@ def initial_policy(init: str, seed: int, image_size: int = 0):
     if image_size and image_size != pol.cfg.vlm.image_size:
         raise TrainError(f"--image-size {image_size}: checkpoint {init} was trained at "
                          f"{pol.cfg.vlm.image_size} (its vision weights fix it)")
+    if relative_joints and not pol.cfg.expert.relative_joints:
+        raise TrainError(f"--relative-joints: checkpoint {init} models absolute joints "
+                         f"(its weights fix that); start from a preset")
     return pol
 
 
@@ -294,7 +301,7 @@ class Trainer:
         self.cfg = cfg
         torch.set_num_threads(cfg.threads)
         seed_everything(cfg.seed)
-        self.policy = initial_policy(cfg.init, cfg.seed, cfg.image_size)
+        self.policy = initial_policy(cfg.init, cfg.seed, cfg.image_size, cfg.relative_joints)
         pc = self.policy.cfg
         self.ds = EpisodeDataset(list(cfg.episodes), DatasetConfig(
             chunk_len=pc.chunk_len, image_size=pc.vlm.image_size, stride=cfg.stride,
@@ -336,7 +343,8 @@ class Trainer:
         samples = [self.ds[i] for i in idx]
         prompts = [self.aug.prompt(s.prompt, train) for s in samples]
         images = np.stack([s.images for s in samples])
-        b = collate(samples, self.policy.stats, self.expert.cfg.token_dim, prompts, images)
+        b = collate(samples, self.policy.stats, self.expert.cfg.token_dim, prompts, images,
+                    relative_joints=self.expert.cfg.relative_joints)
         if train:
             b.images = self.aug.images(b.images)
             if b.history is not None:

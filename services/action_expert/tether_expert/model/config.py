@@ -24,6 +24,11 @@ class ExpertConfig:
     rope_theta: float = 100.0  # temporal RoPE base; chunk indices are < 100
     # Metres -> CaPE units: keeps the non-orthogonal 4x4 pose blocks well scaled.
     cape_translation_scale: float = 1.0
+    # Model the joint slots as (action - observed state) in normalised units, not absolute;
+    # the chunk in and out of `sampling.sample` stays absolute canonical (docs/training.md,
+    # "Relative joint targets": an absolute target makes the net copy the state through to
+    # every output to a fraction of a percent of the joint range, and it fell short).
+    relative_joints: bool = False
 
     def __post_init__(self) -> None:
         if self.heads * self.head_dim != self.hidden:
