@@ -109,6 +109,21 @@ def test_masked_dims_do_not_influence_output(model, n_ee):
         assert (model(ctx, x3, t) - v1).abs().max() > 1e-4
 
 
+def test_expert_without_state_input_ignores_the_state(model):
+    """state_input=False: the state token carries nothing, so no state changes the output
+    (the same weights with state_input read it)."""
+    g = torch.Generator().manual_seed(21)
+    blind = ActionExpert(dataclasses.replace(CFG, state_input=False)).eval()
+    blind.load_state_dict(model.state_dict())
+    ctx = make_ctx(g, 2)
+    ctx2 = dataclasses.replace(ctx, state=ctx.state + torch.randn(ctx.state.shape, generator=g))
+    x = torch.randn(1, CFG.chunk_len, 2, 40, generator=g)
+    t = torch.rand(1, generator=g)
+    with torch.no_grad():
+        torch.testing.assert_close(blind(ctx, x, t), blind(ctx2, x, t), rtol=0, atol=0)
+        assert (model(ctx, x, t) - model(ctx2, x, t)).abs().max() > 1e-4
+
+
 @pytest.mark.parametrize("n_ee", [1, 2])
 def test_cape_invariance_to_rigid_transform_of_all_cameras(model64, n_ee):
     g = torch.Generator().manual_seed(20 + n_ee)

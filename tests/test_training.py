@@ -446,6 +446,9 @@ def test_offline_metrics_measure_the_chunk_against_the_recording(dataset) -> Non
     held = frame_metrics(s, hold[None], codec)
     assert held["joint_err"] == pytest.approx(exact["hold_joint_err"], rel=1e-6)
     assert held["ee_err_m"] == pytest.approx(exact["hold_ee_err_m"], rel=1e-6)
+    assert held["head_ee_err_m"] == pytest.approx(exact["hold_head_ee_err_m"], rel=1e-6)
+    assert exact["head_ee_err_m"] < 1e-9
+    assert exact["hold_head_ee_err_m"] > 0, exact
     d = 0.02
     off = s.actions.copy()
     off[:, 0] += d                               # shoulder pan, about the base z axis

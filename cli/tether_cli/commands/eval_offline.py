@@ -20,6 +20,9 @@ def add_arguments(p) -> None:
     p.add_argument("--draws", type=int, default=3, help="noise seeds per observation")
     p.add_argument("--flow-steps", type=int, default=0, metavar="N",
                    help="Euler steps of the flow sampler (default 0: the checkpoint's)")
+    p.add_argument("--executed-steps", type=int, default=10, metavar="N",
+                   help="the chunk head that runs before the next chunk (default 10, the "
+                        "eval's execution horizon): its gripper error is a column of its own")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -35,7 +38,7 @@ def run(args) -> int:
     try:
         cfg = OfflineConfig(checkpoint=Path(args.checkpoint), episodes=tuple(args.episodes),
                             every=args.every, max_episodes=args.max_episodes, draws=args.draws,
-                            num_steps=args.flow_steps)
+                            num_steps=args.flow_steps, executed_steps=args.executed_steps)
         if not args.no_progress:
             from tqdm import tqdm
 

@@ -36,6 +36,9 @@ def add_arguments(p) -> None:
     p.add_argument("--relative-joints", action="store_true",
                    help="model the joint targets as action - observed state (a preset only; "
                         "see docs/training.md)")
+    p.add_argument("--no-state-input", action="store_true",
+                   help="the expert gets no proprioception, only images and instruction (a "
+                        "preset only; see docs/training.md)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -55,6 +58,7 @@ def run(args) -> int:
                           max_minutes=args.max_minutes, aux_weight=args.aux_weight,
                           aux_point=args.aux_point,
                           image_size=args.image_size, relative_joints=args.relative_joints,
+                          state_input=not args.no_state_input,
                           progress=not args.no_progress)
         tr = train(cfg)
     except (TrainError, DatasetError) as e:

@@ -12,7 +12,9 @@ nothing about motion scores, and the chunk in native units through forward kinem
 - joint error: mean |served - recorded| over the valid steps and the joint-mode action dims
   (normalised by nothing: rad for revolute joints, m for the grippers' prismatic joints);
 - gripper position error: mean distance between FK(served waypoint) and FK(recorded waypoint)
-  per arm and valid step, in cm. A 5 cm cube in an 8 cm gripper needs about 1.5 cm.
+  per arm and valid step, in cm. A 5 cm cube in an 8 cm gripper needs about 1.5 cm. Also over
+  the chunk's head only (`executed_steps`, the eval's execution horizon): the part that runs
+  before the next chunk takes over.
 
 Observations are grouped by phase, because the failure modes differ: `start` (the episode's
 first observation: the only cue for where to go is the image), `reach` (later observations
@@ -46,13 +48,16 @@ class OfflineConfig:
     max_episodes: int = 0           # per recording set, in file order; 0 = all
     draws: int = 3                  # noise seeds per observation
     num_steps: int = 0              # flow (Euler) steps; 0 = the checkpoint's
+    executed_steps: int = 10        # the chunk's head that runs before the next one takes over
     threads: int = 2
 
     def __post_init__(self) -> None:
         if not self.episodes:
             raise ValueError("episodes: at least one MCAP glob is required")
-        if self.every < 1 or self.draws < 1 or self.max_episodes < 0 or self.num_steps < 0:
-            raise ValueError("every >= 1, draws >= 1, max_episodes >= 0, num_steps >= 0 required")
+        if self.every < 1 or self.draws < 1 or self.max_episodes < 0 or self.num_steps < 0 \
+                or self.executed_steps < 1:
+            raise ValueError("every >= 1, draws >= 1, max_episodes >= 0, num_steps >= 0 and "
+                             "executed_steps >= 1 required")
         if self.threads < 1:
             raise ValueError("threads >= 1 required")
 
@@ -68,6 +73,8 @@ class FrameResult:
     hold_joint_err: float     # the observed state held vs recorded
     ee_err_m: float           # mean gripper-position distance, served vs recorded
     hold_ee_err_m: float
+    head_ee_err_m: float      # the same over the chunk's first `executed_steps` steps
+    hold_head_ee_err_m: float
     spread: float             # std over the noise draws, mean over steps and dims
 
 
@@ -81,7 +88,7 @@ def _ee_positions(codec, q_native: np.ndarray) -> np.ndarray:
     return np.stack([np.stack([t[:3, 3] for t in codec.ee_poses(q)]) for q in q_native])
 
 
-def frame_metrics(s, preds: np.ndarray, codec) -> dict[str, float]:
+def frame_metrics(s, preds: np.ndarray, codec, executed_steps: int = 10) -> dict[str, float]:
     """FrameResult's error fields of served chunks `preds` [D, H, 80] (canonical) against the
     recorded chunk of Sample `s`, whose embodiment `codec` gives the kinematics."""
     v, m = s.step_valid, s.action_mask
@@ -91,10 +98,13 @@ def frame_metrics(s, preds: np.ndarray, codec) -> dict[str, float]:
     obs_ee = _ee_positions(codec, s.joints[None])
     served_ee = np.stack([_ee_positions(codec, codec.decode_chunk(c[v], s.joints))
                           for c in preds])
+    dist = np.linalg.norm(served_ee - gt_ee[None], axis=-1)               # [D, Hv, N_arm]
+    hold = np.linalg.norm(obs_ee - gt_ee, axis=-1)                         # [Hv, N_arm]
+    n = executed_steps
     return dict(joint_err=float(np.abs(served - gt).mean()),
                 hold_joint_err=float(np.abs(s.state[m][None] - gt).mean()),
-                ee_err_m=float(np.linalg.norm(served_ee - gt_ee[None], axis=-1).mean()),
-                hold_ee_err_m=float(np.linalg.norm(obs_ee - gt_ee, axis=-1).mean()),
+                ee_err_m=float(dist.mean()), hold_ee_err_m=float(hold.mean()),
+                head_ee_err_m=float(dist[:, :n].mean()), hold_head_ee_err_m=float(hold[:n].mean()),
                 spread=float(served.std(0).mean()))
 
 
@@ -145,7 +155,8 @@ def offline_fit(cfg: OfflineConfig,
                           for k in range(cfg.draws)])                        # [D, H, 80]
         out.append(FrameResult(task=s.task, platform=p.embodiment, episode=s.episode,
                                step=s.step, phase=phase_of(s.step, s.target_valid),
-                               **frame_metrics(s, preds, ds.codec(s.episode))))
+                               **frame_metrics(s, preds, ds.codec(s.episode),
+                                               cfg.executed_steps)))
         if progress is not None:
             progress(n + 1, len(picks))
     if not out:
@@ -172,18 +183,22 @@ def summarise(results: list[FrameResult]) -> list[dict]:
                 ratio_to_hold=round(je / hj, 3) if hj > 0 else None,
                 ee_err_cm=round(100 * statistics.fmean(r.ee_err_m for r in rs), 2),
                 hold_ee_err_cm=round(100 * statistics.fmean(r.hold_ee_err_m for r in rs), 2),
+                head_ee_err_cm=round(100 * statistics.fmean(r.head_ee_err_m for r in rs), 2),
+                hold_head_ee_err_cm=round(100 * statistics.fmean(r.hold_head_ee_err_m
+                                                                 for r in rs), 2),
                 spread=round(statistics.fmean(r.spread for r in rs), 5)))
     return rows
 
 
 def format_table(rows: list[dict]) -> str:
     head = ("task", "phase", "obs", "joint err", "hold still", "ratio", "gripper err",
-            "hold still", "draw spread")
+            "hold still", "head gripper err", "hold still", "draw spread")
     lines = [" | ".join(head), " | ".join("---" for _ in head)]
     for r in rows:
         ratio = "-" if r["ratio_to_hold"] is None else f"{r['ratio_to_hold']:.2f}"
         lines.append(" | ".join((
             r["task"], r["phase"], str(r["observations"]), f"{r['joint_err']:.4f}",
             f"{r['hold_joint_err']:.4f}", ratio, f"{r['ee_err_cm']:.1f} cm",
-            f"{r['hold_ee_err_cm']:.1f} cm", f"{r['spread']:.4f}")))
+            f"{r['hold_ee_err_cm']:.1f} cm", f"{r['head_ee_err_cm']:.2f} cm",
+            f"{r['hold_head_ee_err_cm']:.2f} cm", f"{r['spread']:.4f}")))
     return "\n".join(lines)

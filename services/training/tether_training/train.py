@@ -66,6 +66,7 @@ class TrainConfig:
     aux_point: bool = False        # also the token-pointing heads (module doc); opt-in
     image_size: int = 0            # > 0: the VLM's image size for a preset (0 = the preset's)
     relative_joints: bool = False  # a preset's expert models joints relative to the state
+    state_input: bool = True       # False: a preset's expert gets no proprioception
 
     def __post_init__(self) -> None:
         if not self.episodes:
@@ -181,7 +182,8 @@ class Augmenter:
         return colour_jitter(images, self.rng, self.cfg.jitter)
 
 
-def initial_policy(init: str, seed: int, image_size: int = 0, relative_joints: bool = False):
+def initial_policy(init: str, seed: int, image_size: int = 0, relative_joints: bool = False,
+                   state_input: bool = True):
     """A preset name builds an untrained policy from `seed` (at `image_size` when > 0, with
     relative joint targets if asked); a directory loads a checkpoint (whose image size and
     target parameterisation its weights fix)."""
@@ -191,8 +193,9 @@ def initial_policy(init: str, seed: int, image_size: int = 0, relative_joints: b
         pc = policy_preset(init)
         if image_size:
             pc = replace(pc, vlm=replace(pc.vlm, image_size=image_size))
-        if relative_joints:
-            pc = replace(pc, expert=replace(pc.expert, relative_joints=True))
+        if relative_joints or not state_input:
+            pc = replace(pc, expert=replace(pc.expert, relative_joints=relative_joints,
+                                            state_input=state_input))
         return build_policy(pc, seed=seed)
     path = Path(init)
     if not (path / "config.json").exists():
@@ -205,6 +208,9 @@ def initial_policy(init: str, seed: int, image_size: int = 0, relative_joints: b
     if relative_joints and not pol.cfg.expert.relative_joints:
         raise TrainError(f"--relative-joints: checkpoint {init} models absolute joints "
                          f"(its weights fix that); start from a preset")
+    if not state_input and pol.cfg.expert.state_input:
+        raise TrainError(f"--no-state-input: checkpoint {init} reads the state (its weights "
+                         f"fix that); start from a preset")
     return pol
 
 
@@ -301,7 +307,8 @@ class Trainer:
         self.cfg = cfg
         torch.set_num_threads(cfg.threads)
         seed_everything(cfg.seed)
-        self.policy = initial_policy(cfg.init, cfg.seed, cfg.image_size, cfg.relative_joints)
+        self.policy = initial_policy(cfg.init, cfg.seed, cfg.image_size, cfg.relative_joints,
+                                     cfg.state_input)
         pc = self.policy.cfg
         self.ds = EpisodeDataset(list(cfg.episodes), DatasetConfig(
             chunk_len=pc.chunk_len, image_size=pc.vlm.image_size, stride=cfg.stride,

@@ -29,6 +29,12 @@ class ExpertConfig:
     # "Relative joint targets": an absolute target makes the net copy the state through to
     # every output to a fraction of a percent of the joint range, and it fell short).
     relative_joints: bool = False
+    # False: the state token carries no proprioception (zeros), so the chunk has to come from
+    # the images and the instruction. Relative joint targets still start from the state.
+    # (docs/training.md, "Results": with 8 scenes, the state alone told the net which
+    # demonstration it was in, and the first chunk, where every scene's state is the same,
+    # stayed poor.)
+    state_input: bool = True
 
     def __post_init__(self) -> None:
         if self.heads * self.head_dim != self.hidden:

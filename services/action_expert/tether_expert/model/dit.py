@@ -198,6 +198,8 @@ class ActionExpert(nn.Module):
 
         # State and action masks differ (6D rotation in the state, rotation vector in actions).
         state = ctx.state * (ctx.token_mask if ctx.state_mask is None else ctx.state_mask)
+        if not cfg.state_input:
+            state = torch.zeros_like(state)
         static = torch.cat([self.queries[None].expand(b, -1, -1).to(dtype),
                             self.state_mlp(state) + self.pos_emb.weight[0]], 1)
         ee_type = torch.cat([torch.zeros(b, cfg.n_query_tokens, dtype=torch.long, device=dev),
