@@ -45,7 +45,7 @@ class OfflineConfig:
     checkpoint: Path
     episodes: tuple[str, ...]       # MCAP globs
     every: int = 30                 # policy steps between evaluated observations
-    max_episodes: int = 0           # per recording set, in file order; 0 = all
+    max_episodes: int = 0           # the first N of each recording file; 0 = all
     draws: int = 3                  # noise seeds per observation
     num_steps: int = 0              # flow (Euler) steps; 0 = the checkpoint's
     executed_steps: int = 10        # the chunk's head that runs before the next one takes over
@@ -137,6 +137,8 @@ def offline_fit(cfg: OfflineConfig,
         keep = {i for ids in by_path.values() for i in ids[:cfg.max_episodes]}
     picks = [i for i, (ei, _) in enumerate(ds.index) if ei in keep]
     flow_steps = cfg.num_steps or pc.num_steps
+    log.info("offline fit of %s: %d observations from %d episodes, %d draws, %d flow steps",
+             cfg.checkpoint, len(picks), len(keep), cfg.draws, flow_steps)
     out: list[FrameResult] = []
     for n, i in enumerate(picks):
         s = ds[i]
