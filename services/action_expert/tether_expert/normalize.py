@@ -11,7 +11,9 @@ import numpy as np
 
 from tether_expert.model.packing import ARM_DIMS, CANONICAL_DIM, GRIPPER_DIMS
 
-JOINT_DIMS = 7  # joint slots at the start of each arm block (MODEL.md section 2)
+# Joint slots at the start of each arm block: codec.layout.JOINTS, not imported from there
+# because the codec package loads Pinocchio, which sampling must not need.
+JOINT_DIMS = 7
 
 _EPS = 1e-6
 
