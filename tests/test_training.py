@@ -7,6 +7,7 @@ paraphrase split never leaks held-out wordings into training; Wilson interval ma
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import time
@@ -513,3 +514,83 @@ def test_relative_joint_targets_are_action_minus_state(dataset) -> None:
         want[:6] = s.state[:6] / 4.0                # normalised: half-span 4 around 0
         np.testing.assert_allclose(d, np.broadcast_to(want, d.shape), atol=1e-6)
     assert np.array_equal(a.state, r.state)
+
+
+def test_state_noise_moves_the_input_but_not_where_the_targets_lead(dataset) -> None:
+    """collate(state_noise=...) perturbs the populated non-gripper state dims only. Absolute
+    targets are unchanged; relative targets are taken from the noisy state, so that
+    state + target is still the demonstrated action (the net learns to steer back)."""
+    from tether_expert.model.packing import GRIPPER_DIMS, unpack
+    from tether_expert.normalize import NormStats
+    from tether_training.forward import collate
+    from tether_vlm.prompt import Prompt
+
+    samples = [dataset[0], dataset[len(dataset) // 2]]
+    stats = {"robot_ur5e": NormStats(np.full(80, -4.0), np.full(80, 4.0))}
+    prompts = [Prompt()] * 2
+    blocks = list(samples[0].blocks)
+    clean = collate(samples, stats, 40, prompts, relative_joints=True)
+    noisy = collate(samples, stats, 40, prompts, relative_joints=True, state_noise=0.1,
+                    rng=np.random.default_rng(0))
+    absolute = collate(samples, stats, 40, prompts, state_noise=0.1,
+                       rng=np.random.default_rng(0))
+    s_clean = unpack(clean.state, blocks).numpy()          # [B, 80]
+    s_noisy = unpack(noisy.state, blocks).numpy()
+    delta = s_noisy - s_clean
+    mask = samples[0].state_mask
+    grip = np.zeros(80, bool)
+    grip[list(GRIPPER_DIMS)] = True
+    assert np.all(delta[:, ~mask] == 0) and np.all(delta[:, grip] == 0)
+    moved = delta[:, mask & ~grip]
+    assert moved.size >= 2 * 15 and 0.05 < moved.std() < 0.2      # ~N(0, 0.1)
+    # Relative: state + target is the same absolute action with and without noise.
+    a_clean = unpack(clean.actions, blocks).numpy() + s_clean[:, None] * (
+        np.arange(80) < 6)
+    a_noisy = unpack(noisy.actions, blocks).numpy() + s_noisy[:, None] * (
+        np.arange(80) < 6)
+    np.testing.assert_allclose(a_noisy, a_clean, atol=1e-5)
+    # Absolute: the targets do not change at all.
+    plain = collate(samples, stats, 40, prompts)
+    assert bool((absolute.actions == plain.actions).all())
+    with pytest.raises(ValueError, match="rng"):
+        collate(samples, stats, 40, prompts, state_noise=0.1)
+
+
+def test_episode_trace_records_the_gripper_path_and_plots_it(tmp_path) -> None:
+    """`tether eval --traces`: joint states thinned to the trace rate, the tool point from the
+    sim's own FK, the objects at every poll, a JSON file and a PNG."""
+    from tether_schemas import EpisodeStatus
+    from tether_sim.embodiment import describe_scene
+    from tether_sim.gateway import build_scene
+    from tether_sim.ik import Kinematics
+    from tether_training.trace import EpisodeTrace
+
+    scene = build_scene("ur5e")
+    kin = Kinematics(describe_scene(scene, width=64, height=64, camera_rate_hz=10,
+                                    control_rate_hz=500))
+    st = EpisodeStatus(instruction="pick up the red cube and place it in the grey bin")
+    for name, (x, y, z) in (("red_cube", (0.5, 0.0, 0.025)), ("bin", (0.45, 0.35, 0.015))):
+        o = st.objects.add(name=name)
+        o.pose.translation.x, o.pose.translation.y, o.pose.translation.z = x, y, z
+        o.pose.rotation.w = 1.0
+        o.half_extents.x = o.half_extents.y = o.half_extents.z = 0.025
+    trace = EpisodeTrace(kin, st, rate_hz=1000.0)
+    home = scene.home.copy()
+    moved = home.copy()
+    moved[0] += 0.3                                  # shoulder pan
+    trace.on_state(home)
+    trace.on_status(st)
+    time.sleep(0.01)
+    trace.on_state(moved)
+    trace.on_state(moved)                            # within 1 ms of the last: thinned out
+    st.objects[0].pose.translation.z = 0.1           # the cube got lifted
+    trace.on_status(st)
+    png = trace.write(tmp_path, "pick_cube-original-7", "a title")
+    d = json.loads((tmp_path / "pick_cube-original-7-trace.json").read_text())
+    assert len(d["t"]) == len(d["q"]) == 2 and d["t"][1] > d["t"][0]
+    np.testing.assert_allclose(d["tcp"]["0"][0], kin.fk(0, home)[0], atol=1e-4)
+    np.testing.assert_allclose(d["tcp"]["0"][1], kin.fk(0, moved)[0], atol=1e-4)
+    assert np.linalg.norm(np.subtract(d["tcp"]["0"][1], d["tcp"]["0"][0])) > 0.05
+    assert d["objects_start"]["red_cube"]["pos"] == pytest.approx([0.5, 0.0, 0.025])
+    assert [o["red_cube"][2] for o in d["objects"]] == pytest.approx([0.025, 0.1])
+    assert png.read_bytes()[:4] == b"\x89PNG"

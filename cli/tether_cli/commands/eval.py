@@ -21,6 +21,9 @@ def add_arguments(p) -> None:
                    choices=["sync", "naive", "hard", "rtc_vjp", "rtc_identity"])
     p.add_argument("--model", default="tiny", help="policy model id (key placeholder)")
     p.add_argument("--log-dir", default="runs/eval-logs", help="per-process logs")
+    p.add_argument("--traces", action="store_true",
+                   help="per episode, the gripper path and object heights as LOG_DIR/"
+                        "<task>-<wording>-<seed>.png (and -trace.json)")
 
 
 def run(args) -> int:
@@ -35,7 +38,7 @@ def run(args) -> int:
                          episodes=args.episodes, seed=args.seed, timeout_s=args.timeout,
                          kinds=tuple(k.strip() for k in args.wordings.split(",") if k.strip()),
                          link_profile=args.link, method=args.method, model_id=args.model,
-                         log_dir=Path(args.log_dir))
+                         log_dir=Path(args.log_dir), traces=args.traces)
         cells = evaluate(cfg)
     except (ValueError, FileNotFoundError, RuntimeError) as e:
         logging.getLogger("tether.training.eval").error("%s", e)

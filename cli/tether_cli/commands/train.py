@@ -39,6 +39,9 @@ def add_arguments(p) -> None:
     p.add_argument("--no-state-input", action="store_true",
                    help="the expert gets no proprioception, only images and instruction (a "
                         "preset only; see docs/training.md)")
+    p.add_argument("--state-noise", type=float, default=0.0, metavar="STD",
+                   help="Gaussian noise on the state input in training, in normalised units "
+                        "(targets stay the demonstrated ones: teaches steering back; 0: off)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -58,7 +61,7 @@ def run(args) -> int:
                           max_minutes=args.max_minutes, aux_weight=args.aux_weight,
                           aux_point=args.aux_point,
                           image_size=args.image_size, relative_joints=args.relative_joints,
-                          state_input=not args.no_state_input,
+                          state_input=not args.no_state_input, state_noise=args.state_noise,
                           progress=not args.no_progress)
         tr = train(cfg)
     except (TrainError, DatasetError) as e:

@@ -73,6 +73,7 @@ class EvalConfig:
     execution_horizon: int = 10
     d_init: int = 3
     camera_rate_hz: float = 30.0    # the gateway's default
+    traces: bool = False            # per episode <name>-trace.json and <name>.png in log_dir
 
     def __post_init__(self) -> None:
         for t in self.tasks:
@@ -227,6 +228,7 @@ class EvalStack:
         self.sim = self.sim_ep = self.session = self.bus = None
         self.kin = None
         self._q = None       # the gateway's latest joint positions (for Progress)
+        self._trace = None   # the running episode's EpisodeTrace (cfg.traces)
         self._early = None   # (task, proc, endpoint): the first gateway, started early
 
     def __enter__(self) -> "EvalStack":
@@ -305,6 +307,9 @@ class EvalStack:
 
     def _on_state(self, m) -> None:
         self._q = np.asarray(m.position, float)
+        trace = self._trace
+        if trace is not None:
+            trace.on_state(self._q)
 
     def _kinematics(self):
         """The sim's own FK for progress metrics; None where it has none (no metric)."""
@@ -360,6 +365,11 @@ class EvalStack:
         wording = pick_wording(st.instruction, kind, rng or random.Random(seed))
         progress = Progress(self.kin, st)
         name = f"{task}-{tag or kind}-{seed}"
+        trace = None
+        if cfg.traces and tag != "warmup":
+            from tether_training.trace import EpisodeTrace
+
+            trace = EpisodeTrace(self.kin, st)
         link_proc = report = None
         watch, sm_session, sm_bus, sm = StatusWatch(), None, None, None
         ok, tts = False, None
@@ -378,6 +388,7 @@ class EvalStack:
                 str(self.zenoh_config)], env={"RUST_LOG": "info"})
             self.stack.need(sm, "described", 30)
             t0 = time.monotonic()
+            self._trace = trace
             sm_session = self._session(sm_ep)
             sm_bus = Bus(sm_session, name="eval-status", robot_id=rid)
             sm_bus.subscribe("status", SmootherStatus, watch, robot=rid)
@@ -386,6 +397,8 @@ class EvalStack:
                     break
                 s = bus.query("episode_status", None, EpisodeStatus, timeout_s=5.0, robot=rid)
                 progress.update(s, self._q)
+                if trace is not None:
+                    trace.on_status(s)
                 if s.success:
                     ok, tts = True, time.monotonic() - t0
                     break
@@ -394,6 +407,7 @@ class EvalStack:
                     break
                 time.sleep(0.25)
         finally:
+            self._trace = None
             if sm_bus is not None:
                 sm_bus.close()
                 sm_session.close()
@@ -420,6 +434,13 @@ class EvalStack:
         log.info("%s seed %d [%s %s] %r: %s (%d chunks)", task, seed, tag or kind, method,
                  wording, f"success after {tts:.1f} s" if ok else "no success",
                  r.chunks_received)
+        if trace is not None:
+            verdict = f"success after {tts:.1f} s" if ok else "no success"
+            d = r.min_target_distance_m
+            closest = "-" if d is None else f"{100 * d:.1f} cm"
+            png = trace.write(self.log_dir, name, f"{name}: {wording!r} ({method}): {verdict}, "
+                              f"closest {closest}, lift {100 * (r.target_lift_m or 0):.1f} cm")
+            log.info("trace: %s", png)
         return r
 
     def warm_up(self, task: str, chunks: int = 2, timeout_s: float = 90.0) -> EpisodeResult:

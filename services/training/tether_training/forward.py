@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from tether_expert.model.dit import ExpertContext
-from tether_expert.model.packing import pack
+from tether_expert.model.packing import CANONICAL_DIM, GRIPPER_DIMS, pack
 from tether_expert.normalize import NormStats, relative_dims
 from tether_vlm.images import to_patches
 from tether_vlm.prompt import Prompt, prompt_text
@@ -134,15 +134,27 @@ class Batch:
 
 
 def collate(samples, stats: dict[str, NormStats], token_dim: int, prompts: list[Prompt],
-            images: np.ndarray | None = None, relative_joints: bool = False) -> Batch:
+            images: np.ndarray | None = None, relative_joints: bool = False,
+            state_noise: float = 0.0, rng: np.random.Generator | None = None) -> Batch:
     """Normalise (per-platform quantiles, gripper unclipped) and pack into expert tokens.
-    `relative_joints`: the joint-slot targets are action - state, normalised (ExpertConfig)."""
+    `relative_joints`: the joint-slot targets are action - state, normalised (ExpertConfig).
+    `state_noise` > 0 (training only, needs `rng`): Gaussian noise of that std, in normalised
+    units, on every populated non-gripper state dim. The targets stay where the demonstration
+    went (relative targets are taken from the noisy state), so the net learns to steer back
+    to the demonstrated path from states near it, not to copy an offset."""
+    if state_noise > 0 and rng is None:
+        raise ValueError("state_noise needs an rng (seeded, for reproducible training)")
     s0 = samples[0]
     blocks = list(s0.blocks)
+    not_grip = np.ones(CANONICAL_DIM, bool)
+    not_grip[list(GRIPPER_DIMS)] = False
     st, ac = [], []
     for s in samples:
         n = stats[s.prompt.embodiment]
         st.append(np.where(s.state_mask, n.normalize(np.where(s.state_mask, s.state, 0.0)), 0.0))
+        if state_noise > 0:
+            st[-1] = st[-1] + np.where(s.state_mask & not_grip,
+                                       rng.normal(0.0, state_noise, CANONICAL_DIM), 0.0)
         ac.append(np.where(s.action_mask, n.normalize(np.where(s.action_mask, s.actions, 0.0)),
                            0.0))
         if relative_joints:

@@ -67,6 +67,7 @@ class TrainConfig:
     image_size: int = 0            # > 0: the VLM's image size for a preset (0 = the preset's)
     relative_joints: bool = False  # a preset's expert models joints relative to the state
     state_input: bool = True       # False: a preset's expert gets no proprioception
+    state_noise: float = 0.0       # std of training noise on the state input (forward.collate)
 
     def __post_init__(self) -> None:
         if not self.episodes:
@@ -82,6 +83,9 @@ class TrainConfig:
                              f"merge 2), or 0 for the preset's")
         if self.aux_weight < 0:
             raise TrainError(f"aux_weight {self.aux_weight}: must be >= 0 (0 = off)")
+        if not 0 <= self.state_noise < 1:
+            raise TrainError(f"state_noise {self.state_noise}: a std in normalised units, "
+                             f"in [0, 1) (0 = off)")
 
     @classmethod
     def from_dict(cls, d: dict) -> "TrainConfig":
@@ -338,6 +342,7 @@ class Trainer:
                               cfg.seed)
         self.aug = Augmenter(cfg, cfg.seed)
         self.gen = torch.Generator().manual_seed(cfg.seed + 3)
+        self.state_rng = np.random.default_rng(cfg.seed + 7)
         self.losses: list[float] = []
         self.aux_losses: list[float] = []
         self.step_s: list[float] = []
@@ -351,7 +356,8 @@ class Trainer:
         prompts = [self.aug.prompt(s.prompt, train) for s in samples]
         images = np.stack([s.images for s in samples])
         b = collate(samples, self.policy.stats, self.expert.cfg.token_dim, prompts, images,
-                    relative_joints=self.expert.cfg.relative_joints)
+                    relative_joints=self.expert.cfg.relative_joints,
+                    state_noise=self.cfg.state_noise if train else 0.0, rng=self.state_rng)
         if train:
             b.images = self.aug.images(b.images)
             if b.history is not None:
