@@ -366,10 +366,6 @@ class EvalStack:
         progress = Progress(self.kin, st)
         name = f"{task}-{tag or kind}-{seed}"
         trace = None
-        if cfg.traces and tag != "warmup":
-            from tether_training.trace import EpisodeTrace
-
-            trace = EpisodeTrace(self.kin, st)
         link_proc = report = None
         watch, sm_session, sm_bus, sm = StatusWatch(), None, None, None
         ok, tts = False, None
@@ -388,6 +384,10 @@ class EvalStack:
                 str(self.zenoh_config)], env={"RUST_LOG": "info"})
             self.stack.need(sm, "described", 30)
             t0 = time.monotonic()
+            if cfg.traces and tag != "warmup":
+                from tether_training.trace import EpisodeTrace
+
+                trace = EpisodeTrace(self.kin, st)   # its clock starts with the smoother's
             self._trace = trace
             sm_session = self._session(sm_ep)
             sm_bus = Bus(sm_session, name="eval-status", robot_id=rid)
@@ -438,9 +438,13 @@ class EvalStack:
             verdict = f"success after {tts:.1f} s" if ok else "no success"
             d = r.min_target_distance_m
             closest = "-" if d is None else f"{100 * d:.1f} cm"
-            png = trace.write(self.log_dir, name, f"{name}: {wording!r} ({method}): {verdict}, "
-                              f"closest {closest}, lift {100 * (r.target_lift_m or 0):.1f} cm")
-            log.info("trace: %s", png)
+            try:
+                png = trace.write(self.log_dir, name,
+                                  f"{name}: {wording!r} ({method}): {verdict}, closest "
+                                  f"{closest}, lift {100 * (r.target_lift_m or 0):.1f} cm")
+                log.info("trace: %s", png)
+            except (OSError, ValueError, RuntimeError) as e:   # a plot must not lose the result
+                log.warning("trace of %s not written: %s", name, e)
         return r
 
     def warm_up(self, task: str, chunks: int = 2, timeout_s: float = 90.0) -> EpisodeResult:
