@@ -467,6 +467,7 @@ def test_eval_offline_command_reports_the_fit_per_phase(recording, capsys) -> No
     import json
 
     from tether_cli.main import main
+    from tether_training.offline import MIN_HOLD_ERR
 
     ck = Path(__file__).resolve().parents[1] / "checkpoints" / "tiny"
     rc = main(["eval-offline", "--checkpoint", str(ck), "--episodes", str(recording),
@@ -486,7 +487,7 @@ def test_eval_offline_command_reports_the_fit_per_phase(recording, capsys) -> No
         assert np.isfinite([r["joint_err"], r["ee_err_cm"], r["hold_ee_err_cm"]]).all(), r
         assert r["spread"] > 0 and r["joint_err"] > 0, r
         # The first chunk may be the smoother's start-up hold: no motion, no ratio.
-        assert (r["ratio_to_hold"] is None) == (r["hold_joint_err"] == 0), r
+        assert (r["ratio_to_hold"] is None) == (r["hold_joint_err"] < MIN_HOLD_ERR), r
     assert by_phase["all"]["hold_joint_err"] > 0 and by_phase["all"]["ratio_to_hold"] > 0
     assert main(["eval-offline", "--checkpoint", str(ck), "--episodes", str(recording),
                  "--every", "0"]) == 2

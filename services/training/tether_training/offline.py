@@ -167,6 +167,12 @@ def offline_fit(cfg: OfflineConfig,
     return out
 
 
+# Below this hold-still error (rad; as reported, rounded) a phase did not move: a start-up
+# hold whose measured state is a few microradians off the command. A ratio to it is noise
+# (one such start gave 66,000), so the row has none.
+MIN_HOLD_ERR = 1e-4
+
+
 def summarise(results: list[FrameResult]) -> list[dict]:
     """One row per (task, phase) and one per task over every phase ("all")."""
     rows = []
@@ -177,12 +183,12 @@ def summarise(results: list[FrameResult]) -> list[dict]:
             if not rs:
                 continue
             je = statistics.fmean(r.joint_err for r in rs)
-            hj = statistics.fmean(r.hold_joint_err for r in rs)
+            hj = round(statistics.fmean(r.hold_joint_err for r in rs), 5)
             rows.append(dict(
                 task=task, phase=phase, observations=len(rs),
                 episodes=len({r.episode for r in rs}),
-                joint_err=round(je, 5), hold_joint_err=round(hj, 5),
-                ratio_to_hold=round(je / hj, 3) if hj > 0 else None,
+                joint_err=round(je, 5), hold_joint_err=hj,
+                ratio_to_hold=round(je / hj, 3) if hj >= MIN_HOLD_ERR else None,
                 ee_err_cm=round(100 * statistics.fmean(r.ee_err_m for r in rs), 2),
                 hold_ee_err_cm=round(100 * statistics.fmean(r.hold_ee_err_m for r in rs), 2),
                 head_ee_err_cm=round(100 * statistics.fmean(r.head_ee_err_m for r in rs), 2),
