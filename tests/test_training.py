@@ -595,3 +595,43 @@ def test_episode_trace_records_the_gripper_path_and_plots_it(tmp_path) -> None:
     assert d["objects_start"]["red_cube"]["pos"] == pytest.approx([0.5, 0.0, 0.025])
     assert [o["red_cube"][2] for o in d["objects"]] == pytest.approx([0.025, 0.1])
     assert png.read_bytes()[:4] == b"\x89PNG"
+
+
+def test_scene_views_train_the_localisation_heads_and_are_checked(recording, tmp_path) -> None:
+    """Scene views add a localisation-only batch to every step (the heads and the vision tower
+    get its gradient), the held-out scenes give an error in cm, and a file that does not fit
+    the recordings is refused with the reason."""
+    from tether_training.scene_views import SceneViewsConfig, render_scene_views
+    from tether_training.train import TrainError, Trainer, train
+
+    views = render_scene_views(SceneViewsConfig(scenes=6, seed=50), progress=False)
+    path = views.save(tmp_path / "views.npz")
+    tr = train(_small_cfg(recording, tmp_path / "sv", steps=3, scene_views=(str(path),),
+                          scene_batch=3, scene_val=0.34, scene_val_every=2))
+    assert len(tr.scene_losses) == 3 and all(np.isfinite(tr.scene_losses))
+    assert [r["step"] for r in tr.scene_val_log] == [1, 2, 3]
+    last = tr.scene_val_log[-1]
+    assert last["rows"] == 6, "2 held-out scenes x 3 cubes"
+    assert 0 < last["named_cm_median"] < 100 and 0 < last["cubes_cm_median"] < 100
+    assert 0 < last["mean_guess_cm"] < 50
+    assert (tmp_path / "sv" / "localisation.png").stat().st_size > 1000
+    assert tr.summary()["scene_validation"] == tr.scene_val_log
+    # the scene batch's gradient alone reaches the vision tower and the heads
+    tr.opt.zero_grad(set_to_none=True)
+    tr.scene_loss().backward()
+    vision = [p for n, p in tr.vlm.named_parameters() if "visual" in n]
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in vision)
+    assert all(p.grad is not None for p in tr.aux["cubes_robot_ur5e"].parameters())
+    # validation only (scene_batch 0): no scene loss, still a validation row
+    tr0 = train(_small_cfg(recording, tmp_path / "sv0", steps=1, scene_views=(str(path),),
+                           scene_batch=0, scene_val=0.34))
+    assert tr0.scene_losses == [] and len(tr0.scene_val_log) == 1
+    with pytest.raises(TrainError, match="aux_weight"):
+        _small_cfg(recording, tmp_path / "x", scene_views=(str(path),), aux_weight=0.0)
+    views.cameras = ("front",)
+    views.jpeg = [row[:1] for row in views.jpeg]
+    one_cam = views.save(tmp_path / "front-only.npz")
+    with pytest.raises(TrainError, match="cameras"):
+        Trainer(_small_cfg(recording, tmp_path / "y", scene_views=(str(one_cam),)))
+    with pytest.raises(TrainError, match="no such scene-views file"):
+        Trainer(_small_cfg(recording, tmp_path / "z", scene_views=(str(tmp_path / "no.npz"),)))

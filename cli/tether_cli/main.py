@@ -27,6 +27,8 @@ COMMANDS: list[tuple[str, str, str]] = [
     ("certs", "certs", "create a development CA + router and client TLS certificates"),
     ("link", "link", "simulated WiFi link (TCP relay with delay, jitter, loss, bandwidth, cuts)"),
     ("demos", "demos", "record scripted demonstrations to MCAP through the real stack"),
+    ("scene-views", "scene_views",
+     "render many seeded scenes' first views + cube positions (localisation training data)"),
     ("train", "train", "train the tiny policy on recorded episodes (checkpoint + loss curve)"),
     ("eval", "eval", "closed-loop success rate of a checkpoint through the distributed stack"),
     ("eval-offline", "eval_offline",

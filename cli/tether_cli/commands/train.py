@@ -42,6 +42,14 @@ def add_arguments(p) -> None:
     p.add_argument("--state-noise", type=float, default=0.0, metavar="STD",
                    help="Gaussian noise on the state input in training, in normalised units "
                         "(targets stay the demonstrated ones: teaches steering back; 0: off)")
+    p.add_argument("--scene-views", action="append", default=[], metavar="FILE",
+                   help="rendered scene views (`tether scene-views`): every step also trains "
+                        "the localisation heads on --scene-batch of them (repeatable)")
+    p.add_argument("--scene-batch", type=int, default=8, metavar="N",
+                   help="scene views per step (default 8; 0: only the held-out validation)")
+    p.add_argument("--scene-val-every", type=int, default=250, metavar="N",
+                   help="localisation error on held-out scene views every N steps "
+                        "(default 250; also written to localisation.png)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -62,7 +70,8 @@ def run(args) -> int:
                           aux_point=args.aux_point,
                           image_size=args.image_size, relative_joints=args.relative_joints,
                           state_input=not args.no_state_input, state_noise=args.state_noise,
-                          progress=not args.no_progress)
+                          scene_views=tuple(args.scene_views), scene_batch=args.scene_batch,
+                          scene_val_every=args.scene_val_every, progress=not args.no_progress)
         tr = train(cfg)
     except (TrainError, DatasetError) as e:
         logging.getLogger("tether.training").error("%s", e)
@@ -71,9 +80,16 @@ def run(args) -> int:
     s.pop("losses")
     s.pop("aux_losses")
     s.pop("config")
+    val = s.pop("scene_validation")
     print(f"checkpoint {args.out}: {s['steps_done']} steps, loss {s['loss_first']:.4f} -> "
           f"{s['loss_last']:.4f}, {s['step_s_median']:.2f} s/step (median)"
           + (f", auxiliary loss {s['aux_loss_last']:.4f}" if s["aux_loss_last"] is not None
              else ""))
+    if val:
+        print(f"held-out scene views: named object {val[0]['named_cm_median']} -> "
+              f"{val[-1]['named_cm_median']} cm, every cube {val[0]['cubes_cm_median']} -> "
+              f"{val[-1]['cubes_cm_median']} cm (median; always the mean: "
+              f"{val[-1]['mean_guess_cm']} cm)")
+        s["scene_validation_last"] = val[-1]
     print(json.dumps({"out": args.out, **s}), file=sys.stdout)
     return 0

@@ -68,6 +68,10 @@ class TrainConfig:
     relative_joints: bool = False  # a preset's expert models joints relative to the state
     state_input: bool = True       # False: a preset's expert gets no proprioception
     state_noise: float = 0.0       # std of training noise on the state input (forward.collate)
+    scene_views: tuple[str, ...] = ()  # scene_views.py files: localisation-only samples
+    scene_batch: int = 8           # scene-view rows per step (0: validation only)
+    scene_val: float = 0.1         # fraction of each file's scenes held out for validation
+    scene_val_every: int = 250     # localisation error on the held-out scenes every N steps
 
     def __post_init__(self) -> None:
         if not self.episodes:
@@ -83,6 +87,11 @@ class TrainConfig:
                              f"merge 2), or 0 for the preset's")
         if self.aux_weight < 0:
             raise TrainError(f"aux_weight {self.aux_weight}: must be >= 0 (0 = off)")
+        if self.scene_batch < 0 or not 0 <= self.scene_val < 1 or self.scene_val_every < 1:
+            raise TrainError(f"scene_batch {self.scene_batch} must be >= 0, scene_val "
+                             f"{self.scene_val} in [0, 1) and scene_val_every >= 1")
+        if self.scene_views and not self.aux_weight:
+            raise TrainError("scene_views train the localisation heads: they need aux_weight > 0")
         if not 0 <= self.state_noise < 1:
             raise TrainError(f"state_noise {self.state_noise}: a std in normalised units, "
                              f"in [0, 1) (0 = off)")
@@ -348,6 +357,33 @@ class Trainer:
         self.step_s: list[float] = []
         self._aux_last = float("nan")
         self.aux_parts: dict[str, float] = {}
+        self.scenes = self._scene_views(pc.vlm.image_size) if cfg.scene_views else None
+        self.scene_losses: list[float] = []
+        self.scene_val_log: list[dict] = []
+
+    def _scene_views(self, image_size: int):
+        """The scene-view files, checked against the recordings: a platform the recordings
+        have with object poses (its targets' normalisation) and the same cameras."""
+        from tether_training.scene_views import SceneViewsError, SceneViewSource
+
+        try:
+            src = SceneViewSource(self.cfg.scene_views, image_size, self.cfg.seed,
+                                  self.cfg.scene_val)
+        except SceneViewsError as e:
+            raise TrainError(str(e)) from None
+        for path, v in zip(src.paths, src.views):
+            eps = [e for e in self.ds.episodes if e.platform == v.platform]
+            if not any(e.target is not None for e in eps):
+                raise TrainError(f"{path}: no {v.platform} recording with object poses, so its "
+                                 f"targets have no normalisation; add such recordings")
+            cams = sorted({e.cameras for e in eps})
+            if cams != [v.cameras]:
+                raise TrainError(f"{path}: cameras {list(v.cameras)}, but the {v.platform} "
+                                 f"recordings have {[list(c) for c in cams]}")
+        log.info("scene views: %s", ", ".join(
+            f"{p} ({len(v)} scenes, {len(t)} training rows, {len(va)} validation rows)"
+            for p, v, t, va in zip(src.paths, src.views, src.train_rows, src.val_rows)))
+        return src
 
     def make_batch(self, idx: list[int], train: bool = True):
         from tether_training.forward import collate
@@ -390,8 +426,7 @@ class Trainer:
             self.aux_parts = {}
             return None
         norms = self.target_norm[batch.platform]
-        valid = feats.language_valid.to(feats.language.dtype)
-        pooled = (feats.language * valid[..., None]).sum(1) / valid.sum(1, keepdim=True)
+        pooled = _pooled_language(feats)
         off, scale = (torch.as_tensor(a) for a in norms["named"])
         named = ((self.aux["named"](pooled) - (batch.target - off) / scale) ** 2).mean(1)
         loss = named[ok].mean()
@@ -438,6 +473,56 @@ class Trainer:
             out["named_point"] = F.cross_entropy(logits, idx.gather(1, c).squeeze(1)[has])
         return out
 
+    def scene_loss(self):
+        """The localisation losses on one batch of scene views (no expert: they have no
+        actions). The demonstration batch's loss parts stay the ones reported."""
+        from tether_training.forward import vlm_features
+
+        parts = self.aux_parts
+        sb = self.scenes.next(self.cfg.scene_batch, self.aug.prompt, self.aug.images)
+        loss = self.aux_loss(sb, vlm_features(self.vlm, sb.images, sb.prompts))
+        self.aux_parts = parts
+        self.scene_losses.append(float(loss.detach()))
+        return loss
+
+    def scene_validation(self, max_rows: int = 240) -> dict | None:
+        """Median error (cm) of both localisation heads on up to `max_rows` held-out scene-view
+        rows per file, and of always answering the mean position. None without scene views."""
+        import torch
+
+        from tether_training.forward import vlm_features
+
+        if self.scenes is None or self.aux is None:
+            return None
+        named, cubes, guess = [], [], []
+        self.vlm.eval()
+        try:
+            with torch.no_grad():
+                for _, sb in self.scenes.validation(16, max_rows,
+                                                    lambda p: self.aug.prompt(p, train=False)):
+                    feats = vlm_features(self.vlm, sb.images, sb.prompts)
+                    norms = self.target_norm[sb.platform]
+                    off, scale = (torch.as_tensor(a) for a in norms["named"])
+                    xy = (self.aux["named"](_pooled_language(feats)) * scale + off)[:, :2]
+                    named += (xy - sb.target[:, :2]).norm(dim=1).tolist()
+                    guess += (off[:2] - sb.target[:, :2]).norm(dim=1).tolist()
+                    tpv = self.vlm.cfg.tokens_per_view
+                    off, scale = (torch.as_tensor(a) for a in norms["cubes"])
+                    pred = self.aux[f"cubes_{sb.platform}"](feats.visual[:, :tpv].flatten(1))
+                    err = ((pred * scale + off) - sb.cubes).reshape(-1, 3, 2).norm(dim=2)
+                    cubes += err[sb.cubes_mask.reshape(-1, 3, 2)[..., 0]].tolist()
+        finally:
+            self.vlm.train()
+        if not named:
+            return None
+
+        def cm(v):
+            return round(100 * float(np.median(v)), 2) if v else None
+
+        return {"step": len(self.losses), "rows": len(named), "named_cm_median": cm(named),
+                "named_cm_mean": round(100 * float(np.mean(named)), 2),
+                "cubes_cm_median": cm(cubes), "mean_guess_cm": cm(guess)}
+
     def fixed_loss(self, batch, seed: int = 12345) -> float:
         """The loss of `batch` with fixed noise and times (comparable across steps)."""
         import torch
@@ -454,6 +539,8 @@ class Trainer:
         self.expert.train()
         batch = self.make_batch(self.plan.next())
         loss = self.loss(batch, generator=self.gen)
+        if self.scenes is not None and self.cfg.scene_batch:
+            loss = loss + self.cfg.aux_weight * self.scene_loss()
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_([p for g in self.opt.param_groups for p in g["params"]],
@@ -477,6 +564,10 @@ class Trainer:
         save_checkpoint(d, self.policy)
         (d / "train.json").write_text(json.dumps(self.summary(), indent=1))
         write_loss_plot(self.losses, d / "loss.png", self.aux_losses, self.cfg.aux_weight)
+        if self.scene_val_log:
+            from tether_training.scene_views import write_validation_plot
+
+            write_validation_plot(self.scene_val_log, d / "localisation.png")
         return d
 
     def summary(self) -> dict:
@@ -488,8 +579,16 @@ class Trainer:
                 "loss_last": self.losses[-1] if self.losses else None,
                 "step_s_median": float(np.median(st)) if len(st) else None,
                 "aux_loss_last": _last_finite(self.aux_losses),
+                "scene_loss_last": self.scene_losses[-1] if self.scene_losses else None,
+                "scene_validation": self.scene_val_log,
                 "losses": self.losses,
                 "aux_losses": [None if math.isnan(a) else a for a in self.aux_losses]}
+
+
+def _pooled_language(feats):
+    """Mean of the valid language tokens [B, D]: what the "named" head reads."""
+    valid = feats.language_valid.to(feats.language.dtype)
+    return (feats.language * valid[..., None]).sum(1) / valid.sum(1, keepdim=True)
 
 
 def _last_finite(xs: list[float]) -> float | None:
@@ -555,9 +654,24 @@ def train(cfg: TrainConfig) -> Trainer:
             break
         v = tr.step()
         bar.set_postfix(loss=f"{v:.4f}", aux=f"{tr._aux_last:.3f}",
-                        lr=f"{tr.sched.get_last_lr()[0]:.2e}")
+                        lr=f"{tr.sched.get_last_lr()[0]:.2e}",
+                        **({"scene": f"{tr.scene_losses[-1]:.3f}"} if tr.scene_losses else {}))
+        if tr.scenes is not None and ((i + 1) % cfg.scene_val_every == 0 or i == 0):
+            _log_scene_validation(tr)
         if cfg.checkpoint_every and (i + 1) % cfg.checkpoint_every == 0 and i + 1 < cfg.steps:
             tr.save(Path(cfg.out) / f"step-{i + 1:06d}")
     bar.close()
+    if tr.scenes is not None and (not tr.scene_val_log or
+                                  tr.scene_val_log[-1]["step"] != len(tr.losses)):
+        _log_scene_validation(tr)
     tr.save()
     return tr
+
+
+def _log_scene_validation(tr: Trainer) -> None:
+    r = tr.scene_validation()
+    if r is not None:
+        tr.scene_val_log.append(r)
+        log.info("step %d: held-out scene views (%d rows): named object %.1f cm, every cube "
+                 "%s cm (median; always the mean: %.1f cm)", r["step"], r["rows"],
+                 r["named_cm_median"], r["cubes_cm_median"], r["mean_guess_cm"])

@@ -1,0 +1,124 @@
+"""Scene views (`tether_training.scene_views`, `tether scene-views`): real MuJoCo scenes reset
+and rendered in process, compared with what the real gateway places and what its description
+says the cameras see; the .npz round trip, and bad files refused with a clear error."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from tether_training.scene_views import (
+    SceneViews, SceneViewsConfig, SceneViewsError, render_scene_views,
+)
+
+
+@pytest.fixture(scope="module")
+def views():
+    return render_scene_views(SceneViewsConfig(scenes=5, seed=4), progress=False)
+
+
+def test_scene_views_place_the_cubes_where_the_gateway_reset_does(views) -> None:
+    """The same seeds through a real MujocoGateway's reset give the same cube positions, and
+    each scene has one instruction per cube, naming that cube, with that cube's target."""
+    from tether_sim.config import SimConfig
+    from tether_sim.gateway import MujocoGateway
+    from tether_training.dataset import CUBE_COLOURS, cube_targets, named_object, object_target
+
+    assert views.platform == "robot_ur5e" and views.cameras == ("front", "wrist")
+    assert views.view_direction == "opposite side" and views.fps == 30
+    assert views.seeds.tolist() == [4, 5, 6, 7, 8]
+    gw = MujocoGateway(SimConfig(robot_id="sv", embodiment="ur5e", cameras=False))
+    gw.start()
+    try:
+        for i, seed in enumerate(views.seeds):
+            status = gw.reset_episode(int(seed), "pick_cube")
+            xy, mask = cube_targets(status.objects)
+            assert mask.all() and views.cubes_mask[i].all()
+            np.testing.assert_allclose(views.cubes[i], xy, atol=1e-6)
+            rows = [r for r in views.rows if r[0] == i]
+            assert sorted(c for *_, c in rows) == [0, 1, 2], rows
+            assert status.instruction in [ins for _, ins, _, _ in rows]
+            for _, ins, target, c in rows:
+                named = named_object(ins, status.objects)
+                assert named is not None and named.name == f"{CUBE_COLOURS[c]}_cube", ins
+                np.testing.assert_allclose(target, object_target(named), atol=1e-5)
+    finally:
+        gw.stop()
+
+
+def test_each_cube_shows_where_the_described_front_camera_projects_it(views) -> None:
+    """Decoded views are the VLM's size, and each cube's centre, projected with the
+    description's intrinsics and fixed mount, lands on pixels of that cube's colour: the
+    views are what a deployed camera of that description sees."""
+    from tether_expert.codec.codec import pose_to_matrix
+    from tether_sim.embodiment import describe_scene
+    from tether_sim.gateway import build_scene
+    from tether_training.dataset import cube_pixels
+
+    desc = describe_scene(build_scene("ur5e"), width=224, height=224, camera_rate_hz=30.0,
+                          control_rate_hz=500.0)
+    cam = desc.cameras[0]
+    t_base_cam = pose_to_matrix(cam.mount.fixed_in_base, context="front")
+
+    class _Obj:   # the (name, pose.translation) that cube_pixels reads
+        def __init__(self, name, x, y):
+            t = type("T", (), {"x": x, "y": y, "z": 0.025})()
+            self.name, self.pose = name, type("P", (), {"translation": t})()
+
+    hits = 0
+    for i in range(len(views)):
+        img = views.images(i, 224)
+        assert img.shape == (2, 224, 224, 3) and img.dtype == np.uint8
+        objs = [_Obj(f"{c}_cube", *views.cubes[i, 2 * k:2 * k + 2])
+                for k, c in enumerate(("red", "green", "blue"))]
+        uv, ok = cube_pixels(objs, t_base_cam, cam.intrinsics)
+        for c in np.flatnonzero(ok):
+            x, y = (uv[c] * 224).astype(int)
+            patch = img[0, max(y - 1, 0):y + 2, max(x - 1, 0):x + 2].reshape(-1, 3).mean(0)
+            assert int(np.argmax(patch)) == c, (i, c, patch)
+            hits += 1
+    assert hits >= 10, f"only {hits} cubes in view"
+
+
+def test_scene_views_round_trip_and_bad_files_are_refused(views, tmp_path) -> None:
+    path = views.save(tmp_path / "v.npz")
+    back = SceneViews.load(path)
+    assert back.cameras == views.cameras and back.platform == views.platform
+    assert back.jpeg == views.jpeg and len(back.rows) == len(views.rows)
+    np.testing.assert_array_equal(back.cubes, views.cubes)
+    for a, b in zip(back.rows, views.rows):
+        assert a[0] == b[0] and a[1] == b[1] and a[3] == b[3]
+        np.testing.assert_array_equal(a[2], b[2])
+    train, val = back.split(0.4)
+    assert {back.rows[r][0] for r in val} == {3, 4} and {back.rows[r][0] for r in train} == {0, 1, 2}
+    with pytest.raises(SceneViewsError, match="no such scene-views file"):
+        SceneViews.load(tmp_path / "missing.npz")
+    np.savez(tmp_path / "other.npz", x=np.zeros(3))
+    with pytest.raises(SceneViewsError, match="not a scene-views file"):
+        SceneViews.load(tmp_path / "other.npz")
+    z = dict(np.load(path))
+    z["offsets"] = z["offsets"][:-1]
+    np.savez(tmp_path / "cut.npz", **z)
+    with pytest.raises(SceneViewsError, match="inconsistent"):
+        SceneViews.load(tmp_path / "cut.npz")
+    with pytest.raises(SceneViewsError, match="scenes"):
+        SceneViewsConfig(scenes=0)
+
+
+def test_scene_views_command_writes_a_file_and_a_json_line(tmp_path) -> None:
+    out = tmp_path / "cli.npz"
+    r = subprocess.run([sys.executable, "-m", "tether_cli", "scene-views", "--scenes", "2",
+                        "--out", str(out), "--no-progress"], capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 0, r.stderr
+    last = json.loads(r.stdout.strip().splitlines()[-1])
+    assert last["scenes"] == 2 and last["rows"] == 6 and last["platform"] == "robot_ur5e"
+    assert len(SceneViews.load(out)) == 2
+    bad = subprocess.run([sys.executable, "-m", "tether_cli", "scene-views", "--task", "nope",
+                          "--scenes", "1", "--out", str(tmp_path / "x.npz")],
+                         capture_output=True, text=True, timeout=300)
+    assert bad.returncode == 2 and "task 'nope'" in bad.stderr
