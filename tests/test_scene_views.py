@@ -51,9 +51,10 @@ def test_scene_views_place_the_cubes_where_the_gateway_reset_does(views) -> None
 
 
 def test_each_cube_shows_where_the_described_front_camera_projects_it(views) -> None:
-    """Decoded views are the VLM's size, and each cube's centre, projected with the
-    description's intrinsics and fixed mount, lands on pixels of that cube's colour: the
-    views are what a deployed camera of that description sees."""
+    """Decoded views are the VLM's size. Each cube's centre, projected here with the
+    description's intrinsics and fixed front-camera mount, lands on pixels of that cube's
+    colour, and is the (u, v) the file stores for the pointing losses: the views are what a
+    deployed camera of that description sees."""
     from tether_expert.codec.codec import pose_to_matrix
     from tether_sim.embodiment import describe_scene
     from tether_sim.gateway import build_scene
@@ -76,6 +77,8 @@ def test_each_cube_shows_where_the_described_front_camera_projects_it(views) -> 
         objs = [_Obj(f"{c}_cube", *views.cubes[i, 2 * k:2 * k + 2])
                 for k, c in enumerate(("red", "green", "blue"))]
         uv, ok = cube_pixels(objs, t_base_cam, cam.intrinsics)
+        np.testing.assert_array_equal(views.cube_uv_mask[i], ok)
+        np.testing.assert_allclose(views.cube_uv[i][ok], uv[ok], atol=2e-3)  # z: resting height
         for c in np.flatnonzero(ok):
             x, y = (uv[c] * 224).astype(int)
             patch = img[0, max(y - 1, 0):y + 2, max(x - 1, 0):x + 2].reshape(-1, 3).mean(0)
@@ -90,6 +93,8 @@ def test_scene_views_round_trip_and_bad_files_are_refused(views, tmp_path) -> No
     assert back.cameras == views.cameras and back.platform == views.platform
     assert back.jpeg == views.jpeg and len(back.rows) == len(views.rows)
     np.testing.assert_array_equal(back.cubes, views.cubes)
+    np.testing.assert_array_equal(back.cube_uv, views.cube_uv)
+    np.testing.assert_array_equal(back.cube_uv_mask, views.cube_uv_mask)
     for a, b in zip(back.rows, views.rows):
         assert a[0] == b[0] and a[1] == b[1] and a[3] == b[3]
         np.testing.assert_array_equal(a[2], b[2])

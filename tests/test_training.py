@@ -622,6 +622,19 @@ def test_scene_views_train_the_localisation_heads_and_are_checked(recording, tmp
     vision = [p for n, p in tr.vlm.named_parameters() if "visual" in n]
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in vision)
     assert all(p.grad is not None for p in tr.aux["cubes_robot_ur5e"].parameters())
+    # with the pointing heads, scene rows train them too, and validation says how often the
+    # instruction's query points at the named cube's token
+    tp = Trainer(_small_cfg(recording, tmp_path / "svp", scene_views=(str(path),),
+                            scene_batch=3, scene_val=0.34, aux_point=True))
+    tp.step()
+    sb = tp.scenes.next(3, tp.aug.prompt, None)
+    assert bool(sb.cube_uv_mask.any())
+    from tether_training.forward import vlm_features
+
+    tp.aux_loss(sb, vlm_features(tp.vlm, sb.images, sb.prompts))
+    assert {"point", "named_point"} <= set(tp.aux_parts)
+    r = tp.scene_validation()
+    assert 0 <= r["named_point_acc"] <= r["named_point_on_a_cube"] <= 1
     # validation only (scene_batch 0): no scene loss, still a validation row
     tr0 = train(_small_cfg(recording, tmp_path / "sv0", steps=1, scene_views=(str(path),),
                            scene_batch=0, scene_val=0.34))

@@ -71,6 +71,8 @@ class SceneViews:
     cubes: np.ndarray            # float32 [N, 6] (x, y) per CUBE_COLOURS colour
     cubes_mask: np.ndarray       # bool [N, 6]
     rows: list[tuple[int, str, np.ndarray, int]]   # (scene, instruction, target [4], cube idx)
+    cube_uv: np.ndarray | None = None       # float32 [N, 3, 2] first camera (dataset.cube_pixels)
+    cube_uv_mask: np.ndarray | None = None  # bool [N, 3]: in view (False: unknown or outside)
 
     def __len__(self) -> int:
         return len(self.seeds)
@@ -100,8 +102,15 @@ class SceneViews:
         np.savez(path, meta=np.frombuffer(json.dumps(meta).encode(), np.uint8),
                  jpeg=np.frombuffer(b"".join(flat), np.uint8), offsets=offsets,
                  seeds=self.seeds, cubes=self.cubes, cubes_mask=self.cubes_mask,
+                 cube_uv=self._uv()[0], cube_uv_mask=self._uv()[1],
                  targets=np.stack([r[2] for r in self.rows]).astype(np.float32))
         return path
+
+    def _uv(self) -> tuple[np.ndarray, np.ndarray]:
+        n = len(self.seeds)
+        if self.cube_uv is None:
+            return np.zeros((n, 3, 2), np.float32), np.zeros((n, 3), bool)
+        return self.cube_uv, self.cube_uv_mask
 
     @classmethod
     def load(cls, path: str | Path) -> "SceneViews":
@@ -113,8 +122,8 @@ class SceneViews:
             try:
                 meta = json.loads(bytes(z["meta"]).decode())
                 data, off = z["jpeg"].tobytes(), z["offsets"]
-                seeds, cubes, mask, targets = (z[k] for k in ("seeds", "cubes", "cubes_mask",
-                                                               "targets"))
+                seeds, cubes, mask, targets, uv, uv_mask = (z[k] for k in (
+                    "seeds", "cubes", "cubes_mask", "targets", "cube_uv", "cube_uv_mask"))
             except KeyError as e:
                 raise SceneViewsError(f"{path}: not a scene-views file (missing {e})") from None
         if meta.get("format") != FORMAT:
@@ -130,7 +139,8 @@ class SceneViews:
                 enumerate(meta["rows"])]
         return cls(platform=meta["platform"], cameras=tuple(meta["cameras"]),
                    view_direction=meta["view_direction"], fps=int(meta["fps"]),
-                   seeds=seeds, jpeg=jpeg, cubes=cubes, cubes_mask=mask, rows=rows)
+                   seeds=seeds, jpeg=jpeg, cubes=cubes, cubes_mask=mask, rows=rows,
+                   cube_uv=uv, cube_uv_mask=uv_mask)
 
 
 def _colour_variants(instruction: str, objects) -> list[tuple[str, object]]:
@@ -162,7 +172,8 @@ def render_scene_views(cfg: SceneViewsConfig, progress: bool = True) -> SceneVie
     from tether_gateway import encode_jpeg
     from tether_sim.embodiment import describe_scene
     from tether_sim.gateway import build_scene, disable_fancy_flags, hidden_sites_option
-    from tether_training.dataset import cube_index, cube_targets, object_target
+    from tether_expert.codec.codec import pose_to_matrix
+    from tether_training.dataset import cube_index, cube_pixels, cube_targets, object_target
 
     scene = build_scene(cfg.embodiment)
     task_name = cfg.task or scene.default_task
@@ -172,12 +183,17 @@ def render_scene_views(cfg: SceneViewsConfig, progress: bool = True) -> SceneVie
     task = scene.tasks[task_name]
     desc = describe_scene(scene, width=cfg.image_size, height=cfg.image_size,
                           camera_rate_hz=30.0, control_rate_hz=500.0)
+    first = desc.cameras[0]
+    # Where each cube shows in the first camera, for the pointing losses: known for a camera
+    # fixed in the base (UR5e "front", ALOHA "top"); a link-mounted one would need FK.
+    t_base_cam = (pose_to_matrix(first.mount.fixed_in_base, context=first.name)
+                  if first.mount.WhichOneof("mount") == "fixed_in_base" else None)
     m, d = scene.model, mujoco.MjData(scene.model)
     renderer = mujoco.Renderer(m, cfg.image_size, cfg.image_size)
     disable_fancy_flags(renderer.scene)
     opt = hidden_sites_option()
     names = [c.name for c in scene.cameras]
-    seeds, jpeg, cubes, masks, rows = [], [], [], [], []
+    seeds, jpeg, cubes, masks, rows, uvs, uv_masks = [], [], [], [], [], [], []
     t0 = time.perf_counter()
     try:
         for i in tqdm(range(cfg.scenes), desc=f"scene views {cfg.embodiment}", unit="scene",
@@ -193,6 +209,11 @@ def render_scene_views(cfg: SceneViewsConfig, progress: bool = True) -> SceneVie
                 views.append(encode_jpeg(renderer.render(), cfg.jpeg_quality))
             objects = task.objects(m, d)
             xy, mask = cube_targets(objects)
+            uv, uv_ok = (cube_pixels(objects, t_base_cam, first.intrinsics)
+                         if t_base_cam is not None else
+                         (np.zeros((3, 2), np.float32), np.zeros(3, bool)))
+            uvs.append(uv)
+            uv_masks.append(uv_ok)
             scene_index = len(seeds)
             for ins, o in _colour_variants(task.instruction(), objects):
                 rows.append((scene_index, ins, object_target(o), cube_index(o.name)))
@@ -210,7 +231,8 @@ def render_scene_views(cfg: SceneViewsConfig, progress: bool = True) -> SceneVie
     return SceneViews(platform=desc.platform, cameras=tuple(names),
                       view_direction=desc.cameras[0].view_direction,
                       fps=int(round(desc.policy_rate_hz)), seeds=np.asarray(seeds, np.int64),
-                      jpeg=jpeg, cubes=np.stack(cubes), cubes_mask=np.stack(masks), rows=rows)
+                      jpeg=jpeg, cubes=np.stack(cubes), cubes_mask=np.stack(masks), rows=rows,
+                      cube_uv=np.stack(uvs), cube_uv_mask=np.stack(uv_masks))
 
 
 @dataclass
@@ -223,8 +245,8 @@ class AuxBatch:
     target_valid: object          # torch bool [B]
     cubes: object                 # torch [B, 6] raw
     cubes_mask: object            # torch bool [B, 6]
-    cube_uv: object               # torch [B, 3, 2]: unused, the pointing losses are skipped
-    cube_uv_mask: object          # torch bool [B, 3]: all False
+    cube_uv: object               # torch [B, 3, 2] first-camera image coords
+    cube_uv_mask: object          # torch bool [B, 3]
     named_cube: object            # torch long [B]
     platform: str
     history: None = None
@@ -266,7 +288,8 @@ class SceneViewSource:
             target_valid=torch.ones(n, dtype=torch.bool),
             cubes=torch.as_tensor(v.cubes[scenes], dtype=torch.float32),
             cubes_mask=torch.as_tensor(v.cubes_mask[scenes], dtype=torch.bool),
-            cube_uv=torch.zeros((n, 3, 2)), cube_uv_mask=torch.zeros((n, 3), dtype=torch.bool),
+            cube_uv=torch.as_tensor(v._uv()[0][scenes], dtype=torch.float32),
+            cube_uv_mask=torch.as_tensor(v._uv()[1][scenes], dtype=torch.bool),
             named_cube=torch.as_tensor([c for _, _, _, c in picked], dtype=torch.long),
             platform=v.platform)
 

@@ -494,7 +494,7 @@ class Trainer:
 
         if self.scenes is None or self.aux is None:
             return None
-        named, cubes, guess = [], [], []
+        named, cubes, guess, point_named, point_any = [], [], [], [], []
         self.vlm.eval()
         try:
             with torch.no_grad():
@@ -511,6 +511,10 @@ class Trainer:
                     pred = self.aux[f"cubes_{sb.platform}"](feats.visual[:, :tpv].flatten(1))
                     err = ((pred * scale + off) - sb.cubes).reshape(-1, 3, 2).norm(dim=2)
                     cubes += err[sb.cubes_mask.reshape(-1, 3, 2)[..., 0]].tolist()
+                    if "named_query" in self.aux:
+                        hit, any_cube = self._named_point_hits(sb, feats)
+                        point_named += hit
+                        point_any += any_cube
         finally:
             self.vlm.train()
         if not named:
@@ -519,9 +523,31 @@ class Trainer:
         def cm(v):
             return round(100 * float(np.median(v)), 2) if v else None
 
-        return {"step": len(self.losses), "rows": len(named), "named_cm_median": cm(named),
-                "named_cm_mean": round(100 * float(np.mean(named)), 2),
-                "cubes_cm_median": cm(cubes), "mean_guess_cm": cm(guess)}
+        out = {"step": len(self.losses), "rows": len(named), "named_cm_median": cm(named),
+               "named_cm_mean": round(100 * float(np.mean(named)), 2),
+               "cubes_cm_median": cm(cubes), "mean_guess_cm": cm(guess)}
+        if point_named:
+            # Pointing from the instruction: the top token is the named cube's (binding), or
+            # at least some cube's (localisation without binding: 1/3 of those by chance).
+            out["named_point_acc"] = round(float(np.mean(point_named)), 3)
+            out["named_point_on_a_cube"] = round(float(np.mean(point_any)), 3)
+        return out
+
+    def _named_point_hits(self, sb, feats) -> tuple[list[bool], list[bool]]:
+        """Per row with the named cube in view: does the instruction's query score the named
+        cube's token highest, and does it score any cube's token highest."""
+        tpv = self.vlm.cfg.tokens_per_view
+        idx = token_index(sb.cube_uv, int(round(math.sqrt(tpv))))            # [B, 3]
+        c = sb.named_cube.clamp(min=0)[:, None]
+        has = (sb.named_cube >= 0) & sb.cube_uv_mask.gather(1, c).squeeze(1)
+        if not bool(has.any()):
+            return [], []
+        q = self.aux["named_query"](_pooled_language(feats)[has])
+        k = self.aux["named_key"](feats.visual[has, :tpv])
+        top = (k @ q[:, :, None]).squeeze(2).argmax(1)                        # [n]
+        named = idx.gather(1, c).squeeze(1)[has]
+        on_cube = ((top[:, None] == idx[has]) & sb.cube_uv_mask[has]).any(1)
+        return (top == named).tolist(), on_cube.tolist()
 
     def fixed_loss(self, batch, seed: int = 12345) -> float:
         """The loss of `batch` with fixed noise and times (comparable across steps)."""
