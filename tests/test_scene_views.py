@@ -1,5 +1,5 @@
 """Scene views (`tether_training.scene_views`, `tether scene-views`): real MuJoCo scenes reset
-and rendered in process, compared with what the real gateway places and what its description
+and rendered by the command, compared with what the real gateway places and what its description
 says the cameras see; the .npz round trip, and bad files refused with a clear error."""
 
 from __future__ import annotations
@@ -11,14 +11,21 @@ import sys
 import numpy as np
 import pytest
 
-from tether_training.scene_views import (
-    SceneViews, SceneViewsConfig, SceneViewsError, render_scene_views,
-)
+from tether_training.scene_views import SceneViews, SceneViewsConfig, SceneViewsError
 
 
 @pytest.fixture(scope="module")
-def views():
-    return render_scene_views(SceneViewsConfig(scenes=5, seed=4), progress=False)
+def views(tmp_path_factory):
+    """Five scenes rendered by the command in its own process (an EGL renderer in the test
+    process has crashed torch's later lazy triton import there), loaded here."""
+    out = tmp_path_factory.mktemp("views") / "v.npz"
+    r = subprocess.run([sys.executable, "-m", "tether_cli", "scene-views", "--scenes", "5",
+                        "--seed", "4", "--out", str(out), "--no-progress"], capture_output=True,
+                       text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    last = json.loads(r.stdout.strip().splitlines()[-1])
+    assert last["scenes"] == 5 and last["rows"] == 15 and last["platform"] == "robot_ur5e"
+    return SceneViews.load(out)
 
 
 def test_scene_views_place_the_cubes_where_the_gateway_reset_does(views) -> None:
@@ -114,16 +121,9 @@ def test_scene_views_round_trip_and_bad_files_are_refused(views, tmp_path) -> No
         SceneViewsConfig(scenes=0)
 
 
-def test_scene_views_command_writes_a_file_and_a_json_line(tmp_path) -> None:
-    out = tmp_path / "cli.npz"
-    r = subprocess.run([sys.executable, "-m", "tether_cli", "scene-views", "--scenes", "2",
-                        "--out", str(out), "--no-progress"], capture_output=True, text=True,
-                       timeout=300)
-    assert r.returncode == 0, r.stderr
-    last = json.loads(r.stdout.strip().splitlines()[-1])
-    assert last["scenes"] == 2 and last["rows"] == 6 and last["platform"] == "robot_ur5e"
-    assert len(SceneViews.load(out)) == 2
+def test_scene_views_command_refuses_an_unknown_task(tmp_path) -> None:
     bad = subprocess.run([sys.executable, "-m", "tether_cli", "scene-views", "--task", "nope",
                           "--scenes", "1", "--out", str(tmp_path / "x.npz")],
                          capture_output=True, text=True, timeout=300)
     assert bad.returncode == 2 and "task 'nope'" in bad.stderr
+    assert not (tmp_path / "x.npz").exists()

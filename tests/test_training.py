@@ -601,11 +601,20 @@ def test_scene_views_train_the_localisation_heads_and_are_checked(recording, tmp
     """Scene views add a localisation-only batch to every step (the heads and the vision tower
     get its gradient), the held-out scenes give an error in cm, and a file that does not fit
     the recordings is refused with the reason."""
-    from tether_training.scene_views import SceneViewsConfig, render_scene_views
+    import subprocess
+    import sys
+
+    from tether_training.scene_views import SceneViews
     from tether_training.train import TrainError, Trainer, train
 
-    views = render_scene_views(SceneViewsConfig(scenes=6, seed=50), progress=False)
-    path = views.save(tmp_path / "views.npz")
+    # Rendered by the command, in its own process: an EGL renderer created in this process
+    # before torch's lazy triton import has crashed that import (segfault) here.
+    path = tmp_path / "views.npz"
+    r = subprocess.run([sys.executable, "-m", "tether_cli", "scene-views", "--scenes", "6",
+                        "--seed", "50", "--out", str(path), "--no-progress"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    views = SceneViews.load(path)
     tr = train(_small_cfg(recording, tmp_path / "sv", steps=3, scene_views=(str(path),),
                           scene_batch=3, scene_val=0.34, scene_val_every=2))
     assert len(tr.scene_losses) == 3 and all(np.isfinite(tr.scene_losses))
