@@ -145,8 +145,8 @@ class SceneViews:
 
 def _colour_variants(instruction: str, objects) -> list[tuple[str, object]]:
     """(instruction, object) for every cube the scene has: the instruction's colour word
-    swapped for each cube's colour. A task whose instruction names no cube colour (ALOHA's
-    transfer) gives its own instruction and the object it names, if any."""
+    swapped for each cube's colour. A scene with one cube (ALOHA's transfer of the red cube)
+    gives one row; an instruction that names no cube gives none."""
     from tether_training.dataset import CUBE_COLOURS, named_object
 
     named = named_object(instruction, objects)
@@ -169,10 +169,10 @@ def render_scene_views(cfg: SceneViewsConfig, progress: bool = True) -> SceneVie
     import mujoco
     from tqdm import tqdm
 
+    from tether_expert.codec.codec import pose_to_matrix
     from tether_gateway import encode_jpeg
     from tether_sim.embodiment import describe_scene
     from tether_sim.gateway import build_scene, disable_fancy_flags, hidden_sites_option
-    from tether_expert.codec.codec import pose_to_matrix
     from tether_training.dataset import cube_index, cube_pixels, cube_targets, object_target
 
     scene = build_scene(cfg.embodiment)
@@ -183,6 +183,8 @@ def render_scene_views(cfg: SceneViewsConfig, progress: bool = True) -> SceneVie
     task = scene.tasks[task_name]
     desc = describe_scene(scene, width=cfg.image_size, height=cfg.image_size,
                           camera_rate_hz=30.0, control_rate_hz=500.0)
+    if not desc.cameras:
+        raise SceneViewsError(f"{cfg.embodiment}: the scene describes no camera")
     first = desc.cameras[0]
     # Where each cube shows in the first camera, for the pointing losses: known for a camera
     # fixed in the base (UR5e "front", ALOHA "top"); a link-mounted one would need FK.
