@@ -71,8 +71,8 @@ class SceneViews:
     cubes: np.ndarray            # float32 [N, 6] (x, y) per CUBE_COLOURS colour
     cubes_mask: np.ndarray       # bool [N, 6]
     rows: list[tuple[int, str, np.ndarray, int]]   # (scene, instruction, target [4], cube idx)
-    cube_uv: np.ndarray | None = None       # float32 [N, 3, 2] first camera (dataset.cube_pixels)
-    cube_uv_mask: np.ndarray | None = None  # bool [N, 3]: in view (False: unknown or outside)
+    cube_uv: np.ndarray          # float32 [N, 3, 2] first camera (dataset.cube_pixels)
+    cube_uv_mask: np.ndarray     # bool [N, 3]: in view (False: unknown or outside)
 
     def __len__(self) -> int:
         return len(self.seeds)
@@ -102,15 +102,9 @@ class SceneViews:
         np.savez(path, meta=np.frombuffer(json.dumps(meta).encode(), np.uint8),
                  jpeg=np.frombuffer(b"".join(flat), np.uint8), offsets=offsets,
                  seeds=self.seeds, cubes=self.cubes, cubes_mask=self.cubes_mask,
-                 cube_uv=self._uv()[0], cube_uv_mask=self._uv()[1],
+                 cube_uv=self.cube_uv, cube_uv_mask=self.cube_uv_mask,
                  targets=np.stack([r[2] for r in self.rows]).astype(np.float32))
         return path
-
-    def _uv(self) -> tuple[np.ndarray, np.ndarray]:
-        n = len(self.seeds)
-        if self.cube_uv is None:
-            return np.zeros((n, 3, 2), np.float32), np.zeros((n, 3), bool)
-        return self.cube_uv, self.cube_uv_mask
 
     @classmethod
     def load(cls, path: str | Path) -> "SceneViews":
@@ -251,7 +245,6 @@ class AuxBatch:
     cube_uv_mask: object          # torch bool [B, 3]
     named_cube: object            # torch long [B]
     platform: str
-    history: None = None
 
 
 class SceneViewSource:
@@ -290,8 +283,8 @@ class SceneViewSource:
             target_valid=torch.ones(n, dtype=torch.bool),
             cubes=torch.as_tensor(v.cubes[scenes], dtype=torch.float32),
             cubes_mask=torch.as_tensor(v.cubes_mask[scenes], dtype=torch.bool),
-            cube_uv=torch.as_tensor(v._uv()[0][scenes], dtype=torch.float32),
-            cube_uv_mask=torch.as_tensor(v._uv()[1][scenes], dtype=torch.bool),
+            cube_uv=torch.as_tensor(v.cube_uv[scenes], dtype=torch.float32),
+            cube_uv_mask=torch.as_tensor(v.cube_uv_mask[scenes], dtype=torch.bool),
             named_cube=torch.as_tensor([c for _, _, _, c in picked], dtype=torch.long),
             platform=v.platform)
 
