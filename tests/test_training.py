@@ -244,10 +244,13 @@ def _serve_one_request(ck: Path, recording: Path, log_dir: Path | None = None) -
         assert np.all(canonical[:, sl] == 0), canonical[:, sl]
 
 
-@pytest.mark.parametrize("preset", ["tiny", "tiny-context"])
-def test_batched_features_match_the_serving_encoder(preset) -> None:
+@pytest.mark.parametrize("preset,text_first", [("tiny", False), ("tiny-context", False),
+                                               ("tiny", True), ("tiny-context", True)])
+def test_batched_features_match_the_serving_encoder(preset, text_first) -> None:
     """The training forward (batched, right-padded, with gradients) builds exactly the sequence
-    that VlmEncoder.encode serves, history tokens included."""
+    that VlmEncoder.encode serves, history tokens included, in both layouts."""
+    import dataclasses
+
     import torch
     from tether_expert.checkpoint import policy_preset
     from tether_training.forward import vlm_features
@@ -255,7 +258,7 @@ def test_batched_features_match_the_serving_encoder(preset) -> None:
     from tether_vlm.prompt import Prompt
 
     torch.set_num_threads(2)
-    cfg = policy_preset(preset).vlm
+    cfg = dataclasses.replace(policy_preset(preset).vlm, text_first=text_first)
     enc = build_encoder(cfg, seed=1)
     rng = np.random.default_rng(0)
     s, c, k = cfg.image_size, cfg.context_chunks, cfg.context_steps
@@ -644,6 +647,21 @@ def test_scene_views_train_the_localisation_heads_and_are_checked(recording, tmp
     assert {"point", "named_point"} <= set(tp.aux_parts)
     r = tp.scene_validation()
     assert 0 <= r["named_point_acc"] <= r["named_point_on_a_cube"] <= 1
+    # text first: the named head reads an attention pool over the visual tokens, and the
+    # pool's own scores are what the named pointing loss trains (no language query)
+    tf = Trainer(_small_cfg(recording, tmp_path / "svt", scene_views=(str(path),),
+                            scene_batch=3, scene_val=0.34, aux_point=True, text_first=True))
+    assert tf.vlm.cfg.text_first and "named_pool" in tf.aux and "named_query" not in tf.aux
+    tf.opt.zero_grad(set_to_none=True)
+    tf.aux_loss(sb, vlm_features(tf.vlm, sb.images, sb.prompts)).backward()
+    assert {"point", "named_point"} <= set(tf.aux_parts)
+    assert all(p.grad is not None and p.grad.abs().sum() > 0
+               for p in tf.aux["named_pool"].parameters())
+    r = tf.scene_validation()
+    assert 0 <= r["named_point_acc"] <= r["named_point_on_a_cube"] <= 1
+    with pytest.raises(TrainError, match="images first"):
+        Trainer(_small_cfg(recording, tmp_path / "svt2", init=str(tmp_path / "sv"),
+                           text_first=True))
     # validation only (scene_batch 0): no scene loss, still a validation row
     tr0 = train(_small_cfg(recording, tmp_path / "sv0", steps=1, scene_views=(str(path),),
                            scene_batch=0, scene_val=0.34))

@@ -114,6 +114,31 @@ def test_inputs_change_outputs_and_encode_is_deterministic(enc):
     assert np.abs(a.visual_tokens - c.visual_tokens).max() > 1e-4
 
 
+def test_text_first_lets_visual_tokens_read_the_instruction():
+    """Causal layers: with the images first (Qwen-VL's order) a visual token cannot see the
+    instruction; with `text_first` it can, and the ids still hold every image pad and the
+    whole prompt."""
+    import dataclasses
+
+    from tether_vlm.sequence import request_sequence
+
+    rng = np.random.default_rng(5)
+    imgs = views(rng, 2)
+    other = Prompt(instruction="pick up the blue cube")
+    for text_first in (False, True):
+        cfg = dataclasses.replace(CFG, text_first=text_first)
+        e = build_encoder(cfg, seed=0)
+        a, b = e.encode(imgs, PROMPT), e.encode(imgs, other)
+        moved = float(np.abs(a.visual_tokens - b.visual_tokens).max())
+        assert (moved > 1e-4) == text_first, (text_first, moved)
+        seq = request_sequence(cfg, e.tokenizer, 2, "hello", 3)
+        sp = e.tokenizer.special
+        assert sum(seq.types) == 2 * cfg.tokens_per_view
+        assert seq.ids[seq.history_start:seq.history_start + 3] == [sp.pad] * 3
+        first_image = seq.types.index(1)
+        assert (seq.history_start < first_image) == text_first
+
+
 def test_any_image_size_is_resized(enc):
     rng = np.random.default_rng(3)
     out = enc.encode([rng.integers(0, 256, (120, 200, 3), dtype=np.uint8)], PROMPT)

@@ -20,6 +20,7 @@ from tether_expert.model.packing import CANONICAL_DIM, GRIPPER_DIMS, pack
 from tether_expert.normalize import NormStats, relative_dims
 from tether_vlm.images import to_patches
 from tether_vlm.prompt import Prompt, prompt_text
+from tether_vlm.sequence import request_sequence
 
 
 @dataclass
@@ -32,23 +33,14 @@ class Features:
 
 
 def _sequence(enc, n_images: int, prompt: Prompt) -> tuple[list[int], list[int], int]:
-    """Token ids, mm types and the history-token start of one request, laid out exactly as
-    `VlmEncoder.encode` does (history frames first, then the current views; history tokens at
-    text positions after the prompt)."""
-    cfg, sp, tok = enc.cfg, enc.tokenizer.special, enc.tokenizer
+    """Token ids, mm types and the history-token start of one request: the serving encoder's
+    layout (`tether_vlm.sequence`), with one frame per history chunk."""
+    cfg = enc.cfg
     n_hist = cfg.context_chunks if enc.history is not None else 0
-    n_tok = cfg.tokens_per_view
-    ids = [sp.im_start] + tok.encode("user\n")
-    types = [0] * len(ids)
-    for _ in range(n_hist + n_images):
-        ids += [sp.vision_start] + [sp.image_pad] * n_tok + [sp.vision_end]
-        types += [0] + [1] * n_tok + [0]
-    ids += tok.encode(prompt_text(prompt, history_images=n_hist, current_images=n_images))
-    hist_start = len(ids)
-    ids += [sp.pad] * (n_hist * (1 + cfg.context_action_tokens))
-    ids += [sp.im_end] + tok.encode("\n") + [sp.im_start] + tok.encode("assistant\n")
-    types += [0] * (len(ids) - len(types))
-    return ids, types, hist_start
+    text = prompt_text(prompt, history_images=n_hist, current_images=n_images)
+    seq = request_sequence(cfg, enc.tokenizer, n_hist + n_images, text,
+                           n_hist * (1 + cfg.context_action_tokens))
+    return seq.ids, seq.types, seq.history_start
 
 
 def vlm_features(enc, images: torch.Tensor | np.ndarray, prompts: list[Prompt],

@@ -68,6 +68,7 @@ class TrainConfig:
     relative_joints: bool = False  # a preset's expert models joints relative to the state
     state_input: bool = True       # False: a preset's expert gets no proprioception
     state_noise: float = 0.0       # std of training noise on the state input (forward.collate)
+    text_first: bool = False       # a preset's VLM reads the prompt before the images
     scene_views: tuple[str, ...] = ()  # scene_views.py files: localisation-only samples
     scene_batch: int = 8           # scene-view rows per step (0: validation only)
     scene_val: float = 0.1         # fraction of each file's scenes held out for validation
@@ -196,7 +197,7 @@ class Augmenter:
 
 
 def initial_policy(init: str, seed: int, image_size: int = 0, relative_joints: bool = False,
-                   state_input: bool = True):
+                   state_input: bool = True, text_first: bool = False):
     """A preset name builds an untrained policy from `seed` (at `image_size` when > 0, with
     relative joint targets if asked); a directory loads a checkpoint (whose image size and
     target parameterisation its weights fix)."""
@@ -206,6 +207,8 @@ def initial_policy(init: str, seed: int, image_size: int = 0, relative_joints: b
         pc = policy_preset(init)
         if image_size:
             pc = replace(pc, vlm=replace(pc.vlm, image_size=image_size))
+        if text_first:
+            pc = replace(pc, vlm=replace(pc.vlm, text_first=True))
         if relative_joints or not state_input:
             pc = replace(pc, expert=replace(pc.expert, relative_joints=relative_joints,
                                             state_input=state_input))
@@ -221,6 +224,9 @@ def initial_policy(init: str, seed: int, image_size: int = 0, relative_joints: b
     if relative_joints and not pol.cfg.expert.relative_joints:
         raise TrainError(f"--relative-joints: checkpoint {init} models absolute joints "
                          f"(its weights fix that); start from a preset")
+    if text_first and not pol.cfg.vlm.text_first:
+        raise TrainError(f"--text-first: checkpoint {init} was trained with the images first "
+                         f"(its weights fix the layout); start from a preset")
     if not state_input and pol.cfg.expert.state_input:
         raise TrainError(f"--no-state-input: checkpoint {init} reads the state (its weights "
                          f"fix that); start from a preset")
@@ -269,7 +275,7 @@ def target_norms(ds) -> dict[str, dict[str, tuple[np.ndarray, np.ndarray]]]:
 
 
 def aux_heads(width: int, tokens_per_view: int, platforms: list[str], seed: int,
-              point: bool = False):
+              point: bool = False, text_first: bool = False):
     """"named": mean language token -> the named object's target (4 numbers), so the language
     tokens must find the instruction's object in the images. "cubes_<platform>": the first
     camera's visual tokens, flattened -> every cube's (x, y) (6 numbers): a direct, spatial
@@ -288,8 +294,13 @@ def aux_heads(width: int, tokens_per_view: int, platforms: list[str], seed: int,
         if point:   # after the others, so they draw the same initial weights either way
             for p in platforms:
                 heads[f"point_{p}"] = torch.nn.Linear(width, 3)
-            heads["named_query"] = torch.nn.Linear(width, POINT_DIM)
-            heads["named_key"] = torch.nn.Linear(width, POINT_DIM)
+            if not text_first:   # text first: the pool's own scores point (point_losses)
+                heads["named_query"] = torch.nn.Linear(width, POINT_DIM)
+                heads["named_key"] = torch.nn.Linear(width, POINT_DIM)
+        if text_first:   # last, for the same reason
+            from tether_training.heads import VisualPool
+
+            heads["named_pool"] = VisualPool(width)
         return torch.nn.ModuleDict(heads)
 
 
@@ -321,7 +332,7 @@ class Trainer:
         torch.set_num_threads(cfg.threads)
         seed_everything(cfg.seed)
         self.policy = initial_policy(cfg.init, cfg.seed, cfg.image_size, cfg.relative_joints,
-                                     cfg.state_input)
+                                     cfg.state_input, cfg.text_first)
         pc = self.policy.cfg
         self.ds = EpisodeDataset(list(cfg.episodes), DatasetConfig(
             chunk_len=pc.chunk_len, image_size=pc.vlm.image_size, stride=cfg.stride,
@@ -336,7 +347,8 @@ class Trainer:
         self.vlm, self.expert = self.policy.vlm, self.policy.expert
         self.target_norm = target_norms(self.ds)
         self.aux = aux_heads(self.vlm.cfg.hidden, self.vlm.cfg.tokens_per_view,
-                             self.ds.platforms, cfg.seed + 5, cfg.aux_point) \
+                             self.ds.platforms, cfg.seed + 5, cfg.aux_point,
+                             self.vlm.cfg.text_first) \
             if cfg.aux_weight else None
         params = [p for m in (self.vlm, self.expert, self.aux) if m is not None
                   for p in m.parameters()]
@@ -426,7 +438,7 @@ class Trainer:
             self.aux_parts = {}
             return None
         norms = self.target_norm[batch.platform]
-        pooled = _pooled_language(feats)
+        pooled = self._named_input(feats)
         off, scale = (torch.as_tensor(a) for a in norms["named"])
         named = ((self.aux["named"](pooled) - (batch.target - off) / scale) ** 2).mean(1)
         loss = named[ok].mean()
@@ -450,7 +462,7 @@ class Trainer:
         ("point") and the named cube ("named_point"; query from the mean language token)."""
         import torch.nn.functional as F
 
-        if "named_query" not in self.aux:
+        if not self.cfg.aux_point:
             return {}
         ok = batch.target_valid
         tpv = self.vlm.cfg.tokens_per_view
@@ -467,10 +479,8 @@ class Trainer:
         c = batch.named_cube.clamp(min=0)[:, None]
         has = (batch.named_cube >= 0) & seen.gather(1, c).squeeze(1)
         if bool(has.any()):
-            q = self.aux["named_query"](pooled[has])                           # [n, P]
-            k = self.aux["named_key"](vis[has])                                # [n, T, P]
-            logits = (k @ q[:, :, None]).squeeze(2) / math.sqrt(POINT_DIM)
-            out["named_point"] = F.cross_entropy(logits, idx.gather(1, c).squeeze(1)[has])
+            out["named_point"] = F.cross_entropy(self._named_scores(vis[has], pooled[has]),
+                                                 idx.gather(1, c).squeeze(1)[has])
         return out
 
     def scene_loss(self):
@@ -503,7 +513,7 @@ class Trainer:
                     feats = vlm_features(self.vlm, sb.images, sb.prompts)
                     norms = self.target_norm[sb.platform]
                     off, scale = (torch.as_tensor(a) for a in norms["named"])
-                    xy = (self.aux["named"](_pooled_language(feats)) * scale + off)[:, :2]
+                    xy = (self.aux["named"](self._named_input(feats)) * scale + off)[:, :2]
                     named += (xy - sb.target[:, :2]).norm(dim=1).tolist()
                     guess += (off[:2] - sb.target[:, :2]).norm(dim=1).tolist()
                     tpv = self.vlm.cfg.tokens_per_view
@@ -511,7 +521,7 @@ class Trainer:
                     pred = self.aux[f"cubes_{sb.platform}"](feats.visual[:, :tpv].flatten(1))
                     err = ((pred * scale + off) - sb.cubes).reshape(-1, 3, 2).norm(dim=2)
                     cubes += err[sb.cubes_mask.reshape(-1, 3, 2)[..., 0]].tolist()
-                    if "named_query" in self.aux:
+                    if self.cfg.aux_point:
                         hit, any_cube = self._named_point_hits(sb, feats)
                         point_named += hit
                         point_any += any_cube
@@ -542,12 +552,30 @@ class Trainer:
         has = (sb.named_cube >= 0) & sb.cube_uv_mask.gather(1, c).squeeze(1)
         if not bool(has.any()):
             return [], []
-        q = self.aux["named_query"](_pooled_language(feats)[has])
-        k = self.aux["named_key"](feats.visual[has, :tpv])
-        top = (k @ q[:, :, None]).squeeze(2).argmax(1)                        # [n]
+        top = self._named_scores(feats.visual[has, :tpv],
+                                 self._named_input(feats)[has]).argmax(1)       # [n]
         named = idx.gather(1, c).squeeze(1)[has]
         on_cube = ((top[:, None] == idx[has]) & sb.cube_uv_mask[has]).any(1)
         return (top == named).tolist(), on_cube.tolist()
+
+    def _named_scores(self, vis, pooled):
+        """Named-cube pointing logits over first-camera tokens vis [n, T, D]: with the images
+        first, a query from the mean language token (`pooled` [n, D]) against token keys;
+        with the text first, the named pool's own attention scores, so the pool that feeds
+        the "named" head is the one taught to look at the named cube."""
+        if "named_pool" in self.aux:
+            return self.aux["named_pool"].scores(vis)
+        q = self.aux["named_query"](pooled)                                    # [n, P]
+        k = self.aux["named_key"](vis)                                         # [n, T, P]
+        return (k @ q[:, :, None]).squeeze(2) / math.sqrt(POINT_DIM)
+
+    def _named_input(self, feats):
+        """What the "named" head reads [B, D]: with the images first, the mean language token
+        (the text follows the images, so it can see them); with the text first, an attention
+        pool over the visual tokens, which are the ones that can read the instruction."""
+        if "named_pool" in self.aux:
+            return self.aux["named_pool"](feats.visual)
+        return _pooled_language(feats)
 
     def fixed_loss(self, batch, seed: int = 12345) -> float:
         """The loss of `batch` with fixed noise and times (comparable across steps)."""
@@ -612,7 +640,7 @@ class Trainer:
 
 
 def _pooled_language(feats):
-    """Mean of the valid language tokens [B, D]: what the "named" head reads."""
+    """Mean of the valid language tokens [B, D]: what the images-first "named" head reads."""
     valid = feats.language_valid.to(feats.language.dtype)
     return (feats.language * valid[..., None]).sum(1) / valid.sum(1, keepdim=True)
 

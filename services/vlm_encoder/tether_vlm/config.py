@@ -45,6 +45,9 @@ class VlmConfig:
     context_steps: int = 16          # K: executed actions per context chunk
     context_action_tokens: int = 4   # K': tokens the action MLP emits per chunk
     rope_theta: float = 10_000_000.0
+    # The prompt before the images, so that visual tokens can read the instruction
+    # (tether_vlm.sequence). False is Qwen-VL's chat order, and every checkpoint before it.
+    text_first: bool = False
 
     def __post_init__(self) -> None:
         if self.image_size % (self.patch_size * self.spatial_merge):

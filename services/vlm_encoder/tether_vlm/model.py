@@ -18,6 +18,7 @@ from torch import nn
 from tether_vlm.config import VlmConfig
 from tether_vlm.images import patch_coords, to_patches
 from tether_vlm.prompt import Prompt, prompt_text
+from tether_vlm.sequence import request_sequence
 from tether_vlm.tokenizer import Tokenizer
 
 log = logging.getLogger("tether.vlm")
@@ -178,7 +179,7 @@ class VlmEncoder(nn.Module):
     @torch.inference_mode()
     def encode(self, images: list[np.ndarray], prompt: Prompt,
                history: list[History] | None = None) -> VlmOutput:
-        cfg, sp = self.cfg, self.tokenizer.special
+        cfg = self.cfg
         if not images:
             raise ValueError("at least one camera view is needed")
         hist = self._pad_history(history or []) if self.history is not None else []
@@ -186,26 +187,10 @@ class VlmEncoder(nn.Module):
         all_images = hist_images + list(images)
         n_tok = cfg.tokens_per_view
         device = next(self.parameters()).device
-
         text = prompt_text(prompt, history_images=len(hist_images), current_images=len(images))
-        ids: list[int] = [sp.im_start] + self.tokenizer.encode("user\n")
-        types: list[int] = [0] * len(ids)
-        for _ in all_images:
-            ids += [sp.vision_start] + [sp.image_pad] * n_tok + [sp.vision_end]
-            types += [0] + [1] * n_tok + [0]
-        body = self.tokenizer.encode(text)
-        ids += body
-        types += [0] * len(body)
         n_hist_tok = len(hist) * (1 + cfg.context_action_tokens)
-        hist_start = len(ids)
-        # History tokens sit at text positions (pad id as a placeholder; their embeddings are
-        # replaced below); "unified" mode appends them to the VLM input sequence.
-        ids += [sp.pad] * n_hist_tok
-        types += [0] * n_hist_tok
-        tail = [sp.im_end] + self.tokenizer.encode("\n") + [sp.im_start] + \
-            self.tokenizer.encode("assistant\n")
-        ids += tail
-        types += [0] * len(tail)
+        seq = request_sequence(cfg, self.tokenizer, len(all_images), text, n_hist_tok)
+        ids, types, hist_start = seq.ids, seq.types, seq.history_start
 
         input_ids = torch.tensor([ids], device=device)
         mm_types = torch.tensor([types], device=device)
