@@ -112,6 +112,9 @@ def test_scene_views_round_trip_and_bad_files_are_refused(views, tmp_path) -> No
     np.savez(tmp_path / "other.npz", x=np.zeros(3))
     with pytest.raises(SceneViewsError, match="not a scene-views file"):
         SceneViews.load(tmp_path / "other.npz")
+    (tmp_path / "junk.npz").write_bytes(b"not an npz at all")
+    with pytest.raises(SceneViewsError, match="not an .npz"):
+        SceneViews.load(tmp_path / "junk.npz")
     z = dict(np.load(path))
     z["offsets"] = z["offsets"][:-1]
     np.savez(tmp_path / "cut.npz", **z)

@@ -337,7 +337,7 @@ def test_cube_pixels_land_on_the_cube_in_the_rendered_image(dataset) -> None:
     import torch
 
     from tether_training.dataset import CUBE_COLOURS
-    from tether_training.train import token_index
+    from tether_training.heads import token_index
 
     s = dataset[0]
     assert s.cube_uv.shape == (3, 2) and bool(s.cube_uv_mask.all()), "three cubes in view"
@@ -558,6 +558,52 @@ def test_state_noise_moves_the_input_but_not_where_the_targets_lead(dataset) -> 
     assert bool((absolute.actions == plain.actions).all())
     with pytest.raises(ValueError, match="rng"):
         collate(samples, stats, 40, prompts, state_noise=0.1)
+
+
+def test_progress_records_where_the_gripper_first_closed() -> None:
+    """`tether eval`: at the first poll where the gripper has closed a tenth of its range, the
+    tool's horizontal distance to the named cube and which cube was nearest; later closes do
+    not overwrite it. Real UR5e kinematics; cubes placed around the tool at home."""
+    from tether_schemas import EpisodeStatus
+    from tether_sim.embodiment import describe_scene
+    from tether_sim.gateway import build_scene
+    from tether_sim.ik import Kinematics
+    from tether_training.evaluate import Cell, EpisodeResult, Progress
+
+    scene = build_scene("ur5e")
+    kin = Kinematics(describe_scene(scene, width=64, height=64, camera_rate_hz=10,
+                                    control_rate_hz=500))
+    home = scene.home.copy()
+    tool = kin.fk(0, home)[0]
+    st = EpisodeStatus(instruction="pick up the green cube and place it in the grey bin")
+    # red right under the tool, green (the named one) 10 cm away
+    for name, dx in (("red_cube", 0.0), ("green_cube", 0.10), ("bin", 0.3)):
+        o = st.objects.add(name=name)
+        o.pose.translation.x, o.pose.translation.y = tool[0] + dx, tool[1]
+        o.pose.translation.z = 0.025
+        o.pose.rotation.w = 1.0
+    p = Progress(kin, st)
+    p.update(st, home)
+    assert p.first_close_nearest is None
+    g = kin.arms[0].gripper
+    closed = home.copy()
+    closed[g] -= 0.5 * (kin.upper[g] - kin.lower[g])
+    p.update(st, closed)
+    assert p.first_close_nearest == "red_cube"
+    assert p.first_close_named_m == pytest.approx(0.10, abs=1e-6)
+    moved = closed.copy()
+    moved[0] += 0.3
+    p.update(st, moved)                        # still closed, elsewhere: the first stays
+    assert p.first_close_nearest == "red_cube"
+    c = Cell("pick_cube", "original", [
+        EpisodeResult("pick_cube", "original", "x", 1, False, None, first_close_named_m=0.10,
+                      first_close_nearest="red_cube", target="green_cube"),
+        EpisodeResult("pick_cube", "original", "x", 2, True, 9.0, first_close_named_m=0.01,
+                      first_close_nearest="green_cube", target="green_cube"),
+        EpisodeResult("pick_cube", "original", "x", 3, False, None)])
+    s = c.summary()
+    assert (s["closed"], s["first_close_on_named"], s["first_close_nearest_named"]) == (2, 1, 1)
+    assert s["first_close_named_m_median"] == pytest.approx(0.055)
 
 
 def test_episode_trace_records_the_gripper_path_and_plots_it(tmp_path) -> None:

@@ -127,9 +127,16 @@ class EpisodeResult:
     # closest any gripper came to the named object, and how high that object got lifted
     min_target_distance_m: float | None = None
     target_lift_m: float | None = None
+    # where the gripper first closed (Progress): its horizontal distance to the named object
+    # and which cube was nearest, which tells a wrong-cube grasp from an imprecise one
+    first_close_named_m: float | None = None
+    first_close_nearest: str | None = None
+    target: str | None = None                     # the named object (the reset's instruction)
 
 
 LIFTED_M = 0.03      # a target raised this much off its start has been grasped
+CLOSED_FRACTION = 0.1  # a gripper this fraction of its range below its start has closed
+ON_TARGET_M = 0.03   # a first close this near (horizontally) the named object is "on" it
 
 
 def target_object(status):
@@ -140,7 +147,8 @@ def target_object(status):
 
 
 class Progress:
-    """Closest gripper-to-target distance and target lift over one episode."""
+    """Closest gripper-to-target distance, target lift, and where a gripper first closed
+    (horizontal distance to the target, nearest cube) over one episode."""
 
     def __init__(self, kin, instruction_status) -> None:
         self.kin = kin
@@ -149,6 +157,9 @@ class Progress:
         self.z0 = t.pose.translation.z if t is not None else None
         self.d_min: float | None = None
         self.lift = 0.0
+        self._g0: dict[int, float] = {}
+        self.first_close_named_m: float | None = None
+        self.first_close_nearest: str | None = None
 
     def update(self, status, q) -> None:
         obj = next((o for o in status.objects if o.name == self.name), None)
@@ -158,8 +169,27 @@ class Progress:
         self.lift = max(self.lift, float(p[2] - self.z0))
         if q is None or self.kin is None:
             return
-        d = min(float(np.linalg.norm(self.kin.fk(i, q)[0] - p)) for i in self.kin.arms)
+        tools = {i: self.kin.fk(i, q)[0] for i in self.kin.arms}
+        d = min(float(np.linalg.norm(t - p)) for t in tools.values())
         self.d_min = d if self.d_min is None else min(self.d_min, d)
+        if self.first_close_nearest is None:
+            self._first_close(status, q, tools, p)
+
+    def _first_close(self, status, q, tools, target) -> None:
+        """At the first poll where some gripper is CLOSED_FRACTION of its range below where
+        it started: that tool's horizontal distance to the target and the nearest cube."""
+        for i, arm in self.kin.arms.items():
+            g = float(q[arm.gripper])
+            g0 = self._g0.setdefault(i, g)
+            span = float(self.kin.upper[arm.gripper] - self.kin.lower[arm.gripper])
+            if g < g0 - CLOSED_FRACTION * span:
+                xy = tools[i][:2]
+                cubes = {o.name: np.hypot(o.pose.translation.x - xy[0],
+                                          o.pose.translation.y - xy[1])
+                         for o in status.objects if o.name.endswith("_cube")}
+                self.first_close_named_m = float(np.hypot(*(target[:2] - xy)))
+                self.first_close_nearest = min(cubes, key=cubes.get) if cubes else ""
+                return
 
 
 @dataclass
@@ -175,12 +205,22 @@ class Cell:
         times = sorted(r.time_to_success_s for r in self.results if r.success)
         dists = [r.min_target_distance_m for r in self.results
                  if r.min_target_distance_m is not None]
+        closes = [r for r in self.results if r.first_close_named_m is not None]
         return {"task": self.task, "wording": self.kind, "episodes": n, "successes": k,
                 "rate": k / n if n else 0.0, "ci95": [round(lo, 4), round(hi, 4)],
                 "time_to_success_s_median": times[len(times) // 2] if times else None,
                 "lifted": sum((r.target_lift_m or 0.0) >= LIFTED_M for r in self.results),
                 "min_target_distance_m_median":
-                    round(statistics.median(dists), 4) if dists else None}
+                    round(statistics.median(dists), 4) if dists else None,
+                # the first grasp: how many closed at all, how many on the named object
+                # (within ON_TARGET_M), and how many nearest to it of all the cubes
+                "closed": len(closes),
+                "first_close_on_named": sum(r.first_close_named_m <= ON_TARGET_M
+                                            for r in closes),
+                "first_close_nearest_named": sum(r.first_close_nearest == r.target
+                                                 for r in closes),
+                "first_close_named_m_median": round(statistics.median(
+                    r.first_close_named_m for r in closes), 4) if closes else None}
 
 
 def pick_wording(instruction: str, kind: str, rng: random.Random) -> str:
@@ -419,7 +459,11 @@ class EvalStack:
                           rtt_ms=link.rtt_ms if link is not None else None,
                           min_target_distance_m=None if progress.d_min is None
                           else round(progress.d_min, 4),
-                          target_lift_m=round(progress.lift, 4))
+                          target_lift_m=round(progress.lift, 4),
+                          first_close_named_m=None if progress.first_close_named_m is None
+                          else round(progress.first_close_named_m, 4),
+                          first_close_nearest=progress.first_close_nearest,
+                          target=progress.name)
         with watch.lock:
             if watch.last is not None:
                 r.chunks_received = int(watch.last.chunks_received)
@@ -492,7 +536,7 @@ def evaluate(cfg: EvalConfig) -> list[Cell]:
 
 def format_table(cells: list[Cell]) -> str:
     rows = [("task", "wording", "n", "success", "rate", "95% CI", "t_success (median)",
-             "lifted", "closest (median)")]
+             "lifted", "closest (median)", "1st close: on / nearest named / closed")]
     for c in cells:
         s = c.summary()
         t = s["time_to_success_s_median"]
@@ -500,6 +544,8 @@ def format_table(cells: list[Cell]) -> str:
         rows.append((s["task"], s["wording"], str(s["episodes"]), str(s["successes"]),
                      f"{s['rate']:.2f}", f"[{s['ci95'][0]:.2f}, {s['ci95'][1]:.2f}]",
                      "-" if t is None else f"{t:.1f} s", str(s["lifted"]),
-                     "-" if d is None else f"{100 * d:.1f} cm"))
+                     "-" if d is None else f"{100 * d:.1f} cm",
+                     f"{s['first_close_on_named']} / {s['first_close_nearest_named']} / "
+                     f"{s['closed']}"))
     w = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
     return "\n".join("  ".join(v.ljust(w[i]) for i, v in enumerate(r)) for r in rows)

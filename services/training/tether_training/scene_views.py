@@ -24,6 +24,7 @@ from __future__ import annotations
 import json
 import logging
 import time
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -112,7 +113,11 @@ class SceneViews:
         if not path.exists():
             raise SceneViewsError(f"{path}: no such scene-views file (make one with "
                                   f"`tether scene-views --out {path}`)")
-        with np.load(path, allow_pickle=False) as z:
+        try:
+            z = np.load(path, allow_pickle=False)
+        except (OSError, ValueError, zipfile.BadZipFile) as e:
+            raise SceneViewsError(f"{path}: not a scene-views file (not an .npz: {e})") from None
+        with z:
             try:
                 meta = json.loads(bytes(z["meta"]).decode())
                 data, off = z["jpeg"].tobytes(), z["offsets"]

@@ -6,16 +6,17 @@ draws per VLM forward; prompt-field dropout 0.15 (embodiment, speed, fps); colou
 instruction paraphrases from training parts only; AdamW, linear warm-up then cosine decay.
 
 One addition to the report's recipe, for a from-scratch VLM on a small dataset: auxiliary
-localisation losses (`aux_weight`, `aux_heads`), on samples before the first grasp. One head
-reads the mean language token and predicts where the named object rests (x, y and its
+localisation losses (`aux_weight`; the heads are in `heads.py`), on samples before the first
+grasp and on scene views. One head predicts where the named object rests (x, y and its
 quarter-turn yaw; `dataset.py`); one reads the first camera's visual tokens and predicts every
 cube's (x, y). Without them the tiny policy learned the motion but reached for the average cube
-position (median 10 cm off). With `aux_point`, two more point at tokens: per cube colour, a
+position (median 10 cm off). With `aux_point`, heads also point at tokens: per cube colour, a
 score on every first-camera visual token, trained (softmax over the tokens) to peak at the
-token that shows the cube; and the same for the named cube with a query from the mean language
-token, which is the look-up the action expert's cross-attention has to make. They learn fast,
-but a run with them did not succeed more in closed loop (docs/training.md), so they are
-opt-in. The heads are not part of the checkpoint.
+token that shows the cube; and the same for the named cube. With the images first (Qwen-VL's
+order) the named head reads the mean language token and points with a query from it; with
+`text_first` the visual tokens can read the instruction, and the named head reads an attention
+pool over them whose own scores are what points (docs/training.md). The heads are not part of
+the checkpoint.
 
 Everything random is drawn from generators seeded by `seed`, and the data order is a seeded
 permutation, so a run is reproducible on the same machine and thread count.
@@ -253,67 +254,18 @@ def compute_stats(ds, platforms: list[str]) -> dict:
     return out
 
 
-def target_norms(ds) -> dict[str, dict[str, tuple[np.ndarray, np.ndarray]]]:
-    """Per platform (offset, scale) of the auxiliary targets: "named" standardises x and y
-    over the episodes' named objects (the yaw features are already in [-1, 1]); "cubes"
-    standardises every cube coordinate over the episodes where that cube exists."""
+def target_norms(ds) -> dict:
+    """Per platform (offset, scale) of the auxiliary targets (`heads.localisation_norms`),
+    over the episodes that have object poses."""
+    from tether_training.heads import localisation_norms
+
     out = {}
     for p in ds.platforms:
         eps = [e for e in ds.episodes if e.platform == p and e.target is not None]
-        off, scale = np.zeros(4, np.float32), np.ones(4, np.float32)
-        c_off, c_scale = np.zeros(6, np.float32), np.ones(6, np.float32)
-        if eps:
-            t = np.array([e.target for e in eps])
-            off[:2], scale[:2] = t[:, :2].mean(0), np.maximum(t[:, :2].std(0), 0.01)
-            c, m = np.array([e.cubes for e in eps]), np.array([e.cubes_mask for e in eps])
-            for d in range(6):
-                if m[:, d].any():
-                    c_off[d] = c[m[:, d], d].mean()
-                    c_scale[d] = max(c[m[:, d], d].std(), 0.01)
-        out[p] = {"named": (off, scale), "cubes": (c_off, c_scale)}
+        out[p] = localisation_norms(np.array([e.target for e in eps]).reshape(-1, 4),
+                                    np.array([e.cubes for e in eps]).reshape(-1, 6),
+                                    np.array([e.cubes_mask for e in eps]).reshape(-1, 6))
     return out
-
-
-def aux_heads(width: int, tokens_per_view: int, platforms: list[str], seed: int,
-              point: bool = False, text_first: bool = False):
-    """"named": mean language token -> the named object's target (4 numbers), so the language
-    tokens must find the instruction's object in the images. "cubes_<platform>": the first
-    camera's visual tokens, flattened -> every cube's (x, y) (6 numbers): a direct, spatial
-    readout that gives the vision tower a localisation signal before the language side can
-    route one (one per platform, since the camera geometry differs). With `point`: also
-    "point_<platform>" (a score per cube colour on every first-camera visual token) and
-    "named_query"/"named_key" (language-query over visual-key scores); `point_losses`."""
-    import torch
-
-    with torch.random.fork_rng():
-        torch.manual_seed(seed)
-        heads = {"named": torch.nn.Sequential(torch.nn.Linear(width, 128), torch.nn.GELU(),
-                                              torch.nn.Linear(128, 4))}
-        for p in platforms:
-            heads[f"cubes_{p}"] = torch.nn.Linear(tokens_per_view * width, 6)
-        if point:   # after the others, so they draw the same initial weights either way
-            for p in platforms:
-                heads[f"point_{p}"] = torch.nn.Linear(width, 3)
-            if not text_first:   # text first: the pool's own scores point (point_losses)
-                heads["named_query"] = torch.nn.Linear(width, POINT_DIM)
-                heads["named_key"] = torch.nn.Linear(width, POINT_DIM)
-        if text_first:   # last, for the same reason
-            from tether_training.heads import VisualPool
-
-            heads["named_pool"] = VisualPool(width)
-        return torch.nn.ModuleDict(heads)
-
-
-POINT_DIM = 64
-
-
-def token_index(uv, side: int):
-    """Normalised image coordinates [..., 2] -> the merged visual token that covers them
-    (row-major over the side x side grid, as `patch_coords` orders them)."""
-    import torch
-
-    cell = torch.clamp((uv * side).long(), 0, side - 1)
-    return cell[..., 1] * side + cell[..., 0]
 
 
 def _is_identity(s) -> bool:
@@ -327,6 +279,7 @@ class Trainer:
         import torch
 
         from tether_training.dataset import DatasetConfig, EpisodeDataset
+        from tether_training.heads import Localisation, aux_heads
 
         self.cfg = cfg
         torch.set_num_threads(cfg.threads)
@@ -350,6 +303,8 @@ class Trainer:
                              self.ds.platforms, cfg.seed + 5, cfg.aux_point,
                              self.vlm.cfg.text_first) \
             if cfg.aux_weight else None
+        self.loc = Localisation(self.aux, self.target_norm, self.vlm.cfg.tokens_per_view,
+                                cfg.aux_point) if self.aux is not None else None
         params = [p for m in (self.vlm, self.expert, self.aux) if m is not None
                   for p in m.parameters()]
         for p in params:
@@ -427,61 +382,13 @@ class Trainer:
         return flow if aux is None else flow + self.cfg.aux_weight * aux
 
     def aux_loss(self, batch, feats):
-        """Named-object plus every-cube mean squared error of the normalised auxiliary
-        targets over the valid samples (aux_heads); None when the heads are off or no sample
-        of the batch has a target."""
-        import torch
-
-        ok = batch.target_valid
-        if self.aux is None or ok is None or not bool(ok.any()) or \
-                batch.platform not in self.target_norm:
+        """The localisation heads' loss of a batch (`heads.Localisation.loss`); None when the
+        heads are off or no sample of the batch has a target."""
+        if self.loc is None:
             self.aux_parts = {}
             return None
-        norms = self.target_norm[batch.platform]
-        pooled = self._named_input(feats)
-        off, scale = (torch.as_tensor(a) for a in norms["named"])
-        named = ((self.aux["named"](pooled) - (batch.target - off) / scale) ** 2).mean(1)
-        loss = named[ok].mean()
-        m = batch.cubes_mask[ok]
-        if bool(m.any()):
-            tpv = self.vlm.cfg.tokens_per_view
-            flat = feats.visual[ok, :tpv].flatten(1)        # the first camera's tokens
-            off, scale = (torch.as_tensor(a) for a in norms["cubes"])
-            err = (self.aux[f"cubes_{batch.platform}"](flat) - (batch.cubes[ok] - off) / scale) ** 2
-            loss = loss + err[m].mean()
-        parts = {"named": float(named[ok].mean().detach())}
-        point = self.point_losses(batch, feats, pooled)
-        for k, v in point.items():
-            loss = loss + v
-            parts[k] = float(v.detach())
-        self.aux_parts = parts
+        loss, self.aux_parts = self.loc.loss(batch, feats)
         return loss
-
-    def point_losses(self, batch, feats, pooled) -> dict:
-        """Cross-entropy over the first camera's visual tokens of the token showing each cube
-        ("point") and the named cube ("named_point"; query from the mean language token)."""
-        import torch.nn.functional as F
-
-        if not self.cfg.aux_point:
-            return {}
-        ok = batch.target_valid
-        tpv = self.vlm.cfg.tokens_per_view
-        side = int(round(math.sqrt(tpv)))
-        vis = feats.visual[:, :tpv]                                   # [B, T, D]
-        idx = token_index(batch.cube_uv, side)                         # [B, 3]
-        seen = batch.cube_uv_mask & ok[:, None]
-        out = {}
-        if bool(seen.any()):
-            scores = self.aux[f"point_{batch.platform}"](vis).transpose(1, 2)   # [B, 3, T]
-            out["point"] = F.cross_entropy(scores[seen], idx[seen])
-        # the recorded instruction's cube (the prompt may be a paraphrase: "scarlet block"),
-        # where the instruction names one and the first camera sees it
-        c = batch.named_cube.clamp(min=0)[:, None]
-        has = (batch.named_cube >= 0) & seen.gather(1, c).squeeze(1)
-        if bool(has.any()):
-            out["named_point"] = F.cross_entropy(self._named_scores(vis[has], pooled[has]),
-                                                 idx.gather(1, c).squeeze(1)[has])
-        return out
 
     def scene_loss(self):
         """The localisation losses on one batch of scene views (no expert: they have no
@@ -501,81 +408,20 @@ class Trainer:
         import torch
 
         from tether_training.forward import vlm_features
+        from tether_training.heads import LocalisationErrors
 
         if self.scenes is None or self.aux is None:
             return None
-        named, cubes, guess, point_named, point_any = [], [], [], [], []
+        errs = LocalisationErrors()
         self.vlm.eval()
         try:
             with torch.no_grad():
                 for _, sb in self.scenes.validation(16, max_rows,
                                                     lambda p: self.aug.prompt(p, train=False)):
-                    feats = vlm_features(self.vlm, sb.images, sb.prompts)
-                    norms = self.target_norm[sb.platform]
-                    off, scale = (torch.as_tensor(a) for a in norms["named"])
-                    xy = (self.aux["named"](self._named_input(feats)) * scale + off)[:, :2]
-                    named += (xy - sb.target[:, :2]).norm(dim=1).tolist()
-                    guess += (off[:2] - sb.target[:, :2]).norm(dim=1).tolist()
-                    tpv = self.vlm.cfg.tokens_per_view
-                    off, scale = (torch.as_tensor(a) for a in norms["cubes"])
-                    pred = self.aux[f"cubes_{sb.platform}"](feats.visual[:, :tpv].flatten(1))
-                    err = ((pred * scale + off) - sb.cubes).reshape(-1, 3, 2).norm(dim=2)
-                    cubes += err[sb.cubes_mask.reshape(-1, 3, 2)[..., 0]].tolist()
-                    if self.cfg.aux_point:
-                        hit, any_cube = self._named_point_hits(sb, feats)
-                        point_named += hit
-                        point_any += any_cube
+                    self.loc.errors(sb, vlm_features(self.vlm, sb.images, sb.prompts), errs)
         finally:
             self.vlm.train()
-        if not named:
-            return None
-
-        def cm(v):
-            return round(100 * float(np.median(v)), 2) if v else None
-
-        out = {"step": len(self.losses), "rows": len(named), "named_cm_median": cm(named),
-               "named_cm_mean": round(100 * float(np.mean(named)), 2),
-               "cubes_cm_median": cm(cubes), "mean_guess_cm": cm(guess)}
-        if point_named:
-            # Pointing from the instruction: the top token is the named cube's (binding), or
-            # at least some cube's (localisation without binding: 1/3 of those by chance).
-            out["named_point_acc"] = round(float(np.mean(point_named)), 3)
-            out["named_point_on_a_cube"] = round(float(np.mean(point_any)), 3)
-        return out
-
-    def _named_point_hits(self, sb, feats) -> tuple[list[bool], list[bool]]:
-        """Per row with the named cube in view: does the instruction's query score the named
-        cube's token highest, and does it score any cube's token highest."""
-        tpv = self.vlm.cfg.tokens_per_view
-        idx = token_index(sb.cube_uv, int(round(math.sqrt(tpv))))            # [B, 3]
-        c = sb.named_cube.clamp(min=0)[:, None]
-        has = (sb.named_cube >= 0) & sb.cube_uv_mask.gather(1, c).squeeze(1)
-        if not bool(has.any()):
-            return [], []
-        top = self._named_scores(feats.visual[has, :tpv],
-                                 self._named_input(feats)[has]).argmax(1)       # [n]
-        named = idx.gather(1, c).squeeze(1)[has]
-        on_cube = ((top[:, None] == idx[has]) & sb.cube_uv_mask[has]).any(1)
-        return (top == named).tolist(), on_cube.tolist()
-
-    def _named_scores(self, vis, pooled):
-        """Named-cube pointing logits over first-camera tokens vis [n, T, D]: with the images
-        first, a query from the mean language token (`pooled` [n, D]) against token keys;
-        with the text first, the named pool's own attention scores, so the pool that feeds
-        the "named" head is the one taught to look at the named cube."""
-        if "named_pool" in self.aux:
-            return self.aux["named_pool"].scores(vis)
-        q = self.aux["named_query"](pooled)                                    # [n, P]
-        k = self.aux["named_key"](vis)                                         # [n, T, P]
-        return (k @ q[:, :, None]).squeeze(2) / math.sqrt(POINT_DIM)
-
-    def _named_input(self, feats):
-        """What the "named" head reads [B, D]: with the images first, the mean language token
-        (the text follows the images, so it can see them); with the text first, an attention
-        pool over the visual tokens, which are the ones that can read the instruction."""
-        if "named_pool" in self.aux:
-            return self.aux["named_pool"](feats.visual)
-        return _pooled_language(feats)
+        return errs.summary(len(self.losses))
 
     def fixed_loss(self, batch, seed: int = 12345) -> float:
         """The loss of `batch` with fixed noise and times (comparable across steps)."""
@@ -637,12 +483,6 @@ class Trainer:
                 "scene_validation": self.scene_val_log,
                 "losses": self.losses,
                 "aux_losses": [None if math.isnan(a) else a for a in self.aux_losses]}
-
-
-def _pooled_language(feats):
-    """Mean of the valid language tokens [B, D]: what the images-first "named" head reads."""
-    valid = feats.language_valid.to(feats.language.dtype)
-    return (feats.language * valid[..., None]).sum(1) / valid.sum(1, keepdim=True)
 
 
 def _last_finite(xs: list[float]) -> float | None:
@@ -726,6 +566,8 @@ def _log_scene_validation(tr: Trainer) -> None:
     r = tr.scene_validation()
     if r is not None:
         tr.scene_val_log.append(r)
+        point = (f"; points at the named cube {r['named_point_acc']:.0%}, at some cube "
+                 f"{r['named_point_on_a_cube']:.0%}" if "named_point_acc" in r else "")
         log.info("step %d: held-out scene views (%d rows): named object %.1f cm, every cube "
-                 "%s cm (median; always the mean: %.1f cm)", r["step"], r["rows"],
-                 r["named_cm_median"], r["cubes_cm_median"], r["mean_guess_cm"])
+                 "%s cm (median; always the mean: %.1f cm)%s", r["step"], r["rows"],
+                 r["named_cm_median"], r["cubes_cm_median"], r["mean_guess_cm"], point)
