@@ -244,11 +244,13 @@ def _serve_one_request(ck: Path, recording: Path, log_dir: Path | None = None) -
         assert np.all(canonical[:, sl] == 0), canonical[:, sl]
 
 
-@pytest.mark.parametrize("preset,text_first", [("tiny", False), ("tiny-context", False),
-                                               ("tiny", True), ("tiny-context", True)])
-def test_batched_features_match_the_serving_encoder(preset, text_first) -> None:
+@pytest.mark.parametrize("preset,layout", [("tiny", "images"), ("tiny-context", "images"),
+                                           ("tiny", "text"), ("tiny-context", "text"),
+                                           ("tiny", "target"), ("tiny-context", "target")])
+def test_batched_features_match_the_serving_encoder(preset, layout) -> None:
     """The training forward (batched, right-padded, with gradients) builds exactly the sequence
-    that VlmEncoder.encode serves, history tokens included, in both layouts."""
+    that VlmEncoder.encode serves, history tokens included, in both layouts, and with the
+    target token after each row's last real language token."""
     import dataclasses
 
     import torch
@@ -258,7 +260,8 @@ def test_batched_features_match_the_serving_encoder(preset, text_first) -> None:
     from tether_vlm.prompt import Prompt
 
     torch.set_num_threads(2)
-    cfg = dataclasses.replace(policy_preset(preset).vlm, text_first=text_first)
+    cfg = dataclasses.replace(policy_preset(preset).vlm, text_first=layout != "images",
+                              target_token=layout == "target")
     enc = build_encoder(cfg, seed=1)
     rng = np.random.default_rng(0)
     s, c, k = cfg.image_size, cfg.context_chunks, cfg.context_steps
@@ -280,6 +283,64 @@ def test_batched_features_match_the_serving_encoder(preset, text_first) -> None:
         assert np.abs(o.visual_tokens - f.visual[i].numpy()).max() < 1e-4
         assert np.abs(o.language_tokens - f.language[i, :n].numpy()).max() < 1e-4
         assert np.all(f.language[i, n:].numpy() == 0)
+        if layout == "target":   # the last real token is the target token of the row's views
+            with torch.no_grad():
+                _, tok = enc.target(torch.from_numpy(o.visual_tokens)[None])
+            assert np.abs(o.language_tokens[-1] - tok[0].numpy()).max() < 1e-5
+            assert f.target.shape == (2, 4)
+
+
+def test_target_token_is_taught_by_localisation_read_by_the_expert_and_served(
+        recording, tmp_path) -> None:
+    """With `target_token` the named head and pool are the encoder's: the localisation loss
+    trains them, the expert's loss reaches only the token's embedding (the prediction is
+    detached), the checkpoint keeps them and both services serve it. A text-first checkpoint
+    without one gets a fresh one; an images-first one, or a preset without text first, is
+    refused."""
+    import torch
+    from tether_expert.checkpoint import load_checkpoint
+    from tether_expert.loss import flow_matching_loss, loss_mask
+    from tether_training.forward import expert_context, vlm_features
+    from tether_training.train import TrainError, Trainer
+
+    tr = Trainer(_small_cfg(recording, tmp_path / "tt", steps=2, text_first=True,
+                            target_token=True, aux_point=True))
+    target = tr.vlm.target
+    assert tr.aux["named"] is target.named and tr.aux["named_pool"] is target.pool
+    ids = [id(p) for g in tr.opt.param_groups for p in g["params"]]
+    assert len(ids) == len(set(ids)), "a shared head's parameters once in the optimiser"
+    batch = tr.make_batch([0, 1], train=False)
+    feats = vlm_features(tr.vlm, batch.images, batch.prompts)
+    mask = loss_mask(batch.token_mask, batch.step_valid)
+    flow_matching_loss(tr.expert, expert_context(batch, feats), batch.actions, mask,
+                       k_repeat=2).backward()
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in target.embed.parameters())
+    assert all(p.grad is None or not p.grad.any() for p in target.named.parameters()), \
+        "the expert's loss must not move the prediction"
+    tr.opt.zero_grad(set_to_none=True)
+    tr.aux_loss(batch, vlm_features(tr.vlm, batch.images, batch.prompts)).backward()
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in target.named.parameters())
+    for _ in range(2):
+        tr.step()
+    out = tr.save()
+    pol = load_checkpoint(out, expert=True, vlm=True)
+    assert pol.cfg.vlm.target_token and pol.vlm.target is not None
+    for k, v in tr.vlm.target.state_dict().items():
+        assert torch.equal(v, pol.vlm.target.state_dict()[k]), k
+    _serve_one_request(out, recording)
+    # a fresh token on a text-first checkpoint, refused on an images-first one or a preset
+    tf = Trainer(_small_cfg(recording, tmp_path / "tf", steps=1, text_first=True)).save()
+    added = Trainer(_small_cfg(recording, tmp_path / "tf2", init=str(tf), target_token=True))
+    assert added.vlm.target is not None and added.policy.cfg.vlm.target_token
+    assert added.aux["named"] is added.vlm.target.named
+    imf = Trainer(_small_cfg(recording, tmp_path / "if", steps=1)).save()
+    with pytest.raises(TrainError, match="images first"):
+        Trainer(_small_cfg(recording, tmp_path / "if2", init=str(imf), target_token=True))
+    with pytest.raises(TrainError, match="text-first"):
+        Trainer(_small_cfg(recording, tmp_path / "p", target_token=True))
+    with pytest.raises(TrainError, match="aux_weight"):
+        _small_cfg(recording, tmp_path / "q", text_first=True, target_token=True,
+                   aux_weight=0.0)
 
 
 def test_context_dataset_history_is_the_executed_past(recording, dataset) -> None:

@@ -42,6 +42,10 @@ def add_arguments(p) -> None:
     p.add_argument("--text-first", action="store_true",
                    help="the VLM reads the prompt before the images, so visual tokens can "
                         "read the instruction (a preset only; see docs/training.md)")
+    p.add_argument("--target-token", action="store_true",
+                   help="the VLM appends one language token saying where it locates the named "
+                        "object (needs --text-first, or --init from a text-first checkpoint, "
+                        "which gets a fresh one; see docs/training.md)")
     p.add_argument("--state-noise", type=float, default=0.0, metavar="STD",
                    help="Gaussian noise on the state input in training, in normalised units "
                         "(targets stay the demonstrated ones: teaches steering back; 0: off)")
@@ -73,7 +77,7 @@ def run(args) -> int:
                           aux_point=args.aux_point,
                           image_size=args.image_size, relative_joints=args.relative_joints,
                           state_input=not args.no_state_input, state_noise=args.state_noise,
-                          text_first=args.text_first,
+                          text_first=args.text_first, target_token=args.target_token,
                           scene_views=tuple(args.scene_views), scene_batch=args.scene_batch,
                           scene_val_every=args.scene_val_every, progress=not args.no_progress)
         tr = train(cfg)

@@ -30,6 +30,7 @@ class Features:
     visual_coords: torch.Tensor   # [B, N_vis, 2]
     language: torch.Tensor        # [B, L, D]
     language_valid: torch.Tensor  # [B, L] bool
+    target: torch.Tensor | None = None  # [B, 4] the target token's prediction (normalised)
 
 
 def _sequence(enc, n_images: int, prompt: Prompt) -> tuple[list[int], list[int], int]:
@@ -93,10 +94,19 @@ def vlm_features(enc, images: torch.Tensor | np.ndarray, prompts: list[Prompt],
     language = torch.gather(h, 1, order[..., None].expand(-1, -1, h.shape[-1]))
     valid = torch.arange(width, device=dev)[None] < n_lang[:, None]
     language = language * valid[..., None]
+    target = None
+    if enc.target is not None:
+        # after each row's last real language token, as `encode` appends it
+        target, tok = enc.target(visual)
+        language = torch.cat([language, torch.zeros_like(language[:, :1])], 1)
+        rows = torch.arange(b, device=dev)
+        language = language.index_put((rows, n_lang), tok)
+        valid = torch.cat([valid, torch.zeros_like(valid[:, :1])], 1).index_put(
+            (rows, n_lang), torch.ones(b, dtype=torch.bool, device=dev))
     coords = torch.as_tensor(np.tile(enc._coords, (n_cam, 1)), device=dev)
     cam = torch.arange(n_cam, device=dev).repeat_interleave(cfg.tokens_per_view)
     return Features(visual, cam[None].expand(b, -1), coords[None].expand(b, -1, -1), language,
-                    valid)
+                    valid, target)
 
 
 @dataclass

@@ -1,4 +1,6 @@
-"""The auxiliary localisation heads of training (`train.py` module doc); not in checkpoints.
+"""The auxiliary localisation heads of training (`train.py` module doc); not in checkpoints,
+except that with the target token (`tether_vlm.target`) "named" and "named_pool" are the
+encoder's own modules, trained here and served there.
 
 "named" predicts where the instruction's object rests from one pooled feature: the mean
 language token when the images come first (the text follows them, so it can see them), an
@@ -18,27 +20,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from tether_vlm.target import VisualPool, named_head
+
 POINT_DIM = 64
-
-
-class VisualPool(nn.Module):
-    """Attention pooling with one learned query: visual tokens [B, N, D] -> [B, D]. With the
-    text first, the tokens can read the instruction, so one fixed query can learn to pick
-    the named object's tokens."""
-
-    def __init__(self, width: int) -> None:
-        super().__init__()
-        self.query = nn.Parameter(torch.randn(width) * 0.02)
-        self.key = nn.Linear(width, width)
-        self.scale = 1.0 / math.sqrt(width)
-
-    def scores(self, tokens: torch.Tensor) -> torch.Tensor:
-        """Attention logits [B, N] (what pointing trains to peak at the named cube)."""
-        return self.key(tokens) @ self.query * self.scale
-
-    def forward(self, tokens: torch.Tensor) -> torch.Tensor:
-        w = torch.softmax(self.scores(tokens), dim=1)
-        return (w[..., None] * tokens).sum(1)
 
 
 def aux_heads(width: int, tokens_per_view: int, platforms: list[str], seed: int,
@@ -52,7 +36,7 @@ def aux_heads(width: int, tokens_per_view: int, platforms: list[str], seed: int,
     `text_first`: "named_pool", the pool that feeds "named" and whose scores point."""
     with torch.random.fork_rng():
         torch.manual_seed(seed)
-        heads = {"named": nn.Sequential(nn.Linear(width, 128), nn.GELU(), nn.Linear(128, 4))}
+        heads = {"named": named_head(width)}
         for p in platforms:
             heads[f"cubes_{p}"] = nn.Linear(tokens_per_view * width, 6)
         if point:   # after the others, so they draw the same initial weights either way

@@ -16,7 +16,8 @@ token that shows the cube; and the same for the named cube. With the images firs
 order) the named head reads the mean language token and points with a query from it; with
 `text_first` the visual tokens can read the instruction, and the named head reads an attention
 pool over them whose own scores are what points (docs/training.md). The heads are not part of
-the checkpoint.
+the checkpoint, except with `target_token`: then the pool and the named head are the VLM's own
+(`tether_vlm.target`), and the expert reads their prediction as one more language token.
 
 Everything random is drawn from generators seeded by `seed`, and the data order is a seeded
 permutation, so a run is reproducible on the same machine and thread count.
@@ -70,6 +71,7 @@ class TrainConfig:
     state_input: bool = True       # False: a preset's expert gets no proprioception
     state_noise: float = 0.0       # std of training noise on the state input (forward.collate)
     text_first: bool = False       # a preset's VLM reads the prompt before the images
+    target_token: bool = False     # the VLM appends where it locates the named object
     scene_views: tuple[str, ...] = ()  # scene_views.py files: localisation-only samples
     scene_batch: int = 8           # scene-view rows per step (0: validation only)
     scene_val: float = 0.1         # fraction of each file's scenes held out for validation
@@ -94,6 +96,9 @@ class TrainConfig:
                              f"{self.scene_val} in [0, 1) and scene_val_every >= 1")
         if self.scene_views and not self.aux_weight:
             raise TrainError("scene_views train the localisation heads: they need aux_weight > 0")
+        if self.target_token and not self.aux_weight:
+            raise TrainError("target_token's prediction is trained by the localisation loss: "
+                             "it needs aux_weight > 0")
         if not 0 <= self.state_noise < 1:
             raise TrainError(f"state_noise {self.state_noise}: a std in normalised units, "
                              f"in [0, 1) (0 = off)")
@@ -198,18 +203,23 @@ class Augmenter:
 
 
 def initial_policy(init: str, seed: int, image_size: int = 0, relative_joints: bool = False,
-                   state_input: bool = True, text_first: bool = False):
+                   state_input: bool = True, text_first: bool = False,
+                   target_token: bool = False):
     """A preset name builds an untrained policy from `seed` (at `image_size` when > 0, with
     relative joint targets if asked); a directory loads a checkpoint (whose image size and
-    target parameterisation its weights fix)."""
+    target parameterisation its weights fix). `target_token` on a text-first checkpoint without
+    one adds a fresh one (`with_target_token`)."""
     from tether_expert.checkpoint import POLICY_PRESETS, build_policy, load_checkpoint, policy_preset
 
     if init in POLICY_PRESETS:
         pc = policy_preset(init)
         if image_size:
             pc = replace(pc, vlm=replace(pc.vlm, image_size=image_size))
-        if text_first:
-            pc = replace(pc, vlm=replace(pc.vlm, text_first=True))
+        if text_first or target_token:
+            if target_token and not text_first:
+                raise TrainError("--target-token needs --text-first (the pool reads visual "
+                                 "tokens, which only then can read the instruction)")
+            pc = replace(pc, vlm=replace(pc.vlm, text_first=True, target_token=target_token))
         if relative_joints or not state_input:
             pc = replace(pc, expert=replace(pc.expert, relative_joints=relative_joints,
                                             state_input=state_input))
@@ -228,10 +238,30 @@ def initial_policy(init: str, seed: int, image_size: int = 0, relative_joints: b
     if text_first and not pol.cfg.vlm.text_first:
         raise TrainError(f"--text-first: checkpoint {init} was trained with the images first "
                          f"(its weights fix the layout); start from a preset")
+    if target_token and not pol.cfg.vlm.target_token:
+        if not pol.cfg.vlm.text_first:
+            raise TrainError(f"--target-token: checkpoint {init} was trained with the images "
+                             f"first, so no visual token can read the instruction; start from "
+                             f"a text-first checkpoint or a preset with --text-first")
+        with_target_token(pol, seed)
     if not state_input and pol.cfg.expert.state_input:
         raise TrainError(f"--no-state-input: checkpoint {init} reads the state (its weights "
                          f"fix that); start from a preset")
     return pol
+
+
+def with_target_token(pol, seed: int) -> None:
+    """Give a loaded text-first policy a freshly initialised target token (from `seed`)."""
+    import torch
+
+    from tether_vlm.target import TargetToken
+
+    vcfg = replace(pol.cfg.vlm, target_token=True)
+    with torch.random.fork_rng():
+        torch.manual_seed(seed + 11)
+        pol.vlm.target = TargetToken(vcfg.hidden)
+    pol.vlm.cfg = vcfg
+    pol.cfg = replace(pol.cfg, vlm=vcfg)
 
 
 def compute_stats(ds, platforms: list[str]) -> dict:
@@ -285,7 +315,7 @@ class Trainer:
         torch.set_num_threads(cfg.threads)
         seed_everything(cfg.seed)
         self.policy = initial_policy(cfg.init, cfg.seed, cfg.image_size, cfg.relative_joints,
-                                     cfg.state_input, cfg.text_first)
+                                     cfg.state_input, cfg.text_first, cfg.target_token)
         pc = self.policy.cfg
         self.ds = EpisodeDataset(list(cfg.episodes), DatasetConfig(
             chunk_len=pc.chunk_len, image_size=pc.vlm.image_size, stride=cfg.stride,
@@ -303,10 +333,14 @@ class Trainer:
                              self.ds.platforms, cfg.seed + 5, cfg.aux_point,
                              self.vlm.cfg.text_first) \
             if cfg.aux_weight else None
+        if self.aux is not None and self.vlm.target is not None:
+            # one pool and one named head: the encoder's, which the expert reads
+            self.aux["named"] = self.vlm.target.named
+            self.aux["named_pool"] = self.vlm.target.pool
         self.loc = Localisation(self.aux, self.target_norm, self.vlm.cfg.tokens_per_view,
                                 cfg.aux_point) if self.aux is not None else None
-        params = [p for m in (self.vlm, self.expert, self.aux) if m is not None
-                  for p in m.parameters()]
+        params = list({id(p): p for m in (self.vlm, self.expert, self.aux) if m is not None
+                       for p in m.parameters()}.values())   # the shared heads once
         for p in params:
             p.requires_grad_(True)
         decay = [p for p in params if p.ndim >= 2]

@@ -48,8 +48,15 @@ class VlmConfig:
     # The prompt before the images, so that visual tokens can read the instruction
     # (tether_vlm.sequence). False is Qwen-VL's chat order, and every checkpoint before it.
     text_first: bool = False
+    # One more language token: where the pooled visual tokens say the named object is
+    # (tether_vlm.target). Needs text_first, since only then can visual tokens read the
+    # instruction. False in every checkpoint before it.
+    target_token: bool = False
 
     def __post_init__(self) -> None:
+        if self.target_token and not self.text_first:
+            raise ConfigError("target_token needs text_first: with the images first, no visual "
+                              "token can read which object the instruction names")
         if self.image_size % (self.patch_size * self.spatial_merge):
             raise ConfigError(f"image_size {self.image_size} must be a multiple of "
                               f"patch_size*spatial_merge = {self.patch_size * self.spatial_merge}")

@@ -2,7 +2,8 @@
 
 Input: current views, the structured prompt, optional execution history (MODEL.md sections
 1, 4, 5). Output: last-layer hidden states split into visual tokens of the current views (with
-camera index and patch coordinates) and language tokens (prompt text + history tokens).
+camera index and patch coordinates) and language tokens (prompt text + history tokens, and with
+`target_token` one more: where the VLM locates the named object, `tether_vlm.target`).
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from tether_vlm.config import VlmConfig
 from tether_vlm.images import patch_coords, to_patches
 from tether_vlm.prompt import Prompt, prompt_text
 from tether_vlm.sequence import request_sequence
+from tether_vlm.target import TargetToken
 from tether_vlm.tokenizer import Tokenizer
 
 log = logging.getLogger("tether.vlm")
@@ -40,7 +42,7 @@ class VlmOutput:
     visual_tokens: np.ndarray        # float32 [N_vis, D]
     visual_camera_index: np.ndarray  # int32 [N_vis]
     visual_patch_coords: np.ndarray  # float32 [N_vis, 2]
-    language_tokens: np.ndarray      # float32 [N_lang, D]
+    language_tokens: np.ndarray      # float32 [N_lang, D] (the target token last, if any)
 
 
 def qwen_config(cfg: VlmConfig, tok: Tokenizer):
@@ -123,6 +125,7 @@ class VlmEncoder(nn.Module):
         self.backbone = Qwen3_5Model(qwen_config(cfg, self.tokenizer))
         linear_patch_embed(self.backbone.visual.patch_embed)
         self.history = HistoryTokens(cfg) if cfg.context_chunks > 0 else None
+        self.target = TargetToken(cfg.hidden) if cfg.target_token else None
         self._coords = patch_coords(cfg.image_size, cfg.patch_size, cfg.spatial_merge)
 
     # -- weights --------------------------------------------------------------------------
@@ -212,6 +215,8 @@ class VlmEncoder(nn.Module):
         cur = img_pos[len(hist_images) * n_tok:]          # current views only
         lang = h[~is_img]
         vis = h[cur]
+        if self.target is not None:
+            lang = torch.cat([lang, self.target(vis[None])[1]], 0)
         n_views = len(images)
         return VlmOutput(
             visual_tokens=vis.cpu().numpy(),
