@@ -139,6 +139,25 @@ def test_text_first_lets_visual_tokens_read_the_instruction():
         assert (seq.history_start < first_image) == text_first
 
 
+def test_target_token_is_one_more_language_token_and_needs_text_first():
+    """The target token comes last, after the same text tokens as without it, and follows the
+    named object: another instruction over the same views moves it. Images first, refused."""
+    import dataclasses
+
+    rng = np.random.default_rng(6)
+    imgs = views(rng, 2)
+    tf = dataclasses.replace(CFG, text_first=True)
+    plain = build_encoder(tf, seed=0).encode(imgs, PROMPT)
+    e = build_encoder(dataclasses.replace(tf, target_token=True), seed=0)
+    a = e.encode(imgs, PROMPT)
+    b = e.encode(imgs, Prompt(instruction="pick up the blue cube"))
+    assert a.language_tokens.shape[0] == plain.language_tokens.shape[0] + 1
+    assert np.allclose(a.language_tokens[:-1], plain.language_tokens, atol=1e-5)
+    assert np.abs(a.language_tokens[-1] - b.language_tokens[-1]).max() > 1e-5
+    with pytest.raises(ConfigError, match="needs text_first"):
+        dataclasses.replace(CFG, target_token=True)
+
+
 def test_any_image_size_is_resized(enc):
     rng = np.random.default_rng(3)
     out = enc.encode([rng.integers(0, 256, (120, 200, 3), dtype=np.uint8)], PROMPT)
