@@ -64,6 +64,13 @@ def named_input(heads: nn.ModuleDict, feats) -> torch.Tensor:
     return pooled_language(feats)
 
 
+def named_prediction(heads: nn.ModuleDict, feats, pooled: torch.Tensor) -> torch.Tensor:
+    """The "named" head's normalised target [B, 4]: the target token's own prediction when the
+    features carry one (the same modules, already run by the forward), else from `pooled`."""
+    target = getattr(feats, "target", None)
+    return target if target is not None else heads["named"](pooled)
+
+
 def named_scores(heads: nn.ModuleDict, vis: torch.Tensor, pooled: torch.Tensor) -> torch.Tensor:
     """Named-cube pointing logits [n, T] over first-camera tokens `vis` [n, T, D]. Text first:
     the named pool's own attention scores, so the pool that feeds "named" is the one taught
@@ -152,7 +159,8 @@ class Localisation:
         norms = self.norms[batch.platform]
         pooled = named_input(self.heads, feats)
         off, scale = (torch.as_tensor(a) for a in norms["named"])
-        named = ((self.heads["named"](pooled) - (batch.target - off) / scale) ** 2).mean(1)
+        named = ((named_prediction(self.heads, feats, pooled) -
+                  (batch.target - off) / scale) ** 2).mean(1)
         loss = named[ok].mean()
         m = batch.cubes_mask[ok]
         if bool(m.any()):
@@ -194,7 +202,7 @@ class Localisation:
         """Add the batch's per-row errors (every row is taken as valid: held-out scene views)."""
         off, scale = (torch.as_tensor(a) for a in self.norms[batch.platform]["named"])
         pooled = named_input(self.heads, feats)
-        xy = (self.heads["named"](pooled) * scale + off)[:, :2]
+        xy = (named_prediction(self.heads, feats, pooled) * scale + off)[:, :2]
         into.named += (xy - batch.target[:, :2]).norm(dim=1).tolist()
         into.guess += (off[:2] - batch.target[:, :2]).norm(dim=1).tolist()
         off, scale = (torch.as_tensor(a) for a in self.norms[batch.platform]["cubes"])
