@@ -44,13 +44,19 @@ def make_request(desc, rng, step: int = 0) -> InferenceRequest:
 
 
 @pytest.fixture(scope="module")
-def system(launch_module, tmp_path_factory):
-    from conftest import find_free_port
-
+def checkpoint(tmp_path_factory):
     ck = tmp_path_factory.mktemp("ck") / "tiny"
     subprocess.run([PYTHON, "-m", "tether_expert.checkpoint", "--init", "tiny", "--out", str(ck),
                     "--seed", "0"], check=True, cwd=REPO, capture_output=True,
                    env={"HF_HUB_OFFLINE": "1", "PATH": "/usr/bin:/bin"})
+    return ck
+
+
+@pytest.fixture(scope="module")
+def system(launch_module, checkpoint):
+    from conftest import find_free_port
+
+    ck = checkpoint
     # A chain as in deployment: client -> expert (front door) -> VLM encoder. Peers do not
     # forward for each other, so each hop is an explicit connect to a listener.
     vlm_ep = f"tcp/127.0.0.1:{find_free_port()}"
@@ -170,6 +176,46 @@ def test_bad_requests_get_errors_and_service_keeps_serving(system):
 
     assert from_tensor(infer(bus, make_request(desc, rng)).canonical).shape == (H, 80)
     assert expert.alive()
+
+
+def test_noise_scale_zero_serves_one_deterministic_chunk(system, launch_module, checkpoint):
+    """`--noise-scale 0` reaches the sampler of a served expert: the same request gets the
+    same chunk twice, where the default expert's fresh noise gives two different ones; a
+    negative scale exits 2 with the reason."""
+    from conftest import find_free_port
+
+    bus, vlm, _ = system
+    vlm_ep = next(a for i, a in enumerate(vlm.argv) if vlm.argv[i - 1] == "--listen")
+    ep = f"tcp/127.0.0.1:{find_free_port()}"
+    det = launch_module.python_module("expert-det", "tether_expert", "--model", "tiny-det",
+                                      "--checkpoint", str(checkpoint), "--vlm-model", "tiny",
+                                      "--noise-scale", "0", "--connect", vlm_ep,
+                                      "--listen", ep, env={"HF_HUB_OFFLINE": "1"})
+    assert det.wait_for_log("ready", 60), det.log_text()
+    bus_det = open_bus(ep)
+    try:
+        req = make_request(ur5e_description(), np.random.default_rng(4))
+
+        def chunk(b, model):
+            for _ in range(20):
+                try:
+                    return from_tensor(b.query("infer", req, ActionChunk, timeout_s=30,
+                                               model=model).canonical)
+                except RemoteError:
+                    raise
+                except Exception:  # routes settling
+                    time.sleep(0.2)
+            raise AssertionError(det.log_text())
+
+        np.testing.assert_array_equal(chunk(bus_det, "tiny-det"), chunk(bus_det, "tiny-det"))
+        assert not np.array_equal(chunk(bus, "tiny"), chunk(bus, "tiny"))
+    finally:
+        close_bus(bus_det)
+        det.stop(timeout_s=10)
+    r = subprocess.run([PYTHON, "-m", "tether_expert", "--checkpoint", str(checkpoint),
+                        "--noise-scale", "-1", "--listen", ep], cwd=REPO, capture_output=True,
+                       text=True, timeout=120, env={"HF_HUB_OFFLINE": "1", "PATH": "/usr/bin:/bin"})
+    assert r.returncode == 2 and "noise_scale" in r.stderr, r.stderr
 
 
 def test_vlm_down_gives_unavailable_and_sigterm_is_clean(system):

@@ -95,6 +95,28 @@ def test_naive_sample_shapes_and_masks(model, n_ee):
     assert not np.array_equal(a, sample(model, inp, NormStats.identity(), seed=1))
 
 
+def test_noise_scale_is_a_temperature(model):
+    """noise_scale multiplies the initial noise: 1 is the default sample, 0 is one
+    deterministic chunk whatever the seed, and between them the chunk lies between; a
+    negative or non-finite scale is refused."""
+    rng = np.random.default_rng(5)
+    mask = np.r_[np.ones(17, bool), np.zeros(63, bool)]
+    inp = make_inputs(rng, mask, 1)
+    ident = NormStats.identity()
+    np.testing.assert_array_equal(sample(model, inp, ident, seed=0),
+                                  sample(model, inp, ident, seed=0, noise_scale=1.0))
+    zero = [sample(model, inp, ident, seed=s, noise_scale=0.0) for s in (0, 1)]
+    np.testing.assert_array_equal(zero[0], zero[1])
+    np.testing.assert_array_equal(zero[0], sample(model, inp, ident,
+                                                  noise=np.zeros((H, 80))))
+    spread = {k: np.std([sample(model, inp, ident, seed=s, noise_scale=k)[:, mask]
+                         for s in range(6)], axis=0).mean() for k in (0.5, 1.0)}
+    assert 0 < spread[0.5] < spread[1.0], spread
+    for bad in (-0.1, float("nan"), float("inf")):
+        with pytest.raises(SamplingError, match="noise_scale"):
+            sample(model, inp, ident, seed=0, noise_scale=bad)
+
+
 def _run(model, inp, stats, prev_start, chunk_step, prefix, noise, **kw):
     rtc = RtcConfig(prefix=prefix, prefix_start_step=prev_start, delay_steps=D,
                     execution_horizon=S, **kw)

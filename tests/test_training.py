@@ -18,7 +18,7 @@ import pytest
 
 from tether_training.evaluate import wilson_interval
 from tether_training.paraphrase import (
-    Paraphraser, held_out_wordings, held_out_words, training_wordings,
+    Paraphraser, WordNoise, held_out_wordings, held_out_words, parse, training_wordings,
 )
 
 SMOOTHER = Path(os.environ.get("CARGO_TARGET_DIR", "/root/.cache/tether/cargo-target")) / \
@@ -48,6 +48,42 @@ def test_held_out_wordings_never_appear_in_training() -> None:
         assert drawn <= set(train) and len(drawn) > 0.8 * len(train)
     assert training_wordings("transfer the red cube to the green square") == \
         ["transfer the red cube to the green square"]
+
+
+def test_word_noise_edits_one_word_keeps_the_colour_and_never_writes_a_held_out_word() -> None:
+    held = held_out_words()
+    noise = WordNoise(seed=4, p=0.5)
+    ins = INSTRUCTIONS[1]
+    out = [noise(ins) for _ in range(4000)]
+    edited = [w for w in out if w != ins]
+    assert 0.45 < len(edited) / len(out) < 0.55
+    n = len(ins.split())
+    assert {len(w.split()) - n for w in edited} == {-1, 0, 1}, "insert, replace and drop"
+    for w in edited:
+        assert parse(w) is None or parse(w).colour == "green"
+        assert "green" in w.split(), f"{w!r} lost the colour word"
+        assert not _words(w) & held, f"{w!r} spells a held-out word"
+    made_up = [w for w in edited if len(w.split()) >= n]
+    assert len(set(made_up)) > 0.9 * len(made_up), "made-up words vary"
+    assert WordNoise(seed=4, p=0.0)(ins) == ins
+    a, b = WordNoise(seed=9, p=1.0), WordNoise(seed=9, p=1.0)
+    assert [a(ins) for _ in range(5)] == [b(ins) for _ in range(5)], "seeded"
+    with pytest.raises(ValueError, match="word noise"):
+        WordNoise(seed=0, p=1.5)
+    # training prompts get it after the paraphrase; validation prompts never do
+    from tether_training.dataset import PromptFields
+    from tether_training.train import Augmenter, TrainConfig, TrainError
+
+    pf = PromptFields("robot_ur5e", ins, 100, 30, "front")
+    on = Augmenter(TrainConfig(episodes=("x",), out="y", word_noise=1.0), seed=0)
+    off = Augmenter(TrainConfig(episodes=("x",), out="y"), seed=0)
+    asked = [on.prompt(pf).instruction for _ in range(50)]
+    plain = set(training_wordings(ins))
+    assert all(w not in plain for w in asked) and all(_words(w) & {"green", "lime", "emerald"} for w in asked)
+    assert all(off.prompt(pf).instruction in plain for _ in range(50))
+    assert on.prompt(pf, train=False).instruction == ins
+    with pytest.raises(TrainError, match="word_noise"):
+        TrainConfig(episodes=("x",), out="y", word_noise=1.5)
 
 
 def test_wilson_interval() -> None:
@@ -685,7 +721,8 @@ def test_episode_trace_records_the_gripper_path_and_plots_it(tmp_path) -> None:
         o.pose.translation.x, o.pose.translation.y, o.pose.translation.z = x, y, z
         o.pose.rotation.w = 1.0
         o.half_extents.x = o.half_extents.y = o.half_extents.z = 0.025
-    trace = EpisodeTrace(kin, st, rate_hz=1000.0)
+    trace = EpisodeTrace(kin, st, rate_hz=1000.0,
+                         asked="kindly lift the red brick and drop it in the box")
     home = scene.home.copy()
     moved = home.copy()
     moved[0] += 0.3                                  # shoulder pan
@@ -699,6 +736,7 @@ def test_episode_trace_records_the_gripper_path_and_plots_it(tmp_path) -> None:
     png = trace.write(tmp_path, "pick_cube-original-7", "a title")
     d = json.loads((tmp_path / "pick_cube-original-7-trace.json").read_text())
     assert len(d["t"]) == len(d["q"]) == 2 and d["t"][1] > d["t"][0]
+    assert d["instruction"] == st.instruction and d["asked"].startswith("kindly lift")
     np.testing.assert_allclose(d["tcp"]["0"][0], kin.fk(0, home)[0], atol=1e-4)
     np.testing.assert_allclose(d["tcp"]["0"][1], kin.fk(0, moved)[0], atol=1e-4)
     assert np.linalg.norm(np.subtract(d["tcp"]["0"][1], d["tcp"]["0"][0])) > 0.05
@@ -733,6 +771,8 @@ def test_scene_views_train_the_localisation_heads_and_are_checked(recording, tmp
     assert last["rows"] == 6, "2 held-out scenes x 3 cubes"
     assert 0 < last["named_cm_median"] < 100 and 0 < last["cubes_cm_median"] < 100
     assert 0 < last["mean_guess_cm"] < 50
+    # the same rows again in held-out wordings (what `tether eval --wordings held_out` asks)
+    assert last["rows_held_out"] == 6 and 0 < last["named_cm_median_held_out"] < 100
     assert (tmp_path / "sv" / "localisation.png").stat().st_size > 1000
     assert tr.summary()["scene_validation"] == tr.scene_val_log
     # the scene batch's gradient alone reaches the vision tower and the heads
@@ -754,6 +794,22 @@ def test_scene_views_train_the_localisation_heads_and_are_checked(recording, tmp
     assert {"point", "named_point"} <= set(tp.aux_parts)
     r = tp.scene_validation()
     assert 0 <= r["named_point_acc"] <= r["named_point_on_a_cube"] <= 1
+    assert 0 <= r["named_point_acc_held_out"] <= 1
+    from tether_training.paraphrase import held_out_words
+    from tether_training.train import held_out_prompt
+
+    def asked(seed):
+        return [p.instruction for _, b in
+                tp.scenes.validation(16, 6, held_out_prompt(tp.aug, seed)) for p in b.prompts]
+
+    held = held_out_words()
+    recorded = [p.instruction for _, b in tp.scenes.validation(
+        16, 6, lambda p: tp.aug.prompt(p, train=False)) for p in b.prompts]
+    assert all(set(w.lower().replace(",", " ").split()) & held for w in asked(0)), asked(0)
+    assert asked(0) == asked(0), "every validation asks the same wordings"
+    # the colour the recording named is the one the held-out wording names
+    from tether_training.paraphrase import parse
+    assert [parse(w).colour for w in asked(0)] == [parse(w).colour for w in recorded]
     # text first: the named head reads an attention pool over the visual tokens, and the
     # pool's own scores are what the named pointing loss trains (no language query)
     tf = Trainer(_small_cfg(recording, tmp_path / "svt", scene_views=(str(path),),

@@ -21,6 +21,8 @@ def add_arguments(p) -> None:
                    choices=["sync", "naive", "hard", "rtc_vjp", "rtc_identity"])
     p.add_argument("--model", default="tiny", help="policy model id (key placeholder)")
     p.add_argument("--log-dir", default="runs/eval-logs", help="per-process logs")
+    p.add_argument("--noise-scale", type=float, default=1.0, metavar="S",
+                   help="the action expert's initial flow noise x S (0: deterministic)")
     p.add_argument("--traces", action="store_true",
                    help="per episode, the gripper path and object heights as LOG_DIR/"
                         "<task>-<wording>-<seed>.png (and -trace.json)")
@@ -38,12 +40,14 @@ def run(args) -> int:
                          episodes=args.episodes, seed=args.seed, timeout_s=args.timeout,
                          kinds=tuple(k.strip() for k in args.wordings.split(",") if k.strip()),
                          link_profile=args.link, method=args.method, model_id=args.model,
-                         log_dir=Path(args.log_dir), traces=args.traces)
+                         log_dir=Path(args.log_dir), traces=args.traces,
+                         noise_scale=args.noise_scale)
         cells = evaluate(cfg)
     except (ValueError, FileNotFoundError, RuntimeError) as e:
         logging.getLogger("tether.training.eval").error("%s", e)
         return 1
     print(format_table(cells))
-    print(json.dumps({"checkpoint": args.checkpoint, "results": [c.summary() for c in cells],
+    print(json.dumps({"checkpoint": args.checkpoint, "noise_scale": args.noise_scale,
+                      "method": args.method, "results": [c.summary() for c in cells],
                       "episodes": [vars(r) for c in cells for r in c.results]}))
     return 0

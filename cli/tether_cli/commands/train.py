@@ -49,6 +49,10 @@ def add_arguments(p) -> None:
     p.add_argument("--state-noise", type=float, default=0.0, metavar="STD",
                    help="Gaussian noise on the state input in training, in normalised units "
                         "(targets stay the demonstrated ones: teaches steering back; 0: off)")
+    p.add_argument("--word-noise", type=float, default=0.0, metavar="P",
+                   help="probability of one made-up-word edit of a training instruction "
+                        "(insert, replace or drop a non-colour word; never a held-out word), "
+                        "so that unseen wordings do not move the binding (0: off)")
     p.add_argument("--scene-views", action="append", default=[], metavar="FILE",
                    help="rendered scene views (`tether scene-views`): every step also trains "
                         "the localisation heads on --scene-batch of them (repeatable)")
@@ -78,6 +82,7 @@ def run(args) -> int:
                           image_size=args.image_size, relative_joints=args.relative_joints,
                           state_input=not args.no_state_input, state_noise=args.state_noise,
                           text_first=args.text_first, target_token=args.target_token,
+                          word_noise=args.word_noise,
                           scene_views=tuple(args.scene_views), scene_batch=args.scene_batch,
                           scene_val_every=args.scene_val_every, progress=not args.no_progress)
         tr = train(cfg)
@@ -97,7 +102,9 @@ def run(args) -> int:
         print(f"held-out scene views: named object {val[0]['named_cm_median']} -> "
               f"{val[-1]['named_cm_median']} cm, every cube {val[0]['cubes_cm_median']} -> "
               f"{val[-1]['cubes_cm_median']} cm (median; always the mean: "
-              f"{val[-1]['mean_guess_cm']} cm)")
+              f"{val[-1]['mean_guess_cm']} cm)"
+              + (f"; in held-out wordings {val[-1]['named_cm_median_held_out']} cm"
+                 if "named_cm_median_held_out" in val[-1] else ""))
         s["scene_validation_last"] = val[-1]
     print(json.dumps({"out": args.out, **s}), file=sys.stdout)
     return 0

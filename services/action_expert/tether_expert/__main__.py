@@ -32,6 +32,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="decode chunks from joint slots or with IK from ee deltas")
     ap.add_argument("--steps", type=int, default=None,
                     help="Euler steps (default: the checkpoint's, 4 or 10 with context)")
+    ap.add_argument("--noise-scale", type=float, default=1.0, metavar="S",
+                    help="multiply the initial flow noise (a temperature; 0: deterministic, "
+                         "the flow's average chunk)")
     ap.add_argument("--hard-mask-jacobian", choices=["vjp", "identity"], default="vjp")
     ap.add_argument("--threads", type=int, default=2, help="torch CPU threads")
     ap.add_argument("--device", default="cpu")
@@ -57,7 +60,8 @@ def main(argv: list[str] | None = None) -> int:
         policy = load_checkpoint(args.checkpoint, device=args.device)
         cfg = ServiceConfig(model_id=args.model, vlm_model=args.vlm_model or args.model,
                             vlm_timeout_s=args.vlm_timeout, action_mode=args.action_mode,
-                            hard_mask_jacobian=args.hard_mask_jacobian, num_steps=args.steps)
+                            hard_mask_jacobian=args.hard_mask_jacobian, num_steps=args.steps,
+                            noise_scale=args.noise_scale)
     except (ConfigError, FileNotFoundError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

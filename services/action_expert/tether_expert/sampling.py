@@ -147,11 +147,16 @@ def build_context(inp: PolicyInputs, stats: NormStats, token_dim: int,
 
 def sample(model: ActionExpert, inp: PolicyInputs, stats: NormStats, *, num_steps: int = 4,
            chunk_step: int = 0, rtc: RtcConfig | None = None, noise: np.ndarray | None = None,
-           seed: int | None = None) -> np.ndarray:
+           seed: int | None = None, noise_scale: float = 1.0) -> np.ndarray:
     """One action chunk, canonical float32 [H, 80]; zeros at dims the mask leaves out.
 
-    `noise` ([H, 80], standard normal) or `seed` fixes the initial sample.
+    `noise` ([H, 80], standard normal) or `seed` fixes the initial sample. `noise_scale`
+    multiplies it (a sampling temperature): below 1 the chunk moves toward the flow's
+    average one, which trades the variety of the demonstrations for repeatable precision;
+    0 makes sampling deterministic.
     """
+    if not (math.isfinite(noise_scale) and noise_scale >= 0):
+        raise SamplingError(f"noise_scale {noise_scale}: must be finite and >= 0")
     cfg = model.cfg
     h = cfg.chunk_len
     dtype = next(model.parameters()).dtype
@@ -164,7 +169,7 @@ def sample(model: ActionExpert, inp: PolicyInputs, stats: NormStats, *, num_step
     else:
         noise_t = torch.as_tensor(np.asarray(noise), dtype=dtype).reshape(1, h, CANONICAL_DIM)
     tmask = ctx.token_mask[:, None]                                 # [1, 1, N_ee, 40]
-    a = pack(noise_t, blocks, cfg.token_dim) * tmask
+    a = pack(noise_t * noise_scale, blocks, cfg.token_dim) * tmask
 
     y = w_idx = None
     if rtc is not None:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import logging
+import math
 import threading
 import time
 from collections import OrderedDict
@@ -45,6 +46,7 @@ class ServiceConfig:
     hard_mask_jacobian: str = "vjp"    # RTC_METHOD_HARD_MASK guidance variant
     default_beta: float = 5.0
     num_steps: int | None = None       # None: the checkpoint's (4, or 10 with context)
+    noise_scale: float = 1.0           # initial flow noise x this (sampling.sample)
     codec_cache: int = 16
 
     def __post_init__(self) -> None:
@@ -52,6 +54,8 @@ class ServiceConfig:
             raise ValueError(f"action_mode {self.action_mode!r}: expected joint or ee")
         if self.hard_mask_jacobian not in ("vjp", "identity"):
             raise ValueError("hard_mask_jacobian must be vjp or identity")
+        if not (math.isfinite(self.noise_scale) and self.noise_scale >= 0):
+            raise ValueError(f"noise_scale {self.noise_scale}: must be finite and >= 0")
 
 
 class PolicyService:
@@ -322,7 +326,8 @@ class PolicyService:
         try:
             with self._lock:
                 chunk = sample(self.policy.expert, inp, stats, num_steps=self.num_steps,
-                               chunk_step=int(req.step), rtc=rtc)
+                               chunk_step=int(req.step), rtc=rtc,
+                               noise_scale=self.cfg.noise_scale)
         except SamplingError as e:
             raise ReplyError(E.ERROR_CODE_INVALID_ARGUMENT, str(e)) from None
         t4 = time.perf_counter()

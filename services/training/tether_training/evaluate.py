@@ -74,6 +74,7 @@ class EvalConfig:
     d_init: int = 3
     camera_rate_hz: float = 30.0    # the gateway's default
     traces: bool = False            # per episode <name>-trace.json and <name>.png in log_dir
+    noise_scale: float = 1.0        # the action expert's --noise-scale
 
     def __post_init__(self) -> None:
         for t in self.tasks:
@@ -85,6 +86,8 @@ class EvalConfig:
             raise ValueError("episodes >= 1 and timeout_s > 0 required")
         if self.method not in METHODS:
             raise ValueError(f"method {self.method!r}: expected one of {METHODS}")
+        if not (math.isfinite(self.noise_scale) and self.noise_scale >= 0):
+            raise ValueError(f"noise_scale {self.noise_scale}: must be finite and >= 0")
 
 
 @dataclass(frozen=True)
@@ -312,6 +315,7 @@ class EvalStack:
         self.stack.need(vlm, "ready", 120)
         exp = self._py("action_expert", "tether_expert", "--model", cfg.model_id,
                        "--checkpoint", ck, "--vlm-model", cfg.model_id, "--threads", "1",
+                       "--noise-scale", f"{cfg.noise_scale:g}",
                        "--connect", vlm_ep, "--listen", self.policy_ep)
         self.stack.need(exp, "ready", 120)
 
@@ -427,7 +431,7 @@ class EvalStack:
             if cfg.traces and tag != "warmup":
                 from tether_training.trace import EpisodeTrace
 
-                trace = EpisodeTrace(self.kin, st)   # its clock starts with the smoother's
+                trace = EpisodeTrace(self.kin, st, asked=wording)   # clock: the smoother's
             self._trace = trace
             sm_session = self._session(sm_ep)
             sm_bus = Bus(sm_session, name="eval-status", robot_id=rid)

@@ -135,3 +135,47 @@ class Paraphraser:
         if len(ws) == 1 or self._rng.random() < self.p_keep:
             return instruction
         return self._rng.choice(ws)
+
+
+class WordNoise:
+    """Seeded augmentation for wordings the policy has never read: with probability `p`, one
+    edit of the instruction's words other than its colour words. The edit inserts a made-up
+    word (3-8 random letters) at a random place, replaces a word with one, or drops a word.
+    A from-scratch language tower that has only read a few templates otherwise keys on the
+    whole template; an unfamiliar verb or filler word then moves the named cube's binding
+    (seen in closed loop, session 9). The made-up words never spell a held-out word, so the
+    evaluation's held-out wordings stay unseen."""
+
+    _COLOUR_WORDS = {w for ws in COLOURS_TRAIN.values() for w in ws} | \
+        {w for ws in COLOURS_HELD_OUT.values() for w in ws}
+
+    def __init__(self, seed: int, p: float) -> None:
+        if not 0.0 <= p <= 1.0:
+            raise ValueError(f"word noise p={p} outside [0, 1]")
+        self._rng = random.Random(seed)
+        self.p = p
+        self._banned = held_out_words()
+
+    def word(self) -> str:
+        while True:
+            w = "".join(self._rng.choice("abcdefghijklmnopqrstuvwxyz")
+                        for _ in range(self._rng.randint(3, 8)))
+            if w not in self._banned and w not in self._COLOUR_WORDS:
+                return w
+
+    def __call__(self, instruction: str) -> str:
+        if self.p == 0.0 or self._rng.random() >= self.p:
+            return instruction
+        words = instruction.split()
+        free = [i for i, w in enumerate(words)
+                if re.sub(r"[^a-z]", "", w.lower()) not in self._COLOUR_WORDS]
+        edit = self._rng.choice(("insert", "replace", "drop") if len(free) > 1 else ("insert",))
+        if edit == "insert":
+            words.insert(self._rng.randint(0, len(words)), self.word())
+        else:
+            i = self._rng.choice(free)
+            if edit == "replace":
+                words[i] = self.word()
+            else:
+                del words[i]
+        return " ".join(words)

@@ -321,6 +321,7 @@ def write_validation_plot(log_rows: list[dict], path: Path) -> None:
 
     fig, ax = plt.subplots(figsize=(6, 3.5), dpi=100)
     for key, label in (("named_cm_median", "named object (instruction head)"),
+                       ("named_cm_median_held_out", "named object, held-out wordings"),
                        ("cubes_cm_median", "every cube (visual head)")):
         pts = [(r["step"], r[key]) for r in log_rows if r.get(key) is not None]
         if pts:

@@ -32,9 +32,10 @@ def _xyz(pose) -> list[float]:
 class EpisodeTrace:
     """Thread-safe: `on_state` runs on the bus's callback thread, `on_status` on the poller."""
 
-    def __init__(self, kin, status, rate_hz: float = 20.0) -> None:
+    def __init__(self, kin, status, rate_hz: float = 20.0, asked: str | None = None) -> None:
         self.kin = kin
         self.instruction = status.instruction
+        self.asked = asked or status.instruction     # the wording the policy was given
         self.start = {o.name: {"pos": _xyz(o.pose), "half": [float(o.half_extents.x),
                                                               float(o.half_extents.y),
                                                               float(o.half_extents.z)]}
@@ -66,7 +67,8 @@ class EpisodeTrace:
                 tcp[str(i)] = [[round(float(v), 4) for v in self.kin.fk(i, np.array(q))[0]]
                                for _, q in states]
                 grip[str(i)] = [round(q[arm.gripper], 4) for _, q in states]
-        return {"instruction": self.instruction, "objects_start": self.start,
+        return {"instruction": self.instruction, "asked": self.asked,
+                "objects_start": self.start,
                 "t": [round(t, 3) for t, _ in states], "q": [q for _, q in states],
                 "tcp": tcp, "gripper": grip,
                 "objects_t": [round(t, 3) for t, _ in objects],

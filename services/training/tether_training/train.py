@@ -35,6 +35,8 @@ from pathlib import Path
 
 import numpy as np
 
+from tether_training.paraphrase import held_out_wordings
+
 log = logging.getLogger("tether.training")
 
 
@@ -59,6 +61,7 @@ class TrainConfig:
     prompt_dropout: float = 0.15   # each of embodiment, speed, fps
     jitter: float = 0.2            # brightness/contrast/saturation factor in [1-j, 1+j]
     paraphrase_keep: float = 0.25  # probability of keeping the recorded instruction
+    word_noise: float = 0.0        # probability of one made-up-word edit (paraphrase.WordNoise)
     stride: int = 3                # observation every `stride` policy steps
     checkpoint_every: int = 0      # 0: only at the end
     max_minutes: float = 0.0       # > 0: stop (and save) after this much wall time
@@ -99,6 +102,8 @@ class TrainConfig:
         if self.target_token and not self.aux_weight:
             raise TrainError("target_token's prediction is trained by the localisation loss: "
                              "it needs aux_weight > 0")
+        if not 0 <= self.word_noise <= 1:
+            raise TrainError(f"word_noise {self.word_noise}: a probability in [0, 1]")
         if not 0 <= self.state_noise < 1:
             raise TrainError(f"state_noise {self.state_noise}: a std in normalised units, "
                              f"in [0, 1) (0 = off)")
@@ -177,15 +182,28 @@ class BatchPlan:
         return self._queue.pop(0)
 
 
+def held_out_prompt(aug: "Augmenter", seed: int = 0):
+    """A validation prompt_fn: the row's instruction in a held-out wording, drawn from a fixed
+    seed (so every validation asks the same ones), or the recorded one when it has none."""
+    rng = random.Random(seed)
+
+    def fn(p):
+        ws = held_out_wordings(p.instruction)
+        return aug.prompt(replace(p, instruction=rng.choice(ws)) if ws else p, train=False)
+    return fn
+
+
 class Augmenter:
     """Per-sample prompt (paraphrase + field dropout) and image (colour jitter) augmentation."""
 
     def __init__(self, cfg: TrainConfig, seed: int) -> None:
-        from tether_training.paraphrase import Paraphraser
+        from tether_training.paraphrase import Paraphraser, WordNoise
 
         self.cfg = cfg
         self.rng = np.random.default_rng([seed, 1])
         self.para = Paraphraser(seed + 7, cfg.paraphrase_keep)
+        # Its own generator: a run without word noise draws the same paraphrases as before.
+        self.noise = WordNoise(seed + 13, cfg.word_noise)
 
     def prompt(self, p, train: bool = True):
         from tether_vlm.prompt import Prompt
@@ -194,7 +212,7 @@ class Augmenter:
             return Prompt(p.embodiment, p.instruction, p.speed, p.fps, p.camera_view_direction)
         drop = self.rng.random(3) < self.cfg.prompt_dropout
         return Prompt(embodiment="" if drop[0] else p.embodiment,
-                      instruction=self.para(p.instruction),
+                      instruction=self.noise(self.para(p.instruction)),
                       speed=0 if drop[1] else p.speed, fps=0 if drop[2] else p.fps,
                       camera_view_direction=p.camera_view_direction)
 
@@ -438,7 +456,9 @@ class Trainer:
 
     def scene_validation(self, max_rows: int = 240) -> dict | None:
         """Median error (cm) of both localisation heads on up to `max_rows` held-out scene-view
-        rows per file, and of always answering the mean position. None without scene views."""
+        rows per file, and of always answering the mean position; then the named head again
+        with each row's instruction in a held-out wording (`*_held_out` keys: what `tether
+        eval --wordings held_out` asks). None without scene views."""
         import torch
 
         from tether_training.forward import vlm_features
@@ -446,16 +466,29 @@ class Trainer:
 
         if self.scenes is None or self.aux is None:
             return None
-        errs = LocalisationErrors()
+        out = None
         self.vlm.eval()
         try:
             with torch.no_grad():
-                for _, sb in self.scenes.validation(16, max_rows,
-                                                    lambda p: self.aug.prompt(p, train=False)):
-                    self.loc.errors(sb, vlm_features(self.vlm, sb.images, sb.prompts), errs)
+                for key, prompt_fn in (("", lambda p: self.aug.prompt(p, train=False)),
+                                       ("_held_out", held_out_prompt(self.aug))):
+                    errs = LocalisationErrors()
+                    for _, sb in self.scenes.validation(16, max_rows, prompt_fn):
+                        # A file whose instructions have no held-out wording (ALOHA's) would
+                        # only repeat the first pass.
+                        if key and not held_out_wordings(sb.prompts[0].instruction):
+                            continue
+                        self.loc.errors(sb, vlm_features(self.vlm, sb.images, sb.prompts),
+                                        errs)
+                    r = errs.summary(len(self.losses))
+                    if not key:
+                        out = r
+                    elif out is not None and r is not None:
+                        out.update({f"{k}{key}": r[k] for k in
+                                    ("rows", "named_cm_median", "named_point_acc") if k in r})
         finally:
             self.vlm.train()
-        return errs.summary(len(self.losses))
+        return out
 
     def fixed_loss(self, batch, seed: int = 12345) -> float:
         """The loss of `batch` with fixed noise and times (comparable across steps)."""
@@ -605,3 +638,8 @@ def _log_scene_validation(tr: Trainer) -> None:
         log.info("step %d: held-out scene views (%d rows): named object %.1f cm, every cube "
                  "%s cm (median; always the mean: %.1f cm)%s", r["step"], r["rows"],
                  r["named_cm_median"], r["cubes_cm_median"], r["mean_guess_cm"], point)
+        if "named_cm_median_held_out" in r:
+            log.info("step %d: the same scenes (%d rows) in held-out wordings: named object "
+                     "%.1f cm%s", r["step"], r["rows_held_out"], r["named_cm_median_held_out"],
+                     f", points at it {r['named_point_acc_held_out']:.0%}"
+                     if "named_point_acc_held_out" in r else "")
