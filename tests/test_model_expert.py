@@ -290,3 +290,21 @@ def test_checkpoint_roundtrip_and_strict_config(tmp_path):
     with pytest.raises(ConfigError, match="did you mean 'hidden'"):
         load_checkpoint(tmp_path / "a")
     assert main(["--init", "tinny", "--out", str(tmp_path / "c")]) == 2
+    # The serving temperature: old configs lack it (1); a checkpoint may set it, the service
+    # uses it unless told otherwise, and a negative one is refused on load.
+    from dataclasses import replace
+
+    from tether_expert.service import PolicyService, ServiceConfig
+
+    assert loaded.cfg.noise_scale == 1.0
+    cold = replace(loaded, cfg=replace(loaded.cfg, noise_scale=0.0))
+    save_checkpoint(tmp_path / "d", cold)
+    cold = load_checkpoint(tmp_path / "d")
+    assert cold.cfg.noise_scale == 0.0
+    assert PolicyService(cold, ServiceConfig("tiny", "tiny")).noise_scale == 0.0
+    assert PolicyService(cold, ServiceConfig("tiny", "tiny", noise_scale=0.5)).noise_scale == 0.5
+    cfg = json.loads((tmp_path / "d" / "config.json").read_text())
+    cfg["noise_scale"] = -1
+    (tmp_path / "d" / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(ConfigError, match="noise_scale"):
+        load_checkpoint(tmp_path / "d")

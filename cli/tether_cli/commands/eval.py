@@ -21,8 +21,9 @@ def add_arguments(p) -> None:
                    choices=["sync", "naive", "hard", "rtc_vjp", "rtc_identity"])
     p.add_argument("--model", default="tiny", help="policy model id (key placeholder)")
     p.add_argument("--log-dir", default="runs/eval-logs", help="per-process logs")
-    p.add_argument("--noise-scale", type=float, default=1.0, metavar="S",
-                   help="the action expert's initial flow noise x S (0: deterministic)")
+    p.add_argument("--noise-scale", type=float, default=None, metavar="S",
+                   help="the action expert's initial flow noise x S (0: deterministic; "
+                        "default: the checkpoint's noise_scale)")
     p.add_argument("--traces", action="store_true",
                    help="per episode, the gripper path and object heights as LOG_DIR/"
                         "<task>-<wording>-<seed>.png (and -trace.json)")
@@ -47,7 +48,11 @@ def run(args) -> int:
         logging.getLogger("tether.training.eval").error("%s", e)
         return 1
     print(format_table(cells))
-    print(json.dumps({"checkpoint": args.checkpoint, "noise_scale": args.noise_scale,
+    noise = args.noise_scale
+    if noise is None:   # what the served expert used: the checkpoint's
+        noise = json.loads((Path(args.checkpoint) / "config.json").read_text()).get(
+            "noise_scale", 1.0)
+    print(json.dumps({"checkpoint": args.checkpoint, "noise_scale": noise,
                       "method": args.method, "results": [c.summary() for c in cells],
                       "episodes": [vars(r) for c in cells for r in c.results]}))
     return 0

@@ -32,9 +32,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="decode chunks from joint slots or with IK from ee deltas")
     ap.add_argument("--steps", type=int, default=None,
                     help="Euler steps (default: the checkpoint's, 4 or 10 with context)")
-    ap.add_argument("--noise-scale", type=float, default=1.0, metavar="S",
-                    help="multiply the initial flow noise (a temperature; 0: deterministic, "
-                         "the flow's average chunk)")
+    ap.add_argument("--noise-scale", type=float, default=None, metavar="S",
+                    help="multiply the initial flow noise (a temperature; 0: deterministic; "
+                         "default: the checkpoint's noise_scale, 1 unless its config sets it)")
     ap.add_argument("--hard-mask-jacobian", choices=["vjp", "identity"], default="vjp")
     ap.add_argument("--threads", type=int, default=2, help="torch CPU threads")
     ap.add_argument("--device", default="cpu")

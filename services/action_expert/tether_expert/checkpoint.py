@@ -38,6 +38,9 @@ class PolicyConfig:
     expert: ExpertConfig
     num_steps: int = 4            # Euler steps (10 for the context variant, MODEL.md 5)
     policy_rate_hz: float = 30.0  # rate the chunk's actions are meant for
+    # Serving's sampling temperature (sampling.sample's noise_scale) unless the action expert
+    # is given one: set where closed-loop evaluation measured a better one than 1.
+    noise_scale: float = 1.0
     embodiments: tuple[str, ...] = DEFAULT_EMBODIMENTS
     seed: int = 0
     format: str = FORMAT
@@ -49,6 +52,8 @@ class PolicyConfig:
             raise ConfigError(f"expert d_vlm {self.expert.d_vlm} != VLM hidden {self.vlm.hidden}")
         if self.num_steps < 1 or self.policy_rate_hz <= 0:
             raise ConfigError("num_steps >= 1 and policy_rate_hz > 0 required")
+        if not (0 <= self.noise_scale < float("inf")):
+            raise ConfigError(f"noise_scale {self.noise_scale}: must be finite and >= 0")
 
     @property
     def chunk_len(self) -> int:

@@ -46,7 +46,7 @@ class ServiceConfig:
     hard_mask_jacobian: str = "vjp"    # RTC_METHOD_HARD_MASK guidance variant
     default_beta: float = 5.0
     num_steps: int | None = None       # None: the checkpoint's (4, or 10 with context)
-    noise_scale: float = 1.0           # initial flow noise x this (sampling.sample)
+    noise_scale: float | None = None   # initial flow noise x this; None: the checkpoint's
     codec_cache: int = 16
 
     def __post_init__(self) -> None:
@@ -54,7 +54,8 @@ class ServiceConfig:
             raise ValueError(f"action_mode {self.action_mode!r}: expected joint or ee")
         if self.hard_mask_jacobian not in ("vjp", "identity"):
             raise ValueError("hard_mask_jacobian must be vjp or identity")
-        if not (math.isfinite(self.noise_scale) and self.noise_scale >= 0):
+        if self.noise_scale is not None and not (math.isfinite(self.noise_scale) and
+                                                 self.noise_scale >= 0):
             raise ValueError(f"noise_scale {self.noise_scale}: must be finite and >= 0")
 
 
@@ -88,8 +89,9 @@ class PolicyService:
                 break
             time.sleep(0.2)
         bus.liveliness_token("action_expert")
-        log.info("action_expert %s ready (H=%d, %d steps, VLM %s)", self.cfg.model_id,
-                 self.policy.cfg.chunk_len, self.num_steps, self.cfg.vlm_model)
+        log.info("action_expert %s ready (H=%d, %d steps, noise scale %g, VLM %s)",
+                 self.cfg.model_id, self.policy.cfg.chunk_len, self.num_steps,
+                 self.noise_scale, self.cfg.vlm_model)
 
     def warm_up(self, rounds: int = 2) -> float:
         """First sampling passes are several times slower (allocator, kernel selection); run
@@ -133,6 +135,11 @@ class PolicyService:
     @property
     def num_steps(self) -> int:
         return self.cfg.num_steps or self.policy.cfg.num_steps
+
+    @property
+    def noise_scale(self) -> float:
+        return self.policy.cfg.noise_scale if self.cfg.noise_scale is None \
+            else self.cfg.noise_scale
 
     # -- pieces ---------------------------------------------------------------------------
     def codec_for(self, desc):
@@ -327,7 +334,7 @@ class PolicyService:
             with self._lock:
                 chunk = sample(self.policy.expert, inp, stats, num_steps=self.num_steps,
                                chunk_step=int(req.step), rtc=rtc,
-                               noise_scale=self.cfg.noise_scale)
+                               noise_scale=self.noise_scale)
         except SamplingError as e:
             raise ReplyError(E.ERROR_CODE_INVALID_ARGUMENT, str(e)) from None
         t4 = time.perf_counter()

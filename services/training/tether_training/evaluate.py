@@ -74,7 +74,7 @@ class EvalConfig:
     d_init: int = 3
     camera_rate_hz: float = 30.0    # the gateway's default
     traces: bool = False            # per episode <name>-trace.json and <name>.png in log_dir
-    noise_scale: float = 1.0        # the action expert's --noise-scale
+    noise_scale: float | None = None  # the action expert's --noise-scale (None: checkpoint's)
 
     def __post_init__(self) -> None:
         for t in self.tasks:
@@ -86,7 +86,8 @@ class EvalConfig:
             raise ValueError("episodes >= 1 and timeout_s > 0 required")
         if self.method not in METHODS:
             raise ValueError(f"method {self.method!r}: expected one of {METHODS}")
-        if not (math.isfinite(self.noise_scale) and self.noise_scale >= 0):
+        if self.noise_scale is not None and not (math.isfinite(self.noise_scale) and
+                                                 self.noise_scale >= 0):
             raise ValueError(f"noise_scale {self.noise_scale}: must be finite and >= 0")
 
 
@@ -315,7 +316,8 @@ class EvalStack:
         self.stack.need(vlm, "ready", 120)
         exp = self._py("action_expert", "tether_expert", "--model", cfg.model_id,
                        "--checkpoint", ck, "--vlm-model", cfg.model_id, "--threads", "1",
-                       "--noise-scale", f"{cfg.noise_scale:g}",
+                       *(["--noise-scale", f"{cfg.noise_scale:g}"]
+                         if cfg.noise_scale is not None else []),
                        "--connect", vlm_ep, "--listen", self.policy_ep)
         self.stack.need(exp, "ready", 120)
 
