@@ -808,8 +808,12 @@ def test_scene_views_train_the_localisation_heads_and_are_checked(recording, tmp
     assert all(set(w.lower().replace(",", " ").split()) & held for w in asked(0)), asked(0)
     assert asked(0) == asked(0), "every validation asks the same wordings"
     # the colour the recording named is the one the held-out wording names
-    from tether_training.paraphrase import parse
-    assert [parse(w).colour for w in asked(0)] == [parse(w).colour for w in recorded]
+    from tether_training.paraphrase import COLOURS_TRAIN
+
+    def colour(w):
+        return next(c for c, ws in COLOURS_TRAIN.items() if _words(w) & set(ws))
+    assert [colour(w) for w in asked(0)] == [colour(w) for w in recorded]
+    assert tp.scenes.has_held_out_wordings(0)
     # text first: the named head reads an attention pool over the visual tokens, and the
     # pool's own scores are what the named pointing loss trains (no language query)
     tf = Trainer(_small_cfg(recording, tmp_path / "svt", scene_views=(str(path),),

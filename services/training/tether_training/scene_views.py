@@ -304,6 +304,14 @@ class SceneViewSource:
             rows.append(q.pop())
         return self.make(f, rows, prompt_fn, image_fn)
 
+    def has_held_out_wordings(self, f: int) -> bool:
+        """Whether file f's instructions parse into held-out wordings (UR5e's pick task does,
+        ALOHA's transfer task does not)."""
+        from tether_training.paraphrase import held_out_wordings
+
+        v = self.views[f]
+        return any(held_out_wordings(v.rows[r][1]) for r in list(self.val_rows[f])[:16])
+
     def validation(self, n: int, max_rows: int, prompt_fn):
         """(file index, AuxBatch) over up to `max_rows` validation rows of each file."""
         for f, rows in enumerate(self.val_rows):

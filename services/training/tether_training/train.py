@@ -473,10 +473,10 @@ class Trainer:
                 for key, prompt_fn in (("", lambda p: self.aug.prompt(p, train=False)),
                                        ("_held_out", held_out_prompt(self.aug))):
                     errs = LocalisationErrors()
-                    for _, sb in self.scenes.validation(16, max_rows, prompt_fn):
+                    for f, sb in self.scenes.validation(16, max_rows, prompt_fn):
                         # A file whose instructions have no held-out wording (ALOHA's) would
                         # only repeat the first pass.
-                        if key and not held_out_wordings(sb.prompts[0].instruction):
+                        if key and not self.scenes.has_held_out_wordings(f):
                             continue
                         self.loc.errors(sb, vlm_features(self.vlm, sb.images, sb.prompts),
                                         errs)
