@@ -1,91 +1,28 @@
 """Training pipeline on a short real recording (MuJoCo UR5e gateway + Rust smoother + scripted
 sinusoid source + MCAP recorder as loopback processes, via `tether_training.demos`): dataset
 shapes and masks, a few training steps lower the loss on a fixed batch, the checkpoint loads
-and is served by the real policy processes, training is reproducible from the seed; the
-paraphrase split never leaks held-out wordings into training; Wilson interval math.
+and is served by the real policy processes, training is reproducible from the seed; Wilson
+interval math. The paraphrase tests are in test_paraphrase.py.
 """
 
 from __future__ import annotations
 
 import json
 import os
-import re
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from test_paraphrase import INSTRUCTIONS, _words
 from tether_training.evaluate import wilson_interval
-from tether_training.paraphrase import (
-    Paraphraser, WordNoise, held_out_wordings, held_out_words, parse, training_wordings,
-)
 
 SMOOTHER = Path(os.environ.get("CARGO_TARGET_DIR", "/root/.cache/tether/cargo-target")) / \
     "release" / "tether-smoother"
-INSTRUCTIONS = [f"pick up the {c} cube and place it in the grey bin" for c in ("red", "green", "blue")]
 
 
-# -- paraphrases and statistics (no processes) ----------------------------------------------
-def _words(text: str) -> set[str]:
-    return set(re.findall(r"[a-z]+", text.lower()))
-
-
-def test_held_out_wordings_never_appear_in_training() -> None:
-    held = held_out_words()
-    assert {"lift", "get", "brick", "box", "kindly"} <= held
-    assert not held & {"scarlet", "emerald", "azure"}   # colour words are all trained
-    for ins in INSTRUCTIONS:
-        train, test = training_wordings(ins), held_out_wordings(ins)
-        assert len(train) > 50 and len(test) > 50
-        assert not set(train) & set(test)
-        for w in train:
-            assert not _words(w) & held, f"training wording {w!r} uses held-out words"
-        for w in test:
-            assert _words(w) & held, f"held-out wording {w!r} has no held-out word"
-        para = Paraphraser(seed=3)
-        drawn = {para(ins) for _ in range(3000)}
-        assert drawn <= set(train) and len(drawn) > 0.8 * len(train)
-    assert training_wordings("transfer the red cube to the green square") == \
-        ["transfer the red cube to the green square"]
-
-
-def test_word_noise_edits_one_word_keeps_the_colour_and_never_writes_a_held_out_word() -> None:
-    held = held_out_words()
-    noise = WordNoise(seed=4, p=0.5)
-    ins = INSTRUCTIONS[1]
-    out = [noise(ins) for _ in range(4000)]
-    edited = [w for w in out if w != ins]
-    assert 0.45 < len(edited) / len(out) < 0.55
-    n = len(ins.split())
-    assert {len(w.split()) - n for w in edited} == {-1, 0, 1}, "insert, replace and drop"
-    for w in edited:
-        assert parse(w) is None or parse(w).colour == "green"
-        assert "green" in w.split(), f"{w!r} lost the colour word"
-        assert not _words(w) & held, f"{w!r} spells a held-out word"
-    made_up = [w for w in edited if len(w.split()) >= n]
-    assert len(set(made_up)) > 0.9 * len(made_up), "made-up words vary"
-    assert WordNoise(seed=4, p=0.0)(ins) == ins
-    a, b = WordNoise(seed=9, p=1.0), WordNoise(seed=9, p=1.0)
-    assert [a(ins) for _ in range(5)] == [b(ins) for _ in range(5)], "seeded"
-    with pytest.raises(ValueError, match="word noise"):
-        WordNoise(seed=0, p=1.5)
-    # training prompts get it after the paraphrase; validation prompts never do
-    from tether_training.dataset import PromptFields
-    from tether_training.train import Augmenter, TrainConfig, TrainError
-
-    pf = PromptFields("robot_ur5e", ins, 100, 30, "front")
-    on = Augmenter(TrainConfig(episodes=("x",), out="y", word_noise=1.0), seed=0)
-    off = Augmenter(TrainConfig(episodes=("x",), out="y"), seed=0)
-    asked = [on.prompt(pf).instruction for _ in range(50)]
-    plain = set(training_wordings(ins))
-    assert all(w not in plain for w in asked) and all(_words(w) & {"green", "lime", "emerald"} for w in asked)
-    assert all(off.prompt(pf).instruction in plain for _ in range(50))
-    assert on.prompt(pf, train=False).instruction == ins
-    with pytest.raises(TrainError, match="word_noise"):
-        TrainConfig(episodes=("x",), out="y", word_noise=1.5)
-
-
+# -- statistics (no processes) -------------------------------------------------------------
 def test_wilson_interval() -> None:
     # Reference values (z = 1.96), worked by hand from (p + z^2/2n +- z sqrt(p(1-p)/n + z^2/4n^2))
     # / (1 + z^2/n).

@@ -50,8 +50,9 @@ def run(args) -> int:
     print(format_table(cells))
     noise = args.noise_scale
     if noise is None:   # what the served expert used: the checkpoint's
-        noise = json.loads((Path(args.checkpoint) / "config.json").read_text()).get(
-            "noise_scale", 1.0)
+        from tether_expert.checkpoint import load_config
+
+        noise = load_config(Path(args.checkpoint)).noise_scale
     print(json.dumps({"checkpoint": args.checkpoint, "noise_scale": noise,
                       "method": args.method, "results": [c.summary() for c in cells],
                       "episodes": [vars(r) for c in cells for r in c.results]}))

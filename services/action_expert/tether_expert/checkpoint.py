@@ -22,6 +22,7 @@ from safetensors.torch import load_file, save_file
 
 from tether_expert.model import ActionExpert, ExpertConfig, expert_preset
 from tether_expert.normalize import NormStats, load_stats, save_stats
+from tether_expert.sampling import valid_noise_scale
 from tether_vlm.config import VlmConfig, vlm_preset
 from tether_vlm.configs import ConfigError, from_dict, preset, to_dict
 
@@ -52,7 +53,7 @@ class PolicyConfig:
             raise ConfigError(f"expert d_vlm {self.expert.d_vlm} != VLM hidden {self.vlm.hidden}")
         if self.num_steps < 1 or self.policy_rate_hz <= 0:
             raise ConfigError("num_steps >= 1 and policy_rate_hz > 0 required")
-        if not (0 <= self.noise_scale < float("inf")):
+        if not valid_noise_scale(self.noise_scale):
             raise ConfigError(f"noise_scale {self.noise_scale}: must be finite and >= 0")
 
     @property

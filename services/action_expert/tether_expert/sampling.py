@@ -145,6 +145,11 @@ def build_context(inp: PolicyInputs, stats: NormStats, token_dim: int,
     return ctx, blocks, offset
 
 
+def valid_noise_scale(scale: float) -> bool:
+    """A sampling temperature `sample` accepts: finite and >= 0."""
+    return math.isfinite(scale) and scale >= 0
+
+
 def sample(model: ActionExpert, inp: PolicyInputs, stats: NormStats, *, num_steps: int = 4,
            chunk_step: int = 0, rtc: RtcConfig | None = None, noise: np.ndarray | None = None,
            seed: int | None = None, noise_scale: float = 1.0) -> np.ndarray:
@@ -155,7 +160,7 @@ def sample(model: ActionExpert, inp: PolicyInputs, stats: NormStats, *, num_step
     average one, which trades the variety of the demonstrations for repeatable precision;
     0 makes sampling deterministic.
     """
-    if not (math.isfinite(noise_scale) and noise_scale >= 0):
+    if not valid_noise_scale(noise_scale):
         raise SamplingError(f"noise_scale {noise_scale}: must be finite and >= 0")
     cfg = model.cfg
     h = cfg.chunk_len

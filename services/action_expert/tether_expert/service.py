@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import hashlib
 import logging
-import math
 import threading
 import time
 from collections import OrderedDict
@@ -28,7 +27,9 @@ from tether_schemas.v1.policy_pb2 import (
 from tether_expert.checkpoint import Policy
 from tether_expert.model.packing import CANONICAL_DIM
 from tether_expert.normalize import NormStats
-from tether_expert.sampling import PolicyInputs, RtcConfig, SamplingError, sample
+from tether_expert.sampling import (
+    PolicyInputs, RtcConfig, SamplingError, sample, valid_noise_scale,
+)
 from tether_vlm.images import ImageDecodeError, decode_image, resize_rgb, rgb8_message
 
 log = logging.getLogger("tether.expert")
@@ -54,8 +55,7 @@ class ServiceConfig:
             raise ValueError(f"action_mode {self.action_mode!r}: expected joint or ee")
         if self.hard_mask_jacobian not in ("vjp", "identity"):
             raise ValueError("hard_mask_jacobian must be vjp or identity")
-        if self.noise_scale is not None and not (math.isfinite(self.noise_scale) and
-                                                 self.noise_scale >= 0):
+        if self.noise_scale is not None and not valid_noise_scale(self.noise_scale):
             raise ValueError(f"noise_scale {self.noise_scale}: must be finite and >= 0")
 
 

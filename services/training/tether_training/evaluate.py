@@ -86,9 +86,11 @@ class EvalConfig:
             raise ValueError("episodes >= 1 and timeout_s > 0 required")
         if self.method not in METHODS:
             raise ValueError(f"method {self.method!r}: expected one of {METHODS}")
-        if self.noise_scale is not None and not (math.isfinite(self.noise_scale) and
-                                                 self.noise_scale >= 0):
-            raise ValueError(f"noise_scale {self.noise_scale}: must be finite and >= 0")
+        if self.noise_scale is not None:
+            from tether_expert.sampling import valid_noise_scale
+
+            if not valid_noise_scale(self.noise_scale):
+                raise ValueError(f"noise_scale {self.noise_scale}: must be finite and >= 0")
 
 
 @dataclass(frozen=True)

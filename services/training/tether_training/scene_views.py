@@ -312,9 +312,12 @@ class SceneViewSource:
         v = self.views[f]
         return any(held_out_wordings(v.rows[r][1]) for r in list(self.val_rows[f])[:16])
 
-    def validation(self, n: int, max_rows: int, prompt_fn):
-        """(file index, AuxBatch) over up to `max_rows` validation rows of each file."""
+    def validation(self, n: int, max_rows: int, prompt_fn, files=None):
+        """(file index, AuxBatch) over up to `max_rows` validation rows of each file (of
+        `files` only, when given)."""
         for f, rows in enumerate(self.val_rows):
+            if files is not None and f not in files:
+                continue
             rows = list(rows)[:max_rows]
             for i in range(0, len(rows), n):
                 yield f, self.make(f, rows[i:i + n], prompt_fn)

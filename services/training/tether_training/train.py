@@ -466,28 +466,26 @@ class Trainer:
 
         if self.scenes is None or self.aux is None:
             return None
-        out = None
+
+        def errors(prompt_fn, files=None) -> dict | None:
+            errs = LocalisationErrors()
+            for _, sb in self.scenes.validation(16, max_rows, prompt_fn, files):
+                self.loc.errors(sb, vlm_features(self.vlm, sb.images, sb.prompts), errs)
+            return errs.summary(len(self.losses))
+
         self.vlm.eval()
         try:
             with torch.no_grad():
-                for key, prompt_fn in (("", lambda p: self.aug.prompt(p, train=False)),
-                                       ("_held_out", held_out_prompt(self.aug))):
-                    errs = LocalisationErrors()
-                    for f, sb in self.scenes.validation(16, max_rows, prompt_fn):
-                        # A file whose instructions have no held-out wording (ALOHA's) would
-                        # only repeat the first pass.
-                        if key and not self.scenes.has_held_out_wordings(f):
-                            continue
-                        self.loc.errors(sb, vlm_features(self.vlm, sb.images, sb.prompts),
-                                        errs)
-                    r = errs.summary(len(self.losses))
-                    if not key:
-                        out = r
-                    elif out is not None and r is not None:
-                        out.update({f"{k}{key}": r[k] for k in
-                                    ("rows", "named_cm_median", "named_point_acc") if k in r})
+                out = errors(lambda p: self.aug.prompt(p, train=False))
+                # Files without held-out wordings (ALOHA's) would only repeat the first pass.
+                files = [f for f in range(len(self.scenes.views))
+                         if self.scenes.has_held_out_wordings(f)]
+                held = errors(held_out_prompt(self.aug), files) if out and files else None
         finally:
             self.vlm.train()
+        if held is not None:
+            out.update({f"{k}_held_out": held[k] for k in
+                        ("rows", "named_cm_median", "named_point_acc") if k in held})
         return out
 
     def fixed_loss(self, batch, seed: int = 12345) -> float:
