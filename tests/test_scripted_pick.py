@@ -28,7 +28,7 @@ def _json_lines(text: str) -> list[dict]:
 
 
 def run_demo(launch, embodiment: str, task: str, seed: int, episodes: int = 1,
-             timeout_s: float = EPISODE_TIMEOUT_S) -> dict:
+             timeout_s: float = EPISODE_TIMEOUT_S, extra: tuple[str, ...] = ()) -> dict:
     sim_ep, sm_ep = loopback_endpoint(), loopback_endpoint(find_free_port())
     sim = launch.python_module(
         "sim", "tether_sim", "--robot-id", ROBOT, "--embodiment", embodiment, "--task", task,
@@ -48,7 +48,7 @@ def run_demo(launch, embodiment: str, task: str, seed: int, episodes: int = 1,
         source = launch.python_module(
             "demo", "tether_sim.scripted", "--robot-id", ROBOT, "--pattern", "pick",
             "--episodes", str(episodes), "--seed", str(seed), "--horizon", "32",
-            "--connect", sim_ep, "--connect", sm_ep)
+            "--connect", sim_ep, "--connect", sm_ep, *extra)
         t0 = time.monotonic()
         while source.alive() and time.monotonic() - t0 < timeout_s:
             time.sleep(0.2)
@@ -85,6 +85,40 @@ def assert_demo_ok(r: dict, seed: int, episodes: int = 1) -> None:
 def test_ur5e_pick_succeeds_within_limits(launch) -> None:
     seed = 3
     assert_demo_ok(run_demo(launch, "ur5e", "pick_cube", seed), seed)
+
+
+def test_ur5e_deliberate_miss_is_retried(launch) -> None:
+    """`--miss-fraction 1`: the first grasp is aimed off the cube and closes on nothing; the
+    demonstrator reopens, rises and picks the cube where it lies, within the limits."""
+    seed = 3
+    r = run_demo(launch, "ur5e", "pick_cube", seed, extra=("--miss-fraction", "1"))
+    assert_demo_ok(r, seed)
+    line = r["lines"][0]
+    assert line["missed"] and line["first_grasp"] == "empty", line
+    assert "grasp closed on nothing; retrying" in r["log"]
+    # The gripper command closed twice (miss, grasp): the dataset's missed-grasp rule sees it.
+    g = [j.name for j in r["desc"].joints].index(r["desc"].arms[0].gripper_joint)
+    grip = np.array([c[1][g] for c in r["commands"]])
+    closed = grip < grip[0] - 0.01
+    assert int((closed[1:] & ~closed[:-1]).sum()) == 2, "closes: miss, then the grasp"
+
+
+def test_miss_fraction_is_refused_where_no_retry_exists(launch) -> None:
+    """ALOHA has no retry demonstrator: --miss-fraction exits 2 with a message, as does a
+    fraction outside 0..1."""
+    sim_ep = loopback_endpoint()
+    sim = launch.python_module(
+        "sim", "tether_sim", "--robot-id", ROBOT, "--embodiment", "aloha", "--task",
+        "transfer_cube", "--no-cameras", "--listen", sim_ep)
+    assert sim.wait_for_log("ready", 60), sim.log_text()
+    for frac, want in (("0.5", "no retry demonstrator"), ("1.5", "expected 0..1")):
+        src = launch.python_module(
+            f"demo{frac}", "tether_sim.scripted", "--robot-id", ROBOT, "--pattern", "pick",
+            "--miss-fraction", frac, "--connect", sim_ep)
+        t0 = time.monotonic()
+        while src.alive() and time.monotonic() - t0 < 30:
+            time.sleep(0.1)
+        assert src.proc.returncode == 2 and want in src.log_text(), src.log_text()[-2000:]
 
 
 def test_aloha_transfer_succeeds_within_limits(launch) -> None:

@@ -364,6 +364,50 @@ def test_aux_target_is_where_the_reset_put_the_named_cube(recording, dataset) ->
         ep.command_time_ns[m]
 
 
+def test_samples_before_a_missed_grasp_are_dropped(recording) -> None:
+    """A gripper command that closes, reopens and closes again is a missed grasp and a retry:
+    the samples observed before the first close reached closed are dropped (they would teach
+    the miss), the rest are kept; one close drops nothing. `successful_only` skips the
+    (unsuccessful) sinusoid episode."""
+    from dataclasses import replace
+
+    from tether_recorder.reader import open_episodes
+    from tether_training.dataset import (
+        DatasetConfig, DatasetError, EpisodeDataset, _Codecs, _episode_samples,
+        missed_grasp_end_ns,
+    )
+
+    ep = [e for e in open_episodes(recording) if e.description][-1]
+    desc = ep.description
+    g = list(ep.joint_names).index(desc.arms[0].gripper_joint)
+    lo = next(j.min_position for j in desc.joints if j.name == desc.arms[0].gripper_joint)
+    n = len(ep.command_time_ns)
+    m1, m2, m3 = n // 5, 2 * n // 5, 3 * n // 5
+    once, twice = ep.command_position.copy(), ep.command_position.copy()
+    once[m1:, g] = lo
+    twice[m1:m2, g], twice[m3:, g] = lo, lo
+    assert missed_grasp_end_ns(ep, desc) is None
+    assert missed_grasp_end_ns(replace(ep, command_position=once), desc) is None
+    t_miss = missed_grasp_end_ns(replace(ep, command_position=twice), desc)
+    assert t_miss == ep.command_time_ns[m1]
+
+    cfg = DatasetConfig(chunk_len=32, image_size=160, stride=4)
+    codec = _Codecs()(desc)
+    full = _episode_samples(replace(ep, command_position=twice), "rec", 0,
+                            replace(cfg, drop_missed_grasps=False), codec)
+    kept = _episode_samples(replace(ep, command_position=twice), "rec", 0, cfg, codec)
+    # Kept: the tail of the full samples, from the first one observed at or after the miss.
+    dt_ns = 1e9 / desc.policy_rate_hz
+    t_first = max([int(ep.cameras[c].time_ns[0]) for c in full.cameras] +
+                  [int(ep.command_time_ns[0]), int(ep.time_ns[0])])
+    t_obs = t_first + full.steps * dt_ns
+    np.testing.assert_array_equal(kept.steps, full.steps[t_obs >= t_miss])
+    assert 0 < len(kept.steps) < len(full.steps)
+    assert not ep.success
+    with pytest.raises(DatasetError, match="no usable episodes"):
+        EpisodeDataset(str(recording), replace(cfg, successful_only=True))
+
+
 def test_cube_pixels_land_on_the_cube_in_the_rendered_image(dataset) -> None:
     """The projection of each cube's centre (recorded intrinsics, camera pose from the codec's
     FK) falls on pixels of that cube's colour in the frame MuJoCo rendered, and on the token

@@ -13,6 +13,7 @@ object, then continues, so a slow grasp never makes the arm lift an empty hand.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import time
@@ -241,21 +242,62 @@ def plan_recovery(desc: EmbodimentDescription, kin: Kinematics, q: np.ndarray) -
     return Planner(desc, kin).build(q, segs)
 
 
-def plan_ur5e_pick(desc: EmbodimentDescription, kin: Kinematics, status: EpisodeStatus,
-                   q_start: np.ndarray, rng: np.random.Generator) -> Plan:
-    """UR5e `pick_*cube`: the cube the instruction names goes into the bin."""
+# m, offset of a deliberate miss across the fingers' closing axis. Learned grasps closed on
+# nothing 1.7-2.4 cm off; aimed there the fingers pinch the cube's edge in 3 of 4 tries, so the
+# miss goes a little wider (6/6 closed empty). Along the axis the fingers centre the cube.
+MISS_M = (0.032, 0.045)
+
+
+def miss_offset(rng: np.random.Generator, cube_yaw: float) -> np.ndarray:
+    """A grasp offset of MISS_M to either side of the closing axis (the fingers close along
+    the TCP's x axis, turned by the grasp yaw), with a little slack along it."""
+    across = rng.choice([-1.0, 1.0]) * rng.uniform(*MISS_M)
+    along = rng.uniform(-0.005, 0.005)
+    return rot_z(grasp_yaw(cube_yaw)) @ np.array([along, across, 0.0])
+
+
+def _ur5e_target(status: EpisodeStatus) -> tuple[Obj, Obj]:
+    """The named cube and the bin of a UR5e `pick_*cube` status."""
     objs = objects(status)
     colour = next((c for c in ("red", "green", "blue") if f" {c} cube" in status.instruction),
                   None)
     if colour is None or f"{colour}_cube" not in objs or "bin" not in objs:
         raise DemoError(f"cannot read the target from {status.instruction!r} / objects "
                         f"{sorted(objs)}")
-    arm = kin.arms[0]
-    g = desc.joints[arm.gripper]
-    segs = pick_place_segments(objs[f"{colour}_cube"], objs["bin"], rng, arm=0,
-                               open_grip=g.max_position, closed_grip=g.min_position,
-                               home=kin.scene.home)
+    return objs[f"{colour}_cube"], objs["bin"]
+
+
+def plan_ur5e_pick(desc: EmbodimentDescription, kin: Kinematics, status: EpisodeStatus,
+                   q_start: np.ndarray, rng: np.random.Generator,
+                   miss: np.random.Generator | None = None) -> Plan:
+    """UR5e `pick_*cube`: the cube the instruction names goes into the bin. `miss`: a
+    generator that aims the grasp off the cube (`miss_offset`) and ends the plan at the close
+    (a retry follows)."""
+    cube, target = _ur5e_target(status)
+    g = desc.joints[kin.arms[0].gripper]
+    aim = cube if miss is None else dataclasses.replace(
+        cube, pos=cube.pos + miss_offset(miss, cube.yaw))
+    segs = pick_place_segments(aim, target, rng, arm=0, open_grip=g.max_position,
+                               closed_grip=g.min_position, home=kin.scene.home)
+    if miss is not None:
+        segs = segs[:[s.name for s in segs].index("close") + 1]
     return Planner(desc, kin).build(q_start, segs)
+
+
+def plan_ur5e_retry(desc: EmbodimentDescription, kin: Kinematics, status: EpisodeStatus,
+                    q_start: np.ndarray, rng: np.random.Generator) -> Plan:
+    """After a close on nothing, from where the hand is: open, rise, then pick the cube where
+    it lies now (the miss may have pushed it) as a fresh grasp."""
+    cube, target = _ur5e_target(status)
+    g = desc.joints[kin.arms[0].gripper]
+    planner = Planner(desc, kin)
+    p, yaw = planner.tcp(0, q_start)
+    rise = p + (0.0, 0.0, rng.uniform(0.05, 0.09))
+    segs = [Segment("reopen", 1.2, grip={0: g.max_position}),
+            Segment("rise", 0.6, rng.uniform(0.07, 0.15), ee={0: (rise, yaw)}),
+            *pick_place_segments(cube, target, rng, arm=0, open_grip=g.max_position,
+                                 closed_grip=g.min_position, home=kin.scene.home)]
+    return planner.build(q_start, segs)
 
 
 def rot_y(a: float) -> np.ndarray:
@@ -302,6 +344,9 @@ def plan_aloha_transfer(desc: EmbodimentDescription, kin: Kinematics, status: Ep
 
 PLANNERS = {("robot_ur5e", "pick"): plan_ur5e_pick,
             ("robot_aloha", "pick"): plan_aloha_transfer}
+# Where a grasp closed on nothing, these re-plan from the hand's pose; their planners also
+# take `miss=` (deliberate misses: demonstrations of the recovery).
+RETRY_PLANNERS = {("robot_ur5e", "pick"): plan_ur5e_retry}
 
 
 # -- execution -----------------------------------------------------------------------------

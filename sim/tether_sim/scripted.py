@@ -55,6 +55,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--seed", type=int, default=0,
                    help="pick: seed of the first episode (scene and demonstration variety)")
     p.add_argument("--task", default="", help="pick: task to reset with (default: the sim's)")
+    p.add_argument("--miss-fraction", type=float, default=0.0, metavar="F",
+                   help="pick: in this fraction of episodes aim the first grasp 2-3.5 cm off "
+                        "the cube, then reopen and retry (demonstrations of the recovery)")
     add_transport_args(p)
     return p.parse_args(argv)
 
@@ -210,6 +213,13 @@ def run_demonstrations(args: argparse.Namespace, src: Source, desc: EmbodimentDe
     if planner is None:
         log.error("no %s demonstrator for %s", args.pattern, desc.platform)
         return 2
+    retry = demo.RETRY_PLANNERS.get((desc.platform, args.pattern))
+    if not 0.0 <= args.miss_fraction <= 1.0:
+        log.error("--miss-fraction %s: expected 0..1", args.miss_fraction)
+        return 2
+    if args.miss_fraction > 0 and retry is None:
+        log.error("--miss-fraction: no retry demonstrator for %s", desc.platform)
+        return 2
     kin = Kinematics(desc)
     home = kin.scene.home
     for i in range(args.episodes):
@@ -222,8 +232,13 @@ def run_demonstrations(args: argparse.Namespace, src: Source, desc: EmbodimentDe
         stop.wait(0.3)    # the objects settle on the table after the teleport
         t0 = time.monotonic()
         q0 = src.joint_state()[0]
+        rng = np.random.default_rng(seed)
+        # Its own generator: runs without misses plan exactly as before.
+        miss_rng = np.random.default_rng([seed, 1])
+        miss = miss_rng if miss_rng.random() < args.miss_fraction else None
         try:
-            plan = planner(desc, kin, status, q0, np.random.default_rng(seed))
+            plan = planner(desc, kin, status, q0, rng, **({} if miss is None else
+                                                            {"miss": miss}))
         except (demo.DemoError, IkError) as e:
             log.error("episode %d (seed %d): no plan: %s", i, seed, e)
             print(json.dumps({"episode": i, "seed": seed, "task": status.task,
@@ -234,6 +249,21 @@ def run_demonstrations(args: argparse.Namespace, src: Source, desc: EmbodimentDe
                  [g for g, _ in plan.gates])
         result, q_hold = demo.execute(plan, src, desc, kin, horizon=args.horizon,
                                       every=args.every, stop=stop)
+        first = result
+        if miss is not None and result == "done":
+            # The aimed-off grasp held the cube after all (an edge pinch): the episode would
+            # teach a grasp off the cube, so it is abandoned and reported unsuccessful.
+            log.info("episode %d: the deliberate miss held the cube; abandoned", i)
+            result = "empty"
+        elif result == "empty" and retry is not None:
+            try:
+                plan = retry(desc, kin, src.episode_status(), q_hold, rng)
+            except (demo.DemoError, IkError) as e:
+                log.error("episode %d (seed %d): no retry plan: %s", i, seed, e)
+            else:
+                log.info("episode %d: grasp closed on nothing; retrying", i)
+                result, q_hold = demo.execute(plan, src, desc, kin, horizon=args.horizon,
+                                              every=args.every, stop=stop)
         if result == "empty":
             demo.execute(demo.plan_recovery(desc, kin, q_hold), src, desc, kin,
                          horizon=args.horizon, every=args.every, stop=stop)
@@ -241,7 +271,9 @@ def run_demonstrations(args: argparse.Namespace, src: Source, desc: EmbodimentDe
         final = src.episode_status()
         print(json.dumps({"episode": i, "seed": seed, "task": final.task,
                           "instruction": final.instruction, "success": final.success,
-                          "result": result, "duration_s": round(time.monotonic() - t0, 2)}),
+                          "result": result, "first_grasp": first,
+                          "missed": miss is not None,
+                          "duration_s": round(time.monotonic() - t0, 2)}),
               flush=True)
         log.info("episode %d (seed %d): %s, success %s", i, seed, result, final.success)
     return 0

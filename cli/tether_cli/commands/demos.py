@@ -16,6 +16,9 @@ def add_arguments(p) -> None:
     p.add_argument("--episode-timeout", type=float, default=20.0, metavar="S",
                    help="give an episode up after S seconds (sinusoid: its length)")
     p.add_argument("--no-cameras", action="store_true", help="no frames (not trainable)")
+    p.add_argument("--miss-fraction", type=float, default=0.0, metavar="F",
+                   help="pick: aim the first grasp of this fraction of episodes 2-3.5 cm off "
+                        "the cube, then reopen and retry (teaches the recovery; default 0)")
 
 
 def run(args) -> int:
@@ -31,7 +34,8 @@ def run(args) -> int:
         try:
             cfg = DemoConfig(task=task, episodes=args.episodes, out=Path(args.out),
                              pattern=args.pattern, seed=args.seed,
-                             episode_s=args.episode_timeout, cameras=not args.no_cameras)
+                             episode_s=args.episode_timeout, cameras=not args.no_cameras,
+                             miss_fraction=args.miss_fraction)
             path, eps = record_demos(cfg)
         except (ValueError, FileNotFoundError, RuntimeError) as e:
             log.error("%s: %s", task, e)

@@ -53,6 +53,9 @@ def add_arguments(p) -> None:
                    help="probability of one made-up-word edit of a training instruction "
                         "(insert, replace or drop a non-colour word; never a held-out word), "
                         "so that unseen wordings do not move the binding (0: off)")
+    p.add_argument("--successful-only", action="store_true",
+                   help="skip recorded episodes whose success predicate ended false (e.g. "
+                        "demonstrations whose deliberate miss pinched the cube)")
     p.add_argument("--scene-views", action="append", default=[], metavar="FILE",
                    help="rendered scene views (`tether scene-views`): every step also trains "
                         "the localisation heads on --scene-batch of them (repeatable)")
@@ -82,7 +85,7 @@ def run(args) -> int:
                           image_size=args.image_size, relative_joints=args.relative_joints,
                           state_input=not args.no_state_input, state_noise=args.state_noise,
                           text_first=args.text_first, target_token=args.target_token,
-                          word_noise=args.word_noise,
+                          word_noise=args.word_noise, successful_only=args.successful_only,
                           scene_views=tuple(args.scene_views), scene_batch=args.scene_batch,
                           scene_val_every=args.scene_val_every, progress=not args.no_progress)
         tr = train(cfg)

@@ -56,6 +56,11 @@ class DatasetConfig:
     # `context_steps` actions before t_k, oldest first; 0 = context-free samples.
     context_chunks: int = 0
     context_steps: int = 16
+    # Where a gripper closes twice (a grasp closed on nothing, then a retry), the samples
+    # observed before the first close had finished are dropped: they teach the miss itself
+    # (deliberate in `tether demos --miss-fraction`); the recovery from it is kept.
+    drop_missed_grasps: bool = True
+    successful_only: bool = False  # skip episodes whose success predicate ended false
 
     def __post_init__(self) -> None:
         if self.chunk_len < 1 or self.image_size < 1 or self.stride < 1:
@@ -141,6 +146,33 @@ def first_grasp_ns(ep, desc) -> int | None:
             t = int(ep.command_time_ns[hit[0]])
             first = t if first is None else min(first, t)
     return first
+
+
+def missed_grasp_end_ns(ep, desc) -> int | None:
+    """Where some gripper command closes (by a quarter of its range from where it started)
+    more than once: when its first close reached closed (within a tenth of the range of its
+    minimum; the reopening if it never got there). None for a single grasp."""
+    names = list(ep.joint_names)
+    joints = {j.name: j for j in desc.joints}
+    ends = []
+    for arm in desc.arms:
+        g = arm.gripper_joint
+        if not g or g not in names:
+            continue
+        j = joints[g]
+        span = j.max_position - j.min_position
+        c = ep.command_position[:, names.index(g)]
+        closed = c < c[0] - 0.25 * span
+        starts = np.flatnonzero(closed[1:] & ~closed[:-1]) + 1
+        if closed[0]:
+            starts = np.r_[0, starts]
+        if len(starts) < 2:
+            continue
+        first = starts[0]
+        reopen = first + int(np.argmin(closed[first:]))   # first index not closed again
+        shut = np.flatnonzero(c[first:reopen] <= j.min_position + 0.1 * span)
+        ends.append(int(ep.command_time_ns[first + shut[0] if len(shut) else reopen]))
+    return min(ends) if ends else None
 
 
 @dataclass(frozen=True)
@@ -274,6 +306,9 @@ def _episode_samples(ep, path: str, index: int, cfg: DatasetConfig, codec) -> _E
     if float(np.ptp(ep.command_position, axis=0).max()) < cfg.min_motion:
         log.info("%s episode %d: the commands never move; skipped", path, ep.index)
         return None
+    if cfg.successful_only and not ep.success:
+        log.info("%s episode %d: unsuccessful; skipped", path, ep.index)
+        return None
     rate = float(desc.policy_rate_hz) or 30.0
     dt_ns = 1e9 / rate
     h = cfg.chunk_len
@@ -285,6 +320,14 @@ def _episode_samples(ep, path: str, index: int, cfg: DatasetConfig, codec) -> _E
     if n_steps < cfg.min_valid_steps:
         return None
     steps = np.arange(0, n_steps - cfg.min_valid_steps + 2, cfg.stride)
+    t_missed = missed_grasp_end_ns(ep, desc) if cfg.drop_missed_grasps else None
+    if t_missed is not None:
+        keep = t_first + steps * dt_ns >= t_missed
+        log.debug("%s episode %d: a missed grasp; %d samples before it dropped", path,
+                  ep.index, int((~keep).sum()))
+        steps = steps[keep]
+        if not len(steps):
+            return None
     t_obs = t_first + steps * dt_ns
     i_state = _latest(ep.time_ns, t_obs)
     t_act = t_obs[:, None] + np.arange(h)[None] * dt_ns                     # [K, H]

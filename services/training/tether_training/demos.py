@@ -42,6 +42,7 @@ class DemoConfig:
     episode_s: float = 20.0      # timeout per episode (sinusoid: its fixed length)
     robot_id: str = "demo0"
     cameras: bool = True
+    miss_fraction: float = 0.0   # pick: episodes whose first grasp is aimed off, then retried
 
     def __post_init__(self) -> None:
         embodiment_for(self.task)
@@ -49,6 +50,10 @@ class DemoConfig:
             raise ValueError(f"pattern {self.pattern!r}: expected one of {PATTERNS}")
         if self.episodes < 1 or self.episode_s <= 0:
             raise ValueError("episodes >= 1 and episode_s > 0 required")
+        if not 0.0 <= self.miss_fraction <= 1.0:
+            raise ValueError(f"miss_fraction {self.miss_fraction}: expected 0..1")
+        if self.miss_fraction > 0 and self.pattern != "pick":
+            raise ValueError("miss_fraction needs the pick demonstrator")
 
 
 @dataclass(frozen=True)
@@ -115,7 +120,8 @@ def _run_pick(cfg: DemoConfig, stack: Stack, bus, sm_bin: Path, sim_ep: str, sm_
     _start_recorder(stack, rid, mcap, sim_ep, sm_ep)
     src = stack.python("demonstrator", "tether_sim.scripted", "--robot-id", rid, "--pattern",
                        "pick", "--episodes", str(cfg.episodes), "--seed", str(cfg.seed),
-                       "--task", cfg.task, "--horizon", "32", "--connect", sim_ep,
+                       "--task", cfg.task, "--horizon", "32",
+                       "--miss-fraction", str(cfg.miss_fraction), "--connect", sim_ep,
                        "--connect", sm_ep)
     deadline = time.monotonic() + cfg.episodes * cfg.episode_s + 30
     while src.alive and time.monotonic() < deadline:
@@ -130,7 +136,9 @@ def _run_pick(cfg: DemoConfig, stack: Stack, bus, sm_bin: Path, sim_ep: str, sm_
             r = json.loads(line)
             out.append(DemoEpisode(int(r["seed"]), bool(r["success"]),
                                    float(r.get("duration_s", 0.0))))
-            log.info("episode seed %d: %s, success=%s", r["seed"], r.get("result"), r["success"])
+            log.info("episode seed %d: %s (first grasp %s%s), success=%s", r["seed"],
+                     r.get("result"), r.get("first_grasp"),
+                     ", aimed off" if r.get("missed") else "", r["success"])
     return out
 
 
