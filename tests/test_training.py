@@ -673,15 +673,25 @@ def test_progress_records_where_the_gripper_first_closed() -> None:
     moved[0] += 0.3
     p.update(st, moved)                        # still closed, elsewhere: the first stays
     assert p.first_close_nearest == "red_cube"
+    # Closes are counted with hysteresis: a gripper just above the close threshold has not
+    # reopened; back near its start it has, and the next close is a second one (a retry).
+    assert p.closes == 1
+    span = kin.upper[g] - kin.lower[g]
+    for frac, closes in ((0.08, 1), (0.5, 1), (0.02, 1), (0.5, 2), (0.0, 2)):
+        q = home.copy()
+        q[g] -= frac * span
+        p.update(st, q)
+        assert p.closes == closes, (frac, p.closes)
     c = Cell("pick_cube", "original", [
         EpisodeResult("pick_cube", "original", "x", 1, False, None, first_close_named_m=0.10,
-                      first_close_nearest="red_cube", target="green_cube"),
+                      first_close_nearest="red_cube", target="green_cube", closes=2),
         EpisodeResult("pick_cube", "original", "x", 2, True, 9.0, first_close_named_m=0.01,
-                      first_close_nearest="green_cube", target="green_cube"),
+                      first_close_nearest="green_cube", target="green_cube", closes=3),
         EpisodeResult("pick_cube", "original", "x", 3, False, None)])
     s = c.summary()
     assert (s["closed"], s["first_close_on_named"], s["first_close_nearest_named"]) == (2, 1, 1)
     assert s["first_close_named_m_median"] == pytest.approx(0.055)
+    assert (s["regrasped"], s["regrasped_successes"]) == (2, 1)
 
 
 def test_episode_trace_records_the_gripper_path_and_plots_it(tmp_path) -> None:

@@ -137,11 +137,13 @@ class EpisodeResult:
     # and which cube was nearest, which tells a wrong-cube grasp from an imprecise one
     first_close_named_m: float | None = None
     first_close_nearest: str | None = None
+    closes: int = 0                               # gripper closes (a retry makes it 2+)
     target: str | None = None                     # the named object (the reset's instruction)
 
 
 LIFTED_M = 0.03      # a target raised this much off its start has been grasped
 CLOSED_FRACTION = 0.1  # a gripper this fraction of its range below its start has closed
+REOPENED_FRACTION = 0.05  # ... and has opened again once back within this fraction of it
 ON_TARGET_M = 0.03   # a first close this near (horizontally) the named object is "on" it
 
 
@@ -166,6 +168,8 @@ class Progress:
         self._g0: dict[int, float] = {}
         self.first_close_named_m: float | None = None
         self.first_close_nearest: str | None = None
+        self.closes = 0
+        self._closed: dict[int, bool] = {}
 
     def update(self, status, q) -> None:
         obj = next((o for o in status.objects if o.name == self.name), None)
@@ -180,6 +184,20 @@ class Progress:
         self.d_min = d if self.d_min is None else min(self.d_min, d)
         if self.first_close_nearest is None:
             self._first_close(status, q, tools, p)
+        self._count_closes(q)
+
+    def _count_closes(self, q) -> None:
+        """Closes of any gripper, with hysteresis: closed below CLOSED_FRACTION of its range
+        under where it started, open again above REOPENED_FRACTION under it."""
+        for i, arm in self.kin.arms.items():
+            g = float(q[arm.gripper])
+            g0 = self._g0.setdefault(i, g)
+            span = float(self.kin.upper[arm.gripper] - self.kin.lower[arm.gripper])
+            was = self._closed.get(i, False)
+            now = g < g0 - CLOSED_FRACTION * span if not was else \
+                g < g0 - REOPENED_FRACTION * span
+            self.closes += int(now and not was)
+            self._closed[i] = now
 
     def _first_close(self, status, q, tools, target) -> None:
         """At the first poll where some gripper is CLOSED_FRACTION of its range below where
@@ -226,7 +244,11 @@ class Cell:
                 "first_close_nearest_named": sum(r.first_close_nearest == r.target
                                                  for r in closes),
                 "first_close_named_m_median": round(statistics.median(
-                    r.first_close_named_m for r in closes), 4) if closes else None}
+                    r.first_close_named_m for r in closes), 4) if closes else None,
+                # episodes that closed a gripper again after opening it (a retry, or a
+                # normal release and a stray close), and how many of those succeeded
+                "regrasped": sum(r.closes >= 2 for r in self.results),
+                "regrasped_successes": sum(r.closes >= 2 and r.success for r in self.results)}
 
 
 def pick_wording(instruction: str, kind: str, rng: random.Random) -> str:
@@ -471,7 +493,7 @@ class EvalStack:
                           first_close_named_m=None if progress.first_close_named_m is None
                           else round(progress.first_close_named_m, 4),
                           first_close_nearest=progress.first_close_nearest,
-                          target=progress.name)
+                          closes=progress.closes, target=progress.name)
         with watch.lock:
             if watch.last is not None:
                 r.chunks_received = int(watch.last.chunks_received)
@@ -544,7 +566,8 @@ def evaluate(cfg: EvalConfig) -> list[Cell]:
 
 def format_table(cells: list[Cell]) -> str:
     rows = [("task", "wording", "n", "success", "rate", "95% CI", "t_success (median)",
-             "lifted", "closest (median)", "1st close: on / nearest named / closed")]
+             "lifted", "closest (median)", "1st close: on / nearest named / closed",
+             "regrasped (succeeded)")]
     for c in cells:
         s = c.summary()
         t = s["time_to_success_s_median"]
@@ -554,6 +577,6 @@ def format_table(cells: list[Cell]) -> str:
                      "-" if t is None else f"{t:.1f} s", str(s["lifted"]),
                      "-" if d is None else f"{100 * d:.1f} cm",
                      f"{s['first_close_on_named']} / {s['first_close_nearest_named']} / "
-                     f"{s['closed']}"))
+                     f"{s['closed']}", f"{s['regrasped']} ({s['regrasped_successes']})"))
     w = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
     return "\n".join("  ".join(v.ljust(w[i]) for i, v in enumerate(r)) for r in rows)
