@@ -89,9 +89,11 @@ def test_ur5e_pick_succeeds_within_limits(launch) -> None:
 
 def test_ur5e_deliberate_miss_is_retried(launch) -> None:
     """`--miss-fraction 1`: the first grasp is aimed off the cube and closes on nothing; the
-    demonstrator reopens, rises and picks the cube where it lies, within the limits."""
+    demonstrator reopens, rises and picks the cube where it lies, within the limits. With
+    `--settle 0.5` the arm stands still before both closes."""
     seed = 3
-    r = run_demo(launch, "ur5e", "pick_cube", seed, extra=("--miss-fraction", "1"))
+    r = run_demo(launch, "ur5e", "pick_cube", seed,
+                 extra=("--miss-fraction", "1", "--settle", "0.5"))
     assert_demo_ok(r, seed)
     line = r["lines"][0]
     assert line["missed"] and line["first_grasp"] == "empty", line
@@ -100,7 +102,16 @@ def test_ur5e_deliberate_miss_is_retried(launch) -> None:
     g = [j.name for j in r["desc"].joints].index(r["desc"].arms[0].gripper_joint)
     grip = np.array([c[1][g] for c in r["commands"]])
     closed = grip < grip[0] - 0.01
-    assert int((closed[1:] & ~closed[:-1]).sum()) == 2, "closes: miss, then the grasp"
+    onsets = np.flatnonzero(closed[1:] & ~closed[:-1]) + 1
+    assert len(onsets) == 2, "closes: miss, then the grasp"
+    arm = [i for i, j in enumerate(r["desc"].joints) if j.name in r["desc"].arms[0].arm_joints]
+    t = np.array([c[3] for c in r["commands"]])
+    q = np.stack([c[1][arm] for c in r["commands"]])
+    for k in onsets:
+        # Without the settle the descent (6-12 cm) is still a quarter from its end 0.3 s
+        # before the close: centimetres of travel, far above this bound.
+        before = q[(t >= t[k] - 0.3) & (t <= t[k])]
+        assert np.ptp(before, axis=0).max() < 2e-3, f"the arm moved before the close at {t[k]}"
 
 
 def test_miss_fraction_is_refused_where_no_retry_exists(launch) -> None:

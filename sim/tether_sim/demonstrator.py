@@ -198,13 +198,14 @@ def pick_place_segments(cube: Obj, target: Obj, rng: np.random.Generator, *, arm
                         open_grip: float, closed_grip: float, home: np.ndarray,
                         lift: float = 0.15, grasp_dz: float = 0.0, clearance: float = 0.1,
                         close_s: float = 1.6, open_s: float = 1.6, release_grip: float | None = None,
-                        go_home: bool = True,
-                        home_arms: tuple[int, ...] = ()) -> list[Segment]:
+                        go_home: bool = True, home_arms: tuple[int, ...] = (),
+                        settle_s: float = 0.0) -> list[Segment]:
     """Approach above the cube, descend, close, lift, carry above the target, lower, open,
     retreat, return home. Seeded variety: approach height, speed, grasp offsets, drop point.
     `clearance`: carry height above the drop point, and the retreat. `release_grip`: the
     gripper target of the release (default `open_grip`). `go_home=False` ends
-    after the retreat; `home_arms` go home during the approach (another arm's hand-off)."""
+    after the retreat; `home_arms` go home during the approach (another arm's hand-off).
+    `settle_s`: hold still at the grasp point this long before the close."""
     speed = rng.uniform(0.15, 0.3)                 # m/s, free Cartesian moves
     slow = 0.5 * speed                             # near the cube and the target
     approach = rng.uniform(0.06, 0.12)             # m above the grasp point
@@ -222,6 +223,9 @@ def pick_place_segments(cube: Obj, target: Obj, rng: np.random.Generator, *, arm
         Segment("approach", 1.5, speed, ee={arm: (grasp + (0, 0, approach), yaw)},
                 grip={arm: open_grip}, free=True, home_arms=home_arms),
         Segment("descend", 0.8, slow, ee={arm: (grasp, yaw)}),
+        # A learned policy closed while its arm was still converging 2-3 cm short (session 11
+        # traces); demonstrations that stop first tie the close to having arrived.
+        *([Segment("settle", settle_s, ee={arm: (grasp, yaw)})] if settle_s > 0 else []),
         Segment("close", close_s, grip={arm: closed_grip}, gate=(arm,)),
         Segment("lift", 0.8, slow, ee={arm: (lifted, yaw)}),
         Segment("carry", 1.0, speed, ee={arm: (np.array([*drop[:2], carry_z]), 0.0)}),
@@ -269,23 +273,25 @@ def _ur5e_target(status: EpisodeStatus) -> tuple[Obj, Obj]:
 
 def plan_ur5e_pick(desc: EmbodimentDescription, kin: Kinematics, status: EpisodeStatus,
                    q_start: np.ndarray, rng: np.random.Generator,
-                   miss: np.random.Generator | None = None) -> Plan:
+                   miss: np.random.Generator | None = None, settle_s: float = 0.0) -> Plan:
     """UR5e `pick_*cube`: the cube the instruction names goes into the bin. `miss`: a
     generator that aims the grasp off the cube (`miss_offset`) and ends the plan at the close
-    (a retry follows)."""
+    (a retry follows). `settle_s`: see `pick_place_segments`."""
     cube, target = _ur5e_target(status)
     g = desc.joints[kin.arms[0].gripper]
     aim = cube if miss is None else dataclasses.replace(
         cube, pos=cube.pos + miss_offset(miss, cube.yaw))
     segs = pick_place_segments(aim, target, rng, arm=0, open_grip=g.max_position,
-                               closed_grip=g.min_position, home=kin.scene.home)
+                               closed_grip=g.min_position, home=kin.scene.home,
+                               settle_s=settle_s)
     if miss is not None:
         segs = segs[:[s.name for s in segs].index("close") + 1]
     return Planner(desc, kin).build(q_start, segs)
 
 
 def plan_ur5e_retry(desc: EmbodimentDescription, kin: Kinematics, status: EpisodeStatus,
-                    q_start: np.ndarray, rng: np.random.Generator) -> Plan:
+                    q_start: np.ndarray, rng: np.random.Generator, settle_s: float = 0.0
+                    ) -> Plan:
     """After a close on nothing, from where the hand is: open, rise, then pick the cube where
     it lies now (the miss may have pushed it) as a fresh grasp."""
     cube, target = _ur5e_target(status)
@@ -296,7 +302,8 @@ def plan_ur5e_retry(desc: EmbodimentDescription, kin: Kinematics, status: Episod
     segs = [Segment("reopen", 1.2, grip={0: g.max_position}),
             Segment("rise", 0.6, rng.uniform(0.07, 0.15), ee={0: (rise, yaw)}),
             *pick_place_segments(cube, target, rng, arm=0, open_grip=g.max_position,
-                                 closed_grip=g.min_position, home=kin.scene.home)]
+                                 closed_grip=g.min_position, home=kin.scene.home,
+                                 settle_s=settle_s)]
     return planner.build(q_start, segs)
 
 
@@ -310,7 +317,8 @@ ALOHA_RELEASE = 0.05          # m, gripper target of a release (0.021 closed .. 
 
 
 def plan_aloha_transfer(desc: EmbodimentDescription, kin: Kinematics, status: EpisodeStatus,
-                        q_start: np.ndarray, rng: np.random.Generator) -> Plan:
+                        q_start: np.ndarray, rng: np.random.Generator, settle_s: float = 0.0
+                        ) -> Plan:
     """ALOHA `transfer_cube` as a hand-off on the table: the right arm picks the cube and sets
     it down on the midline (the target zone is beyond its top-down reach), the left arm picks
     it there and places it in the target zone. Both grasp top-down (gripper x axis down)."""
@@ -330,8 +338,7 @@ def plan_aloha_transfer(desc: EmbodimentDescription, kin: Kinematics, status: Ep
     # cube at ~0.0425, clear it by 7 mm a side), joint speeds up to 0.7 of the limits, and
     # the right arm goes home while the left arm approaches the hand-off.
     kw = dict(home=kin.scene.home, grasp_dz=0.008, lift=0.08, clearance=0.06, close_s=1.1,
-              open_s=1.0,
-              release_grip=ALOHA_RELEASE)
+              open_s=1.0, release_grip=ALOHA_RELEASE, settle_s=settle_s)
     segs = []
     for arm, obj, target, extra in ((right, cube, handoff, dict(go_home=False)),
                                     (left, placed, objs["target_zone"],

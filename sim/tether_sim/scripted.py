@@ -36,6 +36,7 @@ from tether_schemas.tensors import to_tensor
 
 log = logging.getLogger("tether.scripted")
 PATTERNS = ("sinusoid", "pick")
+MAX_SETTLE_S = 3.0     # s, pick: longer holds only slow the recording down
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -56,8 +57,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help="pick: seed of the first episode (scene and demonstration variety)")
     p.add_argument("--task", default="", help="pick: task to reset with (default: the sim's)")
     p.add_argument("--miss-fraction", type=float, default=0.0, metavar="F",
-                   help="pick: in this fraction of episodes aim the first grasp 2-3.5 cm off "
-                        "the cube, then reopen and retry (demonstrations of the recovery)")
+                   help="pick: in this fraction of episodes aim the first grasp 3.2-4.5 cm "
+                        "off the cube, then reopen and retry (demonstrations of the recovery)")
+    p.add_argument("--settle", type=float, default=0.0, metavar="S",
+                   help="pick: hold still at the grasp point S seconds before each close "
+                        "(0..%g; default 0)" % MAX_SETTLE_S)
     add_transport_args(p)
     return p.parse_args(argv)
 
@@ -217,6 +221,9 @@ def run_demonstrations(args: argparse.Namespace, src: Source, desc: EmbodimentDe
     if not 0.0 <= args.miss_fraction <= 1.0:
         log.error("--miss-fraction %s: expected 0..1", args.miss_fraction)
         return 2
+    if not 0.0 <= args.settle <= MAX_SETTLE_S:
+        log.error("--settle %s: expected 0..%g s", args.settle, MAX_SETTLE_S)
+        return 2
     if args.miss_fraction > 0 and retry is None:
         log.error("--miss-fraction: no retry demonstrator for %s", desc.platform)
         return 2
@@ -237,8 +244,8 @@ def run_demonstrations(args: argparse.Namespace, src: Source, desc: EmbodimentDe
         miss_rng = np.random.default_rng([seed, 1])
         miss = miss_rng if miss_rng.random() < args.miss_fraction else None
         try:
-            plan = planner(desc, kin, status, q0, rng, **({} if miss is None else
-                                                            {"miss": miss}))
+            plan = planner(desc, kin, status, q0, rng, settle_s=args.settle,
+                           **({} if miss is None else {"miss": miss}))
         except (demo.DemoError, IkError) as e:
             log.error("episode %d (seed %d): no plan: %s", i, seed, e)
             print(json.dumps({"episode": i, "seed": seed, "task": status.task,
@@ -257,7 +264,8 @@ def run_demonstrations(args: argparse.Namespace, src: Source, desc: EmbodimentDe
             result = "empty"
         elif result == "empty" and retry is not None:
             try:
-                plan = retry(desc, kin, src.episode_status(), q_hold, rng)
+                plan = retry(desc, kin, src.episode_status(), q_hold, rng,
+                             settle_s=args.settle)
             except (demo.DemoError, IkError) as e:
                 log.error("episode %d (seed %d): no retry plan: %s", i, seed, e)
             else:

@@ -17,8 +17,11 @@ def add_arguments(p) -> None:
                    help="give an episode up after S seconds (sinusoid: its length)")
     p.add_argument("--no-cameras", action="store_true", help="no frames (not trainable)")
     p.add_argument("--miss-fraction", type=float, default=0.0, metavar="F",
-                   help="pick: aim the first grasp of this fraction of episodes 2-3.5 cm off "
+                   help="pick: aim the first grasp of this fraction of episodes 3.2-4.5 cm off "
                         "the cube, then reopen and retry (teaches the recovery; default 0)")
+    p.add_argument("--settle", type=float, default=0.0, metavar="S",
+                   help="pick: hold still at the grasp point S seconds (0..3) before each close, "
+                        "so the close follows arrival (default 0: plans as before)")
 
 
 def run(args) -> int:
@@ -35,7 +38,7 @@ def run(args) -> int:
             cfg = DemoConfig(task=task, episodes=args.episodes, out=Path(args.out),
                              pattern=args.pattern, seed=args.seed,
                              episode_s=args.episode_timeout, cameras=not args.no_cameras,
-                             miss_fraction=args.miss_fraction)
+                             miss_fraction=args.miss_fraction, settle_s=args.settle)
             path, eps = record_demos(cfg)
         except (ValueError, FileNotFoundError, RuntimeError) as e:
             log.error("%s: %s", task, e)

@@ -43,6 +43,7 @@ class DemoConfig:
     robot_id: str = "demo0"
     cameras: bool = True
     miss_fraction: float = 0.0   # pick: episodes whose first grasp is aimed off, then retried
+    settle_s: float = 0.0        # pick: hold still at the grasp point this long before a close
 
     def __post_init__(self) -> None:
         embodiment_for(self.task)
@@ -54,6 +55,11 @@ class DemoConfig:
             raise ValueError(f"miss_fraction {self.miss_fraction}: expected 0..1")
         if self.miss_fraction > 0 and self.pattern != "pick":
             raise ValueError("miss_fraction needs the pick demonstrator")
+        from tether_sim.scripted import MAX_SETTLE_S   # the demonstrator's own bound
+        if not 0.0 <= self.settle_s <= MAX_SETTLE_S:
+            raise ValueError(f"settle_s {self.settle_s}: expected 0..{MAX_SETTLE_S:g} s")
+        if self.settle_s > 0 and self.pattern != "pick":
+            raise ValueError("settle_s needs the pick demonstrator")
 
 
 @dataclass(frozen=True)
@@ -121,7 +127,8 @@ def _run_pick(cfg: DemoConfig, stack: Stack, bus, sm_bin: Path, sim_ep: str, sm_
     src = stack.python("demonstrator", "tether_sim.scripted", "--robot-id", rid, "--pattern",
                        "pick", "--episodes", str(cfg.episodes), "--seed", str(cfg.seed),
                        "--task", cfg.task, "--horizon", "32",
-                       "--miss-fraction", str(cfg.miss_fraction), "--connect", sim_ep,
+                       "--miss-fraction", str(cfg.miss_fraction), "--settle", str(cfg.settle_s),
+                       "--connect", sim_ep,
                        "--connect", sm_ep)
     deadline = time.monotonic() + cfg.episodes * cfg.episode_s + 30
     while src.alive and time.monotonic() < deadline:
