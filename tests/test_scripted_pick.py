@@ -108,10 +108,13 @@ def test_ur5e_deliberate_miss_is_retried(launch) -> None:
     t = np.array([c[3] for c in r["commands"]])
     q = np.stack([c[1][arm] for c in r["commands"]])
     for k in onsets:
-        # Without the settle the descent (6-12 cm) is still a quarter from its end 0.3 s
-        # before the close: centimetres of travel, far above this bound.
-        before = q[(t >= t[k] - 0.3) & (t <= t[k])]
-        assert np.ptp(before, axis=0).max() < 2e-3, f"the arm moved before the close at {t[k]}"
+        # The close starts where the gripper command last left its open value. Without the
+        # settle the descent (6-12 cm) is still a quarter from its end 0.3 s before that:
+        # centimetres of travel, far above this bound.
+        k0 = np.flatnonzero(np.abs(grip[:k] - grip[0]) < 1e-4)[-1]
+        before = q[(t >= t[k0] - 0.3) & (t <= t[k0])]
+        moved = float(np.ptp(before, axis=0).max())
+        assert moved < 2e-3, f"the arm moved {moved:.4f} rad in the 0.3 s before {t[k0]:.2f}"
 
 
 def test_miss_fraction_is_refused_where_no_retry_exists(launch) -> None:
