@@ -112,7 +112,9 @@ def test_training_reproducible_from_seed(recording, tmp_path) -> None:
     assert other.step() != runs[0][0]
 
 
-def test_training_stops_at_the_time_limit_and_saves(recording, tmp_path) -> None:
+def test_training_stops_at_the_time_limit_and_saves(recording, tmp_path, caplog) -> None:
+    import logging
+
     from tether_training.train import TrainError, train
 
     with pytest.raises(TrainError, match="max_minutes"):
@@ -121,6 +123,11 @@ def test_training_stops_at_the_time_limit_and_saves(recording, tmp_path) -> None
     assert len(tr.losses) <= 1 and tr.summary()["steps_done"] == len(tr.losses)
     assert (tmp_path / "tl" / "config.json").exists()
     assert (tmp_path / "tl" / "loss.png").exists()
+    # without the bar, the log says how far it is (a line a minute, and the last step)
+    with caplog.at_level(logging.INFO, logger="tether.training"):
+        train(_small_cfg(recording, tmp_path / "pl", steps=2))
+    assert any(r.getMessage().startswith("step 2/2: loss ") and "min left" in r.getMessage()
+               for r in caplog.records), [r.getMessage() for r in caplog.records]
 
 
 def test_training_lowers_loss_and_checkpoint_serves(recording, tmp_path) -> None:

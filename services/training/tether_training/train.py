@@ -596,6 +596,9 @@ def write_loss_plot(losses: list[float], path: Path, aux: list[float] | None = N
     plt.close(fig)
 
 
+PROGRESS_LOG_S = 60.0   # s between progress lines when the bar is off
+
+
 def train(cfg: TrainConfig) -> Trainer:
     """Run the whole training; checkpoint (+ loss.png, train.json) in cfg.out."""
     from tqdm import tqdm
@@ -606,7 +609,7 @@ def train(cfg: TrainConfig) -> Trainer:
              cfg.batch, cfg.seed)
     bar = tqdm(range(cfg.steps), desc="train", unit="step", disable=not cfg.progress,
                dynamic_ncols=True)
-    t_start = time.monotonic()
+    t_start = last_log = time.monotonic()
     for i in bar:
         if cfg.max_minutes and time.monotonic() - t_start > 60 * cfg.max_minutes:
             # The schedule assumed cfg.steps: the learning rate has not decayed all the way.
@@ -617,6 +620,14 @@ def train(cfg: TrainConfig) -> Trainer:
         bar.set_postfix(loss=f"{v:.4f}", aux=f"{tr._aux_last:.3f}",
                         lr=f"{tr.sched.get_last_lr()[0]:.2e}",
                         **({"scene": f"{tr.scene_losses[-1]:.3f}"} if tr.scene_losses else {}))
+        if not cfg.progress and (time.monotonic() - last_log >= PROGRESS_LOG_S
+                                 or i + 1 == cfg.steps):
+            # Without the bar (logs to a file) a line a minute says how far it is.
+            last_log = time.monotonic()
+            per = (last_log - t_start) / (i + 1)
+            log.info("step %d/%d: loss %.4f, aux %.3f, lr %.2e, %.2f s/step, %.0f min left",
+                     i + 1, cfg.steps, v, tr._aux_last, tr.sched.get_last_lr()[0], per,
+                     per * (cfg.steps - i - 1) / 60)
         if tr.scenes is not None and ((i + 1) % cfg.scene_val_every == 0 or i == 0):
             _log_scene_validation(tr)
         if cfg.checkpoint_every and (i + 1) % cfg.checkpoint_every == 0 and i + 1 < cfg.steps:
