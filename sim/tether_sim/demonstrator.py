@@ -223,7 +223,7 @@ def pick_place_segments(cube: Obj, target: Obj, rng: np.random.Generator, *, arm
         Segment("approach", 1.5, speed, ee={arm: (grasp + (0, 0, approach), yaw)},
                 grip={arm: open_grip}, free=True, home_arms=home_arms),
         Segment("descend", 0.8, slow, ee={arm: (grasp, yaw)}),
-        # A learned policy closed while its arm was still converging 2-3 cm short (session 11
+        # A learned policy closed while its arm was still converging 1.7-3.4 cm short (session 11
         # traces); demonstrations that stop first tie the close to having arrived.
         *([Segment("settle", settle_s, ee={arm: (grasp, yaw)})] if settle_s > 0 else []),
         Segment("close", close_s, grip={arm: closed_grip}, gate=(arm,)),

@@ -64,7 +64,8 @@ def add_arguments(p) -> None:
     p.add_argument("--scene-val-every", type=int, default=250, metavar="N",
                    help="localisation error on held-out scene views every N steps "
                         "(default 250; also written to localisation.png)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar: a progress line in the log every minute instead")
+    p.add_argument("--no-progress", action="store_true",
+                   help="no progress bar: a progress line in the log every minute instead")
 
 
 def run(args) -> int:
