@@ -1,0 +1,129 @@
+"""`tether eval`'s measures without processes: the Wilson interval, where an episode's gripper
+first closed and how often it closed (`evaluate.Progress`, `Cell.summary`), and the episode
+trace (`trace.EpisodeTrace`), on the real UR5e scene's kinematics.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+
+import numpy as np
+import pytest
+
+from tether_training.evaluate import wilson_interval
+
+
+# -- statistics (no processes) -------------------------------------------------------------
+def test_wilson_interval() -> None:
+    # Reference values (z = 1.96), worked by hand from (p + z^2/2n +- z sqrt(p(1-p)/n + z^2/4n^2))
+    # / (1 + z^2/n).
+    lo, hi = wilson_interval(0, 10)
+    assert lo == 0.0 and hi == pytest.approx(0.27753, abs=1e-4)
+    lo, hi = wilson_interval(5, 10)
+    assert (lo, hi) == (pytest.approx(0.23659, abs=1e-4), pytest.approx(0.76341, abs=1e-4))
+    lo, hi = wilson_interval(10, 10)
+    assert lo == pytest.approx(0.72247, abs=1e-4) and hi == 1.0
+    lo, hi = wilson_interval(81, 100)
+    assert (lo, hi) == (pytest.approx(0.72221, abs=1e-4), pytest.approx(0.87485, abs=1e-4))
+    assert wilson_interval(0, 0) == (0.0, 1.0)
+    with pytest.raises(ValueError):
+        wilson_interval(3, 2)
+
+
+def test_progress_records_where_the_gripper_first_closed() -> None:
+    """`tether eval`: at the first poll where the gripper has closed a tenth of its range, the
+    tool's horizontal distance to the named cube and which cube was nearest; later closes do
+    not overwrite it. Real UR5e kinematics; cubes placed around the tool at home."""
+    from tether_schemas import EpisodeStatus
+    from tether_sim.embodiment import describe_scene
+    from tether_sim.gateway import build_scene
+    from tether_sim.ik import Kinematics
+    from tether_training.evaluate import Cell, EpisodeResult, Progress
+
+    scene = build_scene("ur5e")
+    kin = Kinematics(describe_scene(scene, width=64, height=64, camera_rate_hz=10,
+                                    control_rate_hz=500))
+    home = scene.home.copy()
+    tool = kin.fk(0, home)[0]
+    st = EpisodeStatus(instruction="pick up the green cube and place it in the grey bin")
+    # red right under the tool, green (the named one) 10 cm away
+    for name, dx in (("red_cube", 0.0), ("green_cube", 0.10), ("bin", 0.3)):
+        o = st.objects.add(name=name)
+        o.pose.translation.x, o.pose.translation.y = tool[0] + dx, tool[1]
+        o.pose.translation.z = 0.025
+        o.pose.rotation.w = 1.0
+    p = Progress(kin, st)
+    p.update(st, home)
+    assert p.first_close_nearest is None
+    g = kin.arms[0].gripper
+    closed = home.copy()
+    closed[g] -= 0.5 * (kin.upper[g] - kin.lower[g])
+    p.update(st, closed)
+    assert p.first_close_nearest == "red_cube"
+    assert p.first_close_named_m == pytest.approx(0.10, abs=1e-6)
+    moved = closed.copy()
+    moved[0] += 0.3
+    p.update(st, moved)                        # still closed, elsewhere: the first stays
+    assert p.first_close_nearest == "red_cube"
+    # Closes are counted with hysteresis: a gripper just above the close threshold has not
+    # reopened; back near its start it has, and the next close is a second one (a retry).
+    assert p.closes == 1
+    span = kin.upper[g] - kin.lower[g]
+    for frac, closes in ((0.08, 1), (0.5, 1), (0.02, 1), (0.5, 2), (0.0, 2)):
+        q = home.copy()
+        q[g] -= frac * span
+        p.update(st, q)
+        assert p.closes == closes, (frac, p.closes)
+    c = Cell("pick_cube", "original", [
+        EpisodeResult("pick_cube", "original", "x", 1, False, None, first_close_named_m=0.10,
+                      first_close_nearest="red_cube", target="green_cube", closes=2),
+        EpisodeResult("pick_cube", "original", "x", 2, True, 9.0, first_close_named_m=0.01,
+                      first_close_nearest="green_cube", target="green_cube", closes=3),
+        EpisodeResult("pick_cube", "original", "x", 3, False, None)])
+    s = c.summary()
+    assert (s["closed"], s["first_close_on_named"], s["first_close_nearest_named"]) == (2, 1, 1)
+    assert s["first_close_named_m_median"] == pytest.approx(0.055)
+    assert (s["regrasped"], s["regrasped_successes"]) == (2, 1)
+
+
+def test_episode_trace_records_the_gripper_path_and_plots_it(tmp_path) -> None:
+    """`tether eval --traces`: joint states thinned to the trace rate, the tool point from the
+    sim's own FK, the objects at every poll, a JSON file and a PNG."""
+    from tether_schemas import EpisodeStatus
+    from tether_sim.embodiment import describe_scene
+    from tether_sim.gateway import build_scene
+    from tether_sim.ik import Kinematics
+    from tether_training.trace import EpisodeTrace
+
+    scene = build_scene("ur5e")
+    kin = Kinematics(describe_scene(scene, width=64, height=64, camera_rate_hz=10,
+                                    control_rate_hz=500))
+    st = EpisodeStatus(instruction="pick up the red cube and place it in the grey bin")
+    for name, (x, y, z) in (("red_cube", (0.5, 0.0, 0.025)), ("bin", (0.45, 0.35, 0.015))):
+        o = st.objects.add(name=name)
+        o.pose.translation.x, o.pose.translation.y, o.pose.translation.z = x, y, z
+        o.pose.rotation.w = 1.0
+        o.half_extents.x = o.half_extents.y = o.half_extents.z = 0.025
+    trace = EpisodeTrace(kin, st, rate_hz=1000.0,
+                         asked="kindly lift the red brick and drop it in the box")
+    home = scene.home.copy()
+    moved = home.copy()
+    moved[0] += 0.3                                  # shoulder pan
+    trace.on_state(home)
+    trace.on_status(st)
+    time.sleep(0.01)
+    trace.on_state(moved)
+    trace.on_state(moved)                            # within 1 ms of the last: thinned out
+    st.objects[0].pose.translation.z = 0.1           # the cube got lifted
+    trace.on_status(st)
+    png = trace.write(tmp_path, "pick_cube-original-7", "a title")
+    d = json.loads((tmp_path / "pick_cube-original-7-trace.json").read_text())
+    assert len(d["t"]) == len(d["q"]) == 2 and d["t"][1] > d["t"][0]
+    assert d["instruction"] == st.instruction and d["asked"].startswith("kindly lift")
+    np.testing.assert_allclose(d["tcp"]["0"][0], kin.fk(0, home)[0], atol=1e-4)
+    np.testing.assert_allclose(d["tcp"]["0"][1], kin.fk(0, moved)[0], atol=1e-4)
+    assert np.linalg.norm(np.subtract(d["tcp"]["0"][1], d["tcp"]["0"][0])) > 0.05
+    assert d["objects_start"]["red_cube"]["pos"] == pytest.approx([0.5, 0.0, 0.025])
+    assert [o["red_cube"][2] for o in d["objects"]] == pytest.approx([0.025, 0.1])
+    assert png.read_bytes()[:4] == b"\x89PNG"
