@@ -75,15 +75,29 @@ def test_progress_records_where_the_gripper_first_closed() -> None:
         q[g] -= frac * span
         p.update(st, q)
         assert p.closes == closes, (frac, p.closes)
+    # The tool's speed at the first close, over the poll before it: zero when only the
+    # gripper moved, the FK distance over the interval when the arm was still moving.
+    assert p.first_close_speed_m_s == pytest.approx(0.0, abs=1e-9)
+    p2 = Progress(kin, st)
+    p2.update(st, home, t=10.0)
+    swung = closed.copy()
+    swung[0] += 0.05
+    p2.update(st, swung, t=10.5)
+    step = np.linalg.norm(kin.fk(0, swung)[0] - tool)
+    assert step > 0.01
+    assert p2.first_close_speed_m_s == pytest.approx(step / 0.5, rel=1e-6)
     c = Cell("pick_cube", "original", [
         EpisodeResult("pick_cube", "original", "x", 1, False, None, first_close_named_m=0.10,
-                      first_close_nearest="red_cube", target="green_cube", closes=2),
+                      first_close_nearest="red_cube", target="green_cube", closes=2,
+                      first_close_speed_m_s=0.03),
         EpisodeResult("pick_cube", "original", "x", 2, True, 9.0, first_close_named_m=0.01,
-                      first_close_nearest="green_cube", target="green_cube", closes=3),
+                      first_close_nearest="green_cube", target="green_cube", closes=3,
+                      first_close_speed_m_s=0.01),
         EpisodeResult("pick_cube", "original", "x", 3, False, None)])
     s = c.summary()
     assert (s["closed"], s["first_close_on_named"], s["first_close_nearest_named"]) == (2, 1, 1)
     assert s["first_close_named_m_median"] == pytest.approx(0.055)
+    assert s["first_close_speed_m_s_median"] == pytest.approx(0.02)
     assert (s["regrasped"], s["regrasped_successes"]) == (2, 1)
 
 

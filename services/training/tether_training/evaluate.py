@@ -137,6 +137,9 @@ class EpisodeResult:
     # and which cube was nearest, which tells a wrong-cube grasp from an imprecise one
     first_close_named_m: float | None = None
     first_close_nearest: str | None = None
+    # how fast that tool was moving then (over the poll before): a grasp that closes while
+    # the arm still converges on the cube closes short of it (docs/training-results.md)
+    first_close_speed_m_s: float | None = None
     closes: int = 0                               # gripper closes (a retry makes it 2+)
     target: str | None = None                     # the named object (the reset's instruction)
 
@@ -168,10 +171,14 @@ class Progress:
         self._g0: dict[int, float] = {}
         self.first_close_named_m: float | None = None
         self.first_close_nearest: str | None = None
+        self.first_close_speed_m_s: float | None = None
         self.closes = 0
         self._closed: dict[int, bool] = {}
+        self._last: tuple[float, dict[int, np.ndarray]] | None = None  # previous poll's tools
 
-    def update(self, status, q) -> None:
+    def update(self, status, q, t: float | None = None) -> None:
+        """One status poll; `t` is its time in seconds (default: now)."""
+        t = time.monotonic() if t is None else t
         obj = next((o for o in status.objects if o.name == self.name), None)
         if obj is None:
             return
@@ -183,8 +190,9 @@ class Progress:
         d = min(float(np.linalg.norm(t - p)) for t in tools.values())
         self.d_min = d if self.d_min is None else min(self.d_min, d)
         if self.first_close_nearest is None:
-            self._first_close(status, q, tools, p)
+            self._first_close(status, q, tools, p, t)
         self._count_closes(q)
+        self._last = (t, tools)
 
     def _count_closes(self, q) -> None:
         """Closes of any gripper, with hysteresis: closed below CLOSED_FRACTION of its range
@@ -199,9 +207,10 @@ class Progress:
             self.closes += int(now and not was)
             self._closed[i] = now
 
-    def _first_close(self, status, q, tools, target) -> None:
+    def _first_close(self, status, q, tools, target, t: float) -> None:
         """At the first poll where some gripper is CLOSED_FRACTION of its range below where
-        it started: that tool's horizontal distance to the target and the nearest cube."""
+        it started: that tool's horizontal distance to the target, the nearest cube, and the
+        tool's speed since the poll before."""
         for i, arm in self.kin.arms.items():
             g = float(q[arm.gripper])
             g0 = self._g0.setdefault(i, g)
@@ -213,6 +222,9 @@ class Progress:
                          for o in status.objects if o.name.endswith("_cube")}
                 self.first_close_named_m = float(np.hypot(*(target[:2] - xy)))
                 self.first_close_nearest = min(cubes, key=cubes.get) if cubes else ""
+                if self._last is not None and t > self._last[0]:
+                    step = np.linalg.norm(tools[i] - self._last[1][i])
+                    self.first_close_speed_m_s = float(step / (t - self._last[0]))
                 return
 
 
@@ -230,6 +242,7 @@ class Cell:
         dists = [r.min_target_distance_m for r in self.results
                  if r.min_target_distance_m is not None]
         closes = [r for r in self.results if r.first_close_named_m is not None]
+        speeds = [r.first_close_speed_m_s for r in closes if r.first_close_speed_m_s is not None]
         return {"task": self.task, "wording": self.kind, "episodes": n, "successes": k,
                 "rate": k / n if n else 0.0, "ci95": [round(lo, 4), round(hi, 4)],
                 "time_to_success_s_median": times[len(times) // 2] if times else None,
@@ -245,6 +258,8 @@ class Cell:
                                                  for r in closes),
                 "first_close_named_m_median": round(statistics.median(
                     r.first_close_named_m for r in closes), 4) if closes else None,
+                "first_close_speed_m_s_median": round(statistics.median(speeds), 4)
+                if speeds else None,
                 # episodes that closed a gripper again after opening it (a retry, or a
                 # normal release and a stray close), and how many of those succeeded
                 "regrasped": sum(r.closes >= 2 for r in self.results),
@@ -493,6 +508,8 @@ class EvalStack:
                           first_close_named_m=None if progress.first_close_named_m is None
                           else round(progress.first_close_named_m, 4),
                           first_close_nearest=progress.first_close_nearest,
+                          first_close_speed_m_s=None if progress.first_close_speed_m_s is None
+                          else round(progress.first_close_speed_m_s, 4),
                           closes=progress.closes, target=progress.name)
         with watch.lock:
             if watch.last is not None:
@@ -567,16 +584,18 @@ def evaluate(cfg: EvalConfig) -> list[Cell]:
 def format_table(cells: list[Cell]) -> str:
     rows = [("task", "wording", "n", "success", "rate", "95% CI", "t_success (median)",
              "lifted", "closest (median)", "1st close: on / nearest named / closed",
-             "regrasped (succeeded)")]
+             "speed at 1st close (median)", "regrasped (succeeded)")]
     for c in cells:
         s = c.summary()
         t = s["time_to_success_s_median"]
         d = s["min_target_distance_m_median"]
+        v = s["first_close_speed_m_s_median"]
         rows.append((s["task"], s["wording"], str(s["episodes"]), str(s["successes"]),
                      f"{s['rate']:.2f}", f"[{s['ci95'][0]:.2f}, {s['ci95'][1]:.2f}]",
                      "-" if t is None else f"{t:.1f} s", str(s["lifted"]),
                      "-" if d is None else f"{100 * d:.1f} cm",
                      f"{s['first_close_on_named']} / {s['first_close_nearest_named']} / "
-                     f"{s['closed']}", f"{s['regrasped']} ({s['regrasped_successes']})"))
+                     f"{s['closed']}", "-" if v is None else f"{100 * v:.1f} cm/s",
+                     f"{s['regrasped']} ({s['regrasped_successes']})"))
     w = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
     return "\n".join("  ".join(v.ljust(w[i]) for i, v in enumerate(r)) for r in rows)
