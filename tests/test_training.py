@@ -112,6 +112,22 @@ def test_training_stops_at_the_time_limit_and_saves(recording, tmp_path, caplog)
                for r in caplog.records), [r.getMessage() for r in caplog.records]
 
 
+def test_budget_warning_says_when_the_clock_cuts_the_schedule_short() -> None:
+    """`tether train --max-minutes`: measured early, a step time at which the limit stops the
+    run before its cosine schedule ends is reported with the steps that fit and the learning
+    rate left then; a step time that fits, or no limit, says nothing."""
+    from tether_training.train import TrainConfig, budget_warning
+
+    cfg = TrainConfig(episodes=("x",), out="y", steps=2800, warmup_steps=150, max_minutes=80)
+    msg = budget_warning(cfg, done=40, elapsed_s=180.0, step_s=3.75)
+    # 40 + (4800 - 180) / 3.75 = 1272 steps; the cosine is then at 66 % of the peak
+    assert msg is not None and "about 1272 of 2800 steps" in msg and "66%" in msg, msg
+    assert "--steps 1272" in msg
+    assert budget_warning(cfg, done=40, elapsed_s=180.0, step_s=1.5) is None
+    assert budget_warning(TrainConfig(episodes=("x",), out="y", steps=2800), 40, 180.0,
+                          3.75) is None
+
+
 def test_training_lowers_loss_and_checkpoint_serves(recording, tmp_path) -> None:
     from tether_expert.checkpoint import load_checkpoint
     from tether_training.train import Trainer

@@ -597,6 +597,25 @@ def write_loss_plot(losses: list[float], path: Path, aux: list[float] | None = N
 
 
 PROGRESS_LOG_S = 60.0   # s between progress lines when the bar is off
+# The step time for the --max-minutes check is measured between these steps: the first few
+# are slow (allocation, the first scene validation), and a run of about 30 is a fair median.
+BUDGET_CHECK_STEPS = (10, 40)
+
+
+def budget_warning(cfg: TrainConfig, done: int, elapsed_s: float, step_s: float) -> str | None:
+    """What to say when --max-minutes will stop the run before its schedule ends, else None.
+
+    Why: the cosine schedule is laid out over cfg.steps, so a run cut short by the clock ends
+    at a high learning rate; the same recipe's step time varies about 2x between these VMs.
+    """
+    if not cfg.max_minutes or step_s <= 0:
+        return None
+    fits = done + int(max(60 * cfg.max_minutes - elapsed_s, 0) / step_s)
+    if fits >= cfg.steps:
+        return None
+    return (f"at {step_s:.2f} s/step, --max-minutes {cfg.max_minutes:g} holds about {fits} of "
+            f"{cfg.steps} steps: the learning rate will still be {lr_factor(fits, cfg):.0%} "
+            f"of its peak when the clock stops the run (--steps {fits} would decay it fully)")
 
 
 def train(cfg: TrainConfig) -> Trainer:
@@ -610,6 +629,7 @@ def train(cfg: TrainConfig) -> Trainer:
     bar = tqdm(range(cfg.steps), desc="train", unit="step", disable=not cfg.progress,
                dynamic_ncols=True)
     t_start = last_log = time.monotonic()
+    t_check = None
     for i in bar:
         if cfg.max_minutes and time.monotonic() - t_start > 60 * cfg.max_minutes:
             # The schedule assumed cfg.steps: the learning rate has not decayed all the way.
@@ -620,6 +640,14 @@ def train(cfg: TrainConfig) -> Trainer:
         bar.set_postfix(loss=f"{v:.4f}", aux=f"{tr._aux_last:.3f}",
                         lr=f"{tr.sched.get_last_lr()[0]:.2e}",
                         **({"scene": f"{tr.scene_losses[-1]:.3f}"} if tr.scene_losses else {}))
+        if i + 1 == BUDGET_CHECK_STEPS[0]:
+            t_check = time.monotonic()
+        elif i + 1 == BUDGET_CHECK_STEPS[1] and t_check is not None:
+            now = time.monotonic()
+            msg = budget_warning(cfg, i + 1, now - t_start,
+                                 (now - t_check) / (BUDGET_CHECK_STEPS[1] - BUDGET_CHECK_STEPS[0]))
+            if msg:
+                log.warning("%s", msg)
         if not cfg.progress and (time.monotonic() - last_log >= PROGRESS_LOG_S
                                  or i + 1 == cfg.steps):
             # Without the bar (logs to a file) a line a minute says how far it is.
