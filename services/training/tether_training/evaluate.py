@@ -178,7 +178,7 @@ class Progress:
 
     def update(self, status, q, t: float | None = None) -> None:
         """One status poll; `t` is its time in seconds (default: now)."""
-        t = time.monotonic() if t is None else t
+        now = time.monotonic() if t is None else t
         obj = next((o for o in status.objects if o.name == self.name), None)
         if obj is None:
             return
@@ -190,9 +190,9 @@ class Progress:
         d = min(float(np.linalg.norm(t - p)) for t in tools.values())
         self.d_min = d if self.d_min is None else min(self.d_min, d)
         if self.first_close_nearest is None:
-            self._first_close(status, q, tools, p, t)
+            self._first_close(status, q, tools, p, now)
         self._count_closes(q)
-        self._last = (t, tools)
+        self._last = (now, tools)
 
     def _count_closes(self, q) -> None:
         """Closes of any gripper, with hysteresis: closed below CLOSED_FRACTION of its range
@@ -207,7 +207,7 @@ class Progress:
             self.closes += int(now and not was)
             self._closed[i] = now
 
-    def _first_close(self, status, q, tools, target, t: float) -> None:
+    def _first_close(self, status, q, tools, target, now: float) -> None:
         """At the first poll where some gripper is CLOSED_FRACTION of its range below where
         it started: that tool's horizontal distance to the target, the nearest cube, and the
         tool's speed since the poll before."""
@@ -222,9 +222,9 @@ class Progress:
                          for o in status.objects if o.name.endswith("_cube")}
                 self.first_close_named_m = float(np.hypot(*(target[:2] - xy)))
                 self.first_close_nearest = min(cubes, key=cubes.get) if cubes else ""
-                if self._last is not None and t > self._last[0]:
+                if self._last is not None and now > self._last[0]:
                     step = np.linalg.norm(tools[i] - self._last[1][i])
-                    self.first_close_speed_m_s = float(step / (t - self._last[0]))
+                    self.first_close_speed_m_s = float(step / (now - self._last[0]))
                 return
 
 
