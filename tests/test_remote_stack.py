@@ -267,5 +267,12 @@ def test_identity_not_in_acl_gets_no_policy_and_cannot_command(stack):
     ticks = _cmd_ticks(watch.log_text())
     assert [t for t in ticks if t < 1_000_000], "the robot's own commands did not arrive"
     assert not [t for t in ticks if t >= 1_000_000], "foreign commands were delivered"
+    # The robot is still served: RUNNING again within a few seconds. A single status can
+    # catch a HOLDING from the emulated WiFi's own drops (wifi-busy), which the cut test
+    # shows resolves; what the intruder must not cause is a stop or a limit violation.
+    t_after = time.time()
+    _wait(lambda: any(s["state"] == RUNNING and s["t"] > t_after
+                      for s in stack["ev"].all("status")),
+          15, "RUNNING after the intruder", stack["smoother"])
     s = stack["ev"].status()
-    assert s["state"] == RUNNING and s["violations"] == 0, s
+    assert s["violations"] == 0, s
