@@ -598,7 +598,7 @@ def write_loss_plot(losses: list[float], path: Path, aux: list[float] | None = N
 
 PROGRESS_LOG_S = 60.0   # s between progress lines when the bar is off
 # The step time for the --max-minutes check is measured between these steps: the first few
-# are slow (allocation, the first scene validation), and a run of about 30 is a fair median.
+# are slow (allocation, the first scene validation); the mean over the 30 after them is fair.
 BUDGET_CHECK_STEPS = (10, 40)
 
 
