@@ -170,7 +170,10 @@ def test_shipped_checkpoint_loads_and_serves(recording, tmp_path) -> None:
     _serve_one_request(ck, recording, tmp_path / "logs")
 
 
-def _serve_one_request(ck: Path, recording: Path, log_dir: Path | None = None) -> None:
+def _serve_one_request(ck: Path, recording: Path, log_dir: Path | None = None,
+                       action_mode: str | None = None):
+    """One request to the real VLM encoder and action expert serving `ck` (decoding in
+    `action_mode`, None: the checkpoint's); returns the ActionChunk."""
     from tether_bus import Bus, TransportConfig, open_session
     from tether_recorder.reader import open_episodes
     from tether_schemas.tensors import from_tensor
@@ -194,7 +197,8 @@ def _serve_one_request(ck: Path, recording: Path, log_dir: Path | None = None) -
                            "--listen", vlm_ep, env=env)
         stack.need(vlm, "ready", 60)
         exp = stack.python("expert", "tether_expert", "--model", "tiny", "--checkpoint", str(ck),
-                           "--vlm-model", "tiny", "--connect", vlm_ep, "--listen", pol_ep, env=env)
+                           "--vlm-model", "tiny", "--connect", vlm_ep, "--listen", pol_ep,
+                           *(["--action-mode", action_mode] if action_mode else []), env=env)
         stack.need(exp, "ready", 60)
         session = open_session(TransportConfig(mode="peer", connect=(pol_ep,)))
         bus = Bus(session, name="test")
@@ -215,11 +219,14 @@ def _serve_one_request(ck: Path, recording: Path, log_dir: Path | None = None) -
     assert wp.shape == (32, len(desc.joints)) and np.isfinite(wp).all()
     canonical = from_tensor(reply.canonical)
     assert canonical.shape == (32, 80)
-    # Served like trained: in joint mode the ee slots are masked out (training never fills
-    # them), not left holding the sampler's noise.
+    # Served like trained: for a joint-mode policy the ee slots are masked out (training never
+    # fills them), not left holding the sampler's noise.
+    from tether_expert.checkpoint import load_config
     from tether_expert.codec import layout as L
-    for sl in (L.block(0, L.EE_POS), L.block(0, L.EE_ROTVEC)):
-        assert np.all(canonical[:, sl] == 0), canonical[:, sl]
+    if load_config(ck).action_mode == "joint":
+        for sl in (L.block(0, L.EE_POS), L.block(0, L.EE_ROTVEC)):
+            assert np.all(canonical[:, sl] == 0), canonical[:, sl]
+    return reply
 
 
 @pytest.mark.parametrize("preset,layout", [("tiny", "images"), ("tiny-context", "images"),

@@ -24,6 +24,10 @@ def add_arguments(p) -> None:
     p.add_argument("--noise-scale", type=float, default=None, metavar="S",
                    help="the action expert's initial flow noise x S (0: deterministic; "
                         "default: the checkpoint's noise_scale)")
+    p.add_argument("--action-mode", choices=["joint", "ee"], default=None,
+                   help="how the action expert decodes chunks: joint slots, or IK from the "
+                        "ee deltas (a policy trained with --action-mode ee); default: the "
+                        "checkpoint's")
     p.add_argument("--traces", action="store_true",
                    help="per episode, the gripper path and object heights as LOG_DIR/"
                         "<task>-<wording>-<seed>.png (and -trace.json)")
@@ -42,18 +46,19 @@ def run(args) -> int:
                          kinds=tuple(k.strip() for k in args.wordings.split(",") if k.strip()),
                          link_profile=args.link, method=args.method, model_id=args.model,
                          log_dir=Path(args.log_dir), traces=args.traces,
-                         noise_scale=args.noise_scale)
+                         noise_scale=args.noise_scale, action_mode=args.action_mode)
         cells = evaluate(cfg)
     except (ValueError, FileNotFoundError, RuntimeError) as e:
         logging.getLogger("tether.training.eval").error("%s", e)
         return 1
     print(format_table(cells))
-    noise = args.noise_scale
-    if noise is None:   # what the served expert used: the checkpoint's
-        from tether_expert.checkpoint import load_config
+    from tether_expert.checkpoint import load_config
 
-        noise = load_config(Path(args.checkpoint)).noise_scale
-    print(json.dumps({"checkpoint": args.checkpoint, "noise_scale": noise,
+    pc = load_config(Path(args.checkpoint))
+    # what the served expert used: the checkpoint's where not given
+    noise = pc.noise_scale if args.noise_scale is None else args.noise_scale
+    mode = args.action_mode or pc.action_mode
+    print(json.dumps({"checkpoint": args.checkpoint, "noise_scale": noise, "action_mode": mode,
                       "method": args.method, "results": [c.summary() for c in cells],
                       "episodes": [vars(r) for c in cells for r in c.results]}))
     return 0

@@ -46,6 +46,10 @@ def add_arguments(p) -> None:
                    help="the VLM appends one language token saying where it locates the named "
                         "object (needs --text-first, or --init from a text-first checkpoint, "
                         "which gets a fresh one; see docs/training.md)")
+    p.add_argument("--action-mode", choices=["joint", "ee"], default="joint",
+                   help="action representation to train: joint targets only (default), or also "
+                        "the end-effector as camera-frame deltas from the observed pose "
+                        "(MODEL.md section 3), which the action expert then decodes with IK")
     p.add_argument("--state-noise", type=float, default=0.0, metavar="STD",
                    help="Gaussian noise on the state input in training, in normalised units "
                         "(targets stay the demonstrated ones: teaches steering back; 0: off)")
@@ -86,6 +90,7 @@ def run(args) -> int:
                           image_size=args.image_size, relative_joints=args.relative_joints,
                           state_input=not args.no_state_input, state_noise=args.state_noise,
                           text_first=args.text_first, target_token=args.target_token,
+                          action_mode=args.action_mode,
                           word_noise=args.word_noise, successful_only=args.successful_only,
                           scene_views=tuple(args.scene_views), scene_batch=args.scene_batch,
                           scene_val_every=args.scene_val_every, progress=not args.no_progress)

@@ -28,8 +28,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--vlm-wait", type=float, default=30.0,
                     help="s to wait at start for a vlm_encoder liveliness token before "
                          "announcing readiness")
-    ap.add_argument("--action-mode", choices=["joint", "ee"], default="joint",
-                    help="decode chunks from joint slots or with IK from ee deltas")
+    ap.add_argument("--action-mode", choices=["joint", "ee"], default=None,
+                    help="decode chunks from the joint slots, or with IK from the camera-frame "
+                         "ee deltas (only for a policy trained with --action-mode ee); "
+                         "default: the mode the checkpoint was trained in")
     ap.add_argument("--steps", type=int, default=None,
                     help="Euler steps (default: the checkpoint's, 4 or 10 with context)")
     ap.add_argument("--noise-scale", type=float, default=None, metavar="S",

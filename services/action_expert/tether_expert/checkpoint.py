@@ -30,6 +30,7 @@ log = logging.getLogger("tether.expert.checkpoint")
 
 FORMAT = "tether-policy/1"
 DEFAULT_EMBODIMENTS = ("robot_aloha", "robot_ur5e", "robot_panda")
+ACTION_MODES = ("joint", "ee")  # codec.MODES (the codec loads Pinocchio; the config must not)
 
 
 @dataclass(frozen=True)
@@ -42,6 +43,10 @@ class PolicyConfig:
     # Serving's sampling temperature (sampling.sample's noise_scale) unless the action expert
     # is given one: set where closed-loop evaluation measured a better one than 1.
     noise_scale: float = 1.0
+    # The action representation the expert was trained on (codec MODES). "joint": joint and
+    # gripper slots only, so only joint decoding is meaningful. "ee": the camera-frame ee deltas
+    # too (MODEL.md section 3; the joint slots are trained as well), so either decoding works.
+    action_mode: str = "joint"
     embodiments: tuple[str, ...] = DEFAULT_EMBODIMENTS
     seed: int = 0
     format: str = FORMAT
@@ -55,6 +60,8 @@ class PolicyConfig:
             raise ConfigError("num_steps >= 1 and policy_rate_hz > 0 required")
         if not valid_noise_scale(self.noise_scale):
             raise ConfigError(f"noise_scale {self.noise_scale}: must be finite and >= 0")
+        if self.action_mode not in ACTION_MODES:
+            raise ConfigError(f"action_mode {self.action_mode!r}: expected one of {ACTION_MODES}")
 
     @property
     def chunk_len(self) -> int:

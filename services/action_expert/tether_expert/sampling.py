@@ -179,7 +179,7 @@ def sample(model: ActionExpert, inp: PolicyInputs, stats: NormStats, *, num_step
     y = w_idx = None
     if rtc is not None:
         y80 = align_prefix(rtc.prefix, rtc.prefix_start_step, chunk_step, h)
-        y_n = np.where(mask80, stats.normalize(np.where(mask80, y80, 0.0)), 0.0)
+        y_n = np.where(mask80, stats.normalize_action(np.where(mask80, y80, 0.0)), 0.0)
         if offset is not None:
             y_n = y_n - offset
         y = pack(torch.as_tensor(y_n, dtype=dtype)[None], blocks, cfg.token_dim) * tmask
@@ -216,5 +216,5 @@ def sample(model: ActionExpert, inp: PolicyInputs, stats: NormStats, *, num_step
     out_n = unpack(a, blocks)[0].detach().cpu().numpy().astype(np.float64)
     if offset is not None:
         out_n = out_n + offset
-    out = stats.unnormalize(clip_normalized(out_n))
+    out = stats.unnormalize_action(clip_normalized(out_n))
     return np.where(mask80, out, 0.0).astype(np.float32)

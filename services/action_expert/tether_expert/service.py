@@ -12,7 +12,7 @@ import logging
 import threading
 import time
 from collections import OrderedDict
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from tether_bus import Bus, QueryTimeout, RemoteError, ReplyError
@@ -43,7 +43,8 @@ class ServiceConfig:
     model_id: str
     vlm_model: str
     vlm_timeout_s: float = 5.0
-    action_mode: str = "joint"         # joint | ee: how chunks are decoded to waypoints
+    action_mode: str | None = None     # joint | ee: how chunks are decoded to waypoints;
+                                       # None: the mode the checkpoint was trained in
     hard_mask_jacobian: str = "vjp"    # RTC_METHOD_HARD_MASK guidance variant
     default_beta: float = 5.0
     num_steps: int | None = None       # None: the checkpoint's (4, or 10 with context)
@@ -51,7 +52,7 @@ class ServiceConfig:
     codec_cache: int = 16
 
     def __post_init__(self) -> None:
-        if self.action_mode not in ("joint", "ee"):
+        if self.action_mode not in (None, "joint", "ee"):
             raise ValueError(f"action_mode {self.action_mode!r}: expected joint or ee")
         if self.hard_mask_jacobian not in ("vjp", "identity"):
             raise ValueError("hard_mask_jacobian must be vjp or identity")
@@ -65,7 +66,13 @@ class PolicyService:
     def __init__(self, policy: Policy, cfg: ServiceConfig) -> None:
         if policy.expert is None:
             raise ValueError("policy has no expert weights")
+        trained = policy.cfg.action_mode
+        if cfg.action_mode == "ee" and trained != "ee":
+            raise ValueError(f"action_mode ee: policy {policy.cfg.model_id!r} was trained in "
+                             f"{trained!r} mode, so its end-effector slots are untrained; serve "
+                             f"it in joint mode or train with --action-mode ee")
         self.policy, self.cfg = policy, cfg
+        self.decode_mode = cfg.action_mode or trained
         self._codecs: OrderedDict[str, object] = OrderedDict()
         self._lock = threading.Lock()  # one sampling at a time
         self._bus: Bus | None = None
@@ -89,9 +96,10 @@ class PolicyService:
                 break
             time.sleep(0.2)
         bus.liveliness_token("action_expert")
-        log.info("action_expert %s ready (H=%d, %d steps, noise scale %g, VLM %s)",
-                 self.cfg.model_id, self.policy.cfg.chunk_len, self.num_steps,
-                 self.noise_scale, self.cfg.vlm_model)
+        log.info("action_expert %s ready (H=%d, %d steps, noise scale %g, trained on %s "
+                 "actions, decoding %s, VLM %s)", self.cfg.model_id, self.policy.cfg.chunk_len,
+                 self.num_steps, self.noise_scale, self.policy.cfg.action_mode,
+                 self.decode_mode, self.cfg.vlm_model)
 
     def warm_up(self, rounds: int = 2) -> float:
         """First sampling passes are several times slower (allocator, kernel selection); run
@@ -219,7 +227,7 @@ class PolicyService:
                 raise ReplyError(E.ERROR_CODE_INVALID_ARGUMENT, f"history[{i}]: NaN/inf")
             out.append(HistoryEntry(step=h.step, images=imgs,
                                     state=to_tensor(stats.normalize(s)),
-                                    actions=to_tensor(stats.normalize(a))))
+                                    actions=to_tensor(stats.normalize_action(a))))
         return out
 
     def _rtc(self, req: InferenceRequest) -> tuple[RtcConfig | None, int]:
@@ -252,6 +260,27 @@ class PolicyService:
                              f"rtc.execution_horizon {cfg.execution_horizon} > chunk length "
                              f"{self.policy.cfg.chunk_len}")
         return cfg, m
+
+    @staticmethod
+    def _prefix_at(codec, prefix: np.ndarray, q: np.ndarray) -> np.ndarray:
+        """The RTC prefix with its end-effector slots re-expressed from the current observation.
+
+        The smoother sends back the previous chunk's canonical rows, whose ee slots are deltas
+        from the pose and camera axes of *that* chunk's observation; guiding the new chunk with
+        them would pull it toward targets shifted by however far the arm has moved since. The
+        prefix's own joint slots (trained on the same trajectory) give the absolute targets, and
+        encoding them against q puts them in the new chunk's frame."""
+        from tether_expert.codec import CodecError
+
+        try:
+            q_prefix = codec.decode_chunk(prefix, q, mode="joint")
+            ee = codec.encode_actions(q_prefix, q, mode="ee")
+        except CodecError as e:
+            raise ReplyError(E.ERROR_CODE_INVALID_ARGUMENT, f"rtc.prefix: {e}") from None
+        dims = codec.mask_for("ee") & ~codec.mask_for("joint")
+        out = np.array(prefix, np.float32)
+        out[:, dims] = ee[:, dims]
+        return out
 
     def _features(self, req: InferenceRequest, frames, history, deadline: float | None
                   ) -> VlmFeatures:
@@ -304,15 +333,18 @@ class PolicyService:
         state = codec.encode_state(q)
         poses = codec.camera_poses(q)
         refs = codec.reference_camera_poses(q)
+        if rtc is not None and self.policy.cfg.action_mode == "ee":
+            rtc = replace(rtc, prefix=self._prefix_at(codec, rtc.prefix, q))
         t3 = time.perf_counter()
 
         try:
             vis = expect(feats.visual_tokens, field="visual_tokens", dtype=DType.DTYPE_FLOAT32,
                          shape=(None, self.policy.cfg.expert.d_vlm))
             inp = PolicyInputs(
-                # The dims of the decoding mode, as in training (dataset: mask_for(mode)):
-                # in joint mode the ee slots stay masked, never left as noise.
-                state=state, mask=codec.mask_for(self.cfg.action_mode), state_mask=codec.mask,
+                # The dims of the mode trained in, as in training (dataset: mask_for(mode)):
+                # for a joint-mode policy the ee slots stay masked, never left as noise.
+                state=state, mask=codec.mask_for(self.policy.cfg.action_mode),
+                state_mask=codec.mask,
                 ee_types=tuple(int(t) for t in codec.ee_types),
                 # Token order = the codec's arm order, which ee_types and refs follow too.
                 blocks=tuple(int(i) for i in codec.arm_indices),
@@ -342,7 +374,7 @@ class PolicyService:
         from tether_expert.codec import CodecError
 
         try:
-            waypoints = codec.decode_chunk(chunk, q, mode=self.cfg.action_mode)
+            waypoints = codec.decode_chunk(chunk, q, mode=self.decode_mode)
         except CodecError as e:
             raise ReplyError(E.ERROR_CODE_INTERNAL, f"decode: {e}") from None
         t5 = time.perf_counter()
@@ -352,7 +384,7 @@ class PolicyService:
             step=req.step, dt=1.0 / rate, canonical=to_tensor(chunk.astype(np.float32)),
             mask=to_tensor(np.asarray(codec.action_mask, bool)),
             waypoints=to_tensor(np.asarray(waypoints, np.float64)),
-            mode=(ActionMode.ACTION_MODE_JOINT if self.cfg.action_mode == "joint"
+            mode=(ActionMode.ACTION_MODE_JOINT if self.decode_mode == "joint"
                   else ActionMode.ACTION_MODE_END_EFFECTOR),
             model_id=self.cfg.model_id, rtc_method=rtc_method)
         reply.header.trace_id = req.header.trace_id

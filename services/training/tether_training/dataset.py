@@ -67,8 +67,8 @@ class DatasetConfig:
             raise DatasetError("chunk_len, image_size and stride must be >= 1")
         if self.context_chunks < 0 or self.context_steps < 1:
             raise DatasetError("context_chunks >= 0 and context_steps >= 1 required")
-        if self.action_mode != "joint":
-            raise DatasetError(f"action_mode {self.action_mode!r}: only 'joint' is trained")
+        if self.action_mode not in ("joint", "ee"):
+            raise DatasetError(f"action_mode {self.action_mode!r}: expected joint or ee")
 
 
 CUBE_COLOURS = ("red", "green", "blue")
@@ -480,16 +480,18 @@ class EpisodeDataset:
         """The EmbodimentCodec of episode `episode` (Sample.episode): its kinematics."""
         return self.episodes[episode].codec
 
-    def norm_values(self, platform: str) -> tuple[np.ndarray, np.ndarray]:
-        """(values [N, 80], valid [N, 80]) of every state and valid action row of a platform:
-        what the normalisation quantiles are computed from."""
-        vals, oks = [], []
+    def norm_values(self, platform: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(values [N, 80], valid [N, 80], is_action [N]) of every state and valid action row
+        of a platform: what the normalisation quantiles are computed from."""
+        vals, oks, kinds = [], [], []
         for e in self.episodes:
             if e.platform != platform:
                 continue
             vals.append(e.states)
             oks.append(np.broadcast_to(e.state_mask, e.states.shape))
+            kinds.append(np.zeros(len(e.states), bool))
             a = e.actions[e.step_valid]
             vals.append(a)
             oks.append(np.broadcast_to(e.action_mask, a.shape))
-        return np.concatenate(vals), np.concatenate(oks)
+            kinds.append(np.ones(len(a), bool))
+        return np.concatenate(vals), np.concatenate(oks), np.concatenate(kinds)

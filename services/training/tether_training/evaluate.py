@@ -75,6 +75,7 @@ class EvalConfig:
     camera_rate_hz: float = 30.0    # the gateway's default
     traces: bool = False            # per episode <name>-trace.json and <name>.png in log_dir
     noise_scale: float | None = None  # the action expert's --noise-scale (None: checkpoint's)
+    action_mode: str | None = None    # the action expert's --action-mode (None: checkpoint's)
 
     def __post_init__(self) -> None:
         for t in self.tasks:
@@ -86,6 +87,8 @@ class EvalConfig:
             raise ValueError("episodes >= 1 and timeout_s > 0 required")
         if self.method not in METHODS:
             raise ValueError(f"method {self.method!r}: expected one of {METHODS}")
+        if self.action_mode not in (None, "joint", "ee"):
+            raise ValueError(f"action_mode {self.action_mode!r}: expected joint or ee")
         if self.noise_scale is not None:
             from tether_expert.sampling import valid_noise_scale
 
@@ -357,6 +360,7 @@ class EvalStack:
                        "--checkpoint", ck, "--vlm-model", cfg.model_id, "--threads", "1",
                        *(["--noise-scale", f"{cfg.noise_scale:g}"]
                          if cfg.noise_scale is not None else []),
+                       *(["--action-mode", cfg.action_mode] if cfg.action_mode else []),
                        "--connect", vlm_ep, "--listen", self.policy_ep)
         self.stack.need(exp, "ready", 120)
 

@@ -157,8 +157,8 @@ def collate(samples, stats: dict[str, NormStats], token_dim: int, prompts: list[
         if state_noise > 0:
             st[-1] = st[-1] + np.where(s.state_mask & not_grip,
                                        rng.normal(0.0, state_noise, CANONICAL_DIM), 0.0)
-        ac.append(np.where(s.action_mask, n.normalize(np.where(s.action_mask, s.actions, 0.0)),
-                           0.0))
+        ac.append(np.where(s.action_mask,
+                           n.normalize_action(np.where(s.action_mask, s.actions, 0.0)), 0.0))
         if relative_joints:
             ac[-1] = ac[-1] - np.where(relative_dims(s.action_mask, s.state_mask), st[-1], 0.0)
 
@@ -176,7 +176,8 @@ def collate(samples, stats: dict[str, NormStats], token_dim: int, prompts: list[
             hs.append(np.where(pres & s.state_mask, n.normalize(np.where(s.state_mask,
                                                                          s.history_states, 0.0)), 0.0))
             ha.append(np.where(pres[:, :, None] & s.action_mask,
-                               n.normalize(np.where(s.action_mask, s.history_actions, 0.0)), 0.0))
+                               n.normalize_action(np.where(s.action_mask, s.history_actions,
+                                                           0.0)), 0.0))
         history = (np.stack([s.history_images for s in samples]), t(hs), t(ha))
 
     return Batch(

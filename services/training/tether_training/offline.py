@@ -124,7 +124,7 @@ def offline_fit(cfg: OfflineConfig,
     # stride = every: the samples are policy steps 0, every, 2 every, ... of each episode.
     ds = EpisodeDataset(list(cfg.episodes),
                         DatasetConfig(chunk_len=pc.chunk_len, image_size=pc.vlm.image_size,
-                                      stride=cfg.every))
+                                      stride=cfg.every, action_mode=pc.action_mode))
     missing = sorted({e.platform for e in ds.episodes} - set(pol.stats))
     if missing:
         raise ValueError(f"{cfg.checkpoint}: no normalisation stats for {missing}; "

@@ -74,6 +74,7 @@ class TrainConfig:
     relative_joints: bool = False  # a preset's expert models joints relative to the state
     state_input: bool = True       # False: a preset's expert gets no proprioception
     state_noise: float = 0.0       # std of training noise on the state input (forward.collate)
+    action_mode: str = "joint"     # "ee": also the camera-frame ee deltas (MODEL.md section 3)
     text_first: bool = False       # a preset's VLM reads the prompt before the images
     target_token: bool = False     # the VLM appends where it locates the named object
     scene_views: tuple[str, ...] = ()  # scene_views.py files: localisation-only samples
@@ -105,6 +106,8 @@ class TrainConfig:
                              "it needs aux_weight > 0")
         if not 0 <= self.word_noise <= 1:
             raise TrainError(f"word_noise {self.word_noise}: a probability in [0, 1]")
+        if self.action_mode not in ("joint", "ee"):
+            raise TrainError(f"action_mode {self.action_mode!r}: expected joint or ee")
         if not 0 <= self.state_noise < 1:
             raise TrainError(f"state_noise {self.state_noise}: a std in normalised units, "
                              f"in [0, 1) (0 = off)")
@@ -223,11 +226,11 @@ class Augmenter:
 
 def initial_policy(init: str, seed: int, image_size: int = 0, relative_joints: bool = False,
                    state_input: bool = True, text_first: bool = False,
-                   target_token: bool = False):
+                   target_token: bool = False, action_mode: str = "joint"):
     """A preset name builds an untrained policy from `seed` (at `image_size` when > 0, with
-    relative joint targets if asked); a directory loads a checkpoint (whose image size and
-    target parameterisation its weights fix). `target_token` on a text-first checkpoint without
-    one adds a fresh one (`with_target_token`)."""
+    relative joint targets if asked); a directory loads a checkpoint (whose image size, target
+    parameterisation and action mode its weights fix). `target_token` on a text-first
+    checkpoint without one adds a fresh one (`with_target_token`)."""
     from tether_expert.checkpoint import POLICY_PRESETS, build_policy, load_checkpoint, policy_preset
 
     if init in POLICY_PRESETS:
@@ -242,7 +245,7 @@ def initial_policy(init: str, seed: int, image_size: int = 0, relative_joints: b
         if relative_joints or not state_input:
             pc = replace(pc, expert=replace(pc.expert, relative_joints=relative_joints,
                                             state_input=state_input))
-        return build_policy(pc, seed=seed)
+        return build_policy(replace(pc, action_mode=action_mode), seed=seed)
     path = Path(init)
     if not (path / "config.json").exists():
         raise TrainError(f"--init {init!r}: neither a policy preset ({', '.join(POLICY_PRESETS)}) "
@@ -263,6 +266,11 @@ def initial_policy(init: str, seed: int, image_size: int = 0, relative_joints: b
                              f"first, so no visual token can read the instruction; start from "
                              f"a text-first checkpoint or a preset with --text-first")
         with_target_token(pol, seed)
+    if action_mode != pol.cfg.action_mode:
+        # The normalisation of the ee slots (and what the weights learned there) is the mode's.
+        raise TrainError(f"--action-mode {action_mode}: checkpoint {init} was trained in "
+                         f"{pol.cfg.action_mode!r} mode; start from a preset, or pass "
+                         f"--action-mode {pol.cfg.action_mode}")
     if not state_input and pol.cfg.expert.state_input:
         raise TrainError(f"--no-state-input: checkpoint {init} reads the state (its weights "
                          f"fix that); start from a preset")
@@ -283,23 +291,36 @@ def with_target_token(pol, seed: int) -> None:
     pol.cfg = replace(pol.cfg, vlm=vcfg)
 
 
+def _quantiles(vals: np.ndarray, ok: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    q01, q99 = -np.ones(vals.shape[1]), np.ones(vals.shape[1])
+    for d in range(vals.shape[1]):
+        v = vals[ok[:, d], d]
+        if len(v):
+            lo, hi = np.quantile(v, 0.01), np.quantile(v, 0.99)
+            mid, half = (lo + hi) / 2, max((hi - lo) / 2, 0.02)
+            q01[d], q99[d] = mid - half, mid + half
+    return q01, q99
+
+
 def compute_stats(ds, platforms: list[str]) -> dict:
     """q01/q99 per populated dim over every state and valid action of the platform; dims
     without data keep [-1, 1]; near-constant dims get a minimum span (a joint that never moved
-    must not turn millimetres into saturated inputs)."""
-    from tether_expert.normalize import NormStats
+    must not turn millimetres into saturated inputs). Where the actions populate end-effector
+    slots (ee mode: deltas, not the state's absolute pose), those get their own action
+    quantiles and the state's come from states alone; joints and grippers stay shared."""
+    from tether_expert.normalize import NormStats, shared_dims
 
     out = {}
     for p in platforms:
-        vals, ok = ds.norm_values(p)
-        q01, q99 = -np.ones(vals.shape[1]), np.ones(vals.shape[1])
-        for d in range(vals.shape[1]):
-            v = vals[ok[:, d], d]
-            if len(v):
-                lo, hi = np.quantile(v, 0.01), np.quantile(v, 0.99)
-                mid, half = (lo + hi) / 2, max((hi - lo) / 2, 0.02)
-                q01[d], q99[d] = mid - half, mid + half
-        out[p] = NormStats(q01, q99)
+        vals, ok, is_action = ds.norm_values(p)
+        both = shared_dims()
+        sep = ~both & ok[is_action].any(axis=0)
+        if not sep.any():
+            out[p] = NormStats(*_quantiles(vals, ok))
+            continue
+        q01, q99 = _quantiles(vals, ok & (both | ~is_action[:, None]))
+        a01, a99 = _quantiles(vals, ok & (both | is_action[:, None]))
+        out[p] = NormStats(q01, q99, np.where(sep, a01, q01), np.where(sep, a99, q99))
     return out
 
 
@@ -334,12 +355,13 @@ class Trainer:
         torch.set_num_threads(cfg.threads)
         seed_everything(cfg.seed)
         self.policy = initial_policy(cfg.init, cfg.seed, cfg.image_size, cfg.relative_joints,
-                                     cfg.state_input, cfg.text_first, cfg.target_token)
+                                     cfg.state_input, cfg.text_first, cfg.target_token,
+                                     cfg.action_mode)
         pc = self.policy.cfg
         self.ds = EpisodeDataset(list(cfg.episodes), DatasetConfig(
             chunk_len=pc.chunk_len, image_size=pc.vlm.image_size, stride=cfg.stride,
             context_chunks=pc.vlm.context_chunks, context_steps=pc.vlm.context_steps,
-            successful_only=cfg.successful_only))
+            successful_only=cfg.successful_only, action_mode=cfg.action_mode))
         platforms = self.ds.platforms
         stats = compute_stats(self.ds, platforms)
         for name, s in self.policy.stats.items():
