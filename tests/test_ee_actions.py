@@ -131,6 +131,9 @@ def test_ee_policy_trains_and_is_served_with_ik_and_a_joint_one_refuses(
     canonical, wp = from_tensor(reply.canonical), from_tensor(reply.waypoints)
     assert np.abs(canonical[:, ee]).max() > 0, "an ee policy fills its ee slots"
     codec = load_codec(recording)
+    # its joint slots are the IK solution that is executed (the next RTC prefix derives from
+    # them); the UR5e's 6 arm joints and its gripper are slots 0-5 and 16
+    np.testing.assert_allclose(canonical[:, :6], wp[:, :6], atol=1e-5)
     assert np.all(wp >= codec.lower - 1e-9) and np.all(wp <= codec.upper + 1e-9)
     reply_j = _serve_one_request(out, recording, tmp_path / "logs-j", action_mode="joint")
     assert reply_j.mode == ActionMode.ACTION_MODE_JOINT

@@ -375,6 +375,14 @@ class PolicyService:
 
         try:
             waypoints = codec.decode_chunk(chunk, q, mode=self.decode_mode)
+            if self.decode_mode == "ee":
+                # The reply's joint slots become the IK solution: the smoother sends this
+                # chunk back as the next RTC prefix, whose ee slots _prefix_at re-derives from
+                # its joint slots, so they must be what is executed, not the model's own
+                # joint guess (which can sit centimetres from its ee deltas).
+                joints = codec.mask_for("joint")
+                chunk = np.where(joints, codec.encode_actions(waypoints, q, mode="joint"),
+                                 chunk).astype(np.float32)
         except CodecError as e:
             raise ReplyError(E.ERROR_CODE_INTERNAL, f"decode: {e}") from None
         t5 = time.perf_counter()
