@@ -9,6 +9,8 @@ ee slots are re-expressed from the new observation.
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -110,12 +112,14 @@ def _embed(cols: np.ndarray, dims: np.ndarray) -> np.ndarray:
     return out
 
 
+@pytest.mark.timeout(600)  # training plus two served stacks: about 2 min on an idle 2-core VM
 def test_ee_policy_trains_and_is_served_with_ik_and_a_joint_one_refuses(
         recording, tmp_path) -> None:  # noqa: F811 (the imported fixture)
     from tether_expert.checkpoint import load_checkpoint
     from tether_expert.service import PolicyService, ServiceConfig
     from tether_schemas.tensors import from_tensor
     from tether_schemas.v1.policy_pb2 import ActionMode
+    from tether_training.procs import loopback
     from tether_training.train import Trainer, TrainError, initial_policy
 
     tr = Trainer(_small_cfg(recording, tmp_path / "ee", aux_weight=0.0, action_mode="ee"))
@@ -144,6 +148,11 @@ def test_ee_policy_trains_and_is_served_with_ik_and_a_joint_one_refuses(
     with pytest.raises(ValueError, match="trained in 'joint' mode"):
         PolicyService(load_checkpoint(jout, expert=True),
                       ServiceConfig(model_id="tiny", vlm_model="tiny", action_mode="ee"))
+    # the process says so and exits 2 before it opens a session
+    r = subprocess.run([sys.executable, "-m", "tether_expert", "--model", "tiny",
+                        "--checkpoint", str(jout), "--action-mode", "ee",
+                        "--listen", loopback()], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "trained in 'joint' mode" in r.stderr, (r.returncode, r.stderr)
     with pytest.raises(TrainError, match="trained in 'joint' mode"):
         initial_policy(str(jout), 0, action_mode="ee")
 

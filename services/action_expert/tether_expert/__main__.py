@@ -64,13 +64,13 @@ def main(argv: list[str] | None = None) -> int:
                             vlm_timeout_s=args.vlm_timeout, action_mode=args.action_mode,
                             hard_mask_jacobian=args.hard_mask_jacobian, num_steps=args.steps,
                             noise_scale=args.noise_scale)
+        service = PolicyService(policy, cfg)  # refuses ee decoding of a joint-trained policy
     except (ConfigError, FileNotFoundError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     if stop.is_set():
         return 0
     session = open_session(transport)
-    service = PolicyService(policy, cfg)
     try:
         service.start(Bus(session, name="action_expert"), vlm_wait_s=args.vlm_wait, stop=stop)
         while not stop.is_set():

@@ -268,8 +268,9 @@ class PolicyService:
         The smoother sends back the previous chunk's canonical rows, whose ee slots are deltas
         from the pose and camera axes of *that* chunk's observation; guiding the new chunk with
         them would pull it toward targets shifted by however far the arm has moved since. The
-        prefix's own joint slots (trained on the same trajectory) give the absolute targets, and
-        encoding them against q puts them in the new chunk's frame."""
+        prefix's joint slots are what was executed (with IK decoding the reply carries the IK
+        solution there), so they give the absolute targets, and encoding them against q puts
+        them in the new chunk's frame."""
         from tether_expert.codec import CodecError
 
         try:
