@@ -675,8 +675,11 @@ def train(cfg: TrainConfig) -> Trainer:
             # Without the bar (logs to a file) a line a minute says how far it is.
             last_log = time.monotonic()
             per = (last_log - t_start) / (i + 1)
-            log.info("step %d/%d: loss %.4f, aux %.3f, lr %.2e, %.2f s/step, %.0f min left",
-                     i + 1, cfg.steps, v, tr._aux_last, tr.sched.get_last_lr()[0], per,
+            # no auxiliary loss: heads off, or no sample of the batch has a target (all after
+            # its grasp), which the log used to print as "aux nan"
+            aux = "-" if math.isnan(tr._aux_last) else f"{tr._aux_last:.3f}"
+            log.info("step %d/%d: loss %.4f, aux %s, lr %.2e, %.2f s/step, %.0f min left",
+                     i + 1, cfg.steps, v, aux, tr.sched.get_last_lr()[0], per,
                      per * (cfg.steps - i - 1) / 60)
         if tr.scenes is not None and ((i + 1) % cfg.scene_val_every == 0 or i == 0):
             _log_scene_validation(tr)
