@@ -100,21 +100,24 @@ class NormStats:
         return cls(np.quantile(x, 0.01, axis=0), np.quantile(x, 0.99, axis=0))
 
 
-def relative_dims(action_mask: np.ndarray, state_mask: np.ndarray) -> np.ndarray:
-    """bool [80]: the joint slots (0-6 of each arm block) that both the action and the state
-    populate. An expert with `relative_joints` models these as action - state (normalised)."""
+def _joint_slots() -> np.ndarray:
+    """bool [80]: slots 0-6 of each arm block."""
     joints = np.zeros(CANONICAL_DIM, bool)
     for b in range(CANONICAL_DIM // ARM_DIMS):
         joints[b * ARM_DIMS:b * ARM_DIMS + JOINT_DIMS] = True
-    return joints & np.asarray(action_mask, bool) & np.asarray(state_mask, bool)
+    return joints
+
+
+def relative_dims(action_mask: np.ndarray, state_mask: np.ndarray) -> np.ndarray:
+    """bool [80]: the joint slots (0-6 of each arm block) that both the action and the state
+    populate. An expert with `relative_joints` models these as action - state (normalised)."""
+    return _joint_slots() & np.asarray(action_mask, bool) & np.asarray(state_mask, bool)
 
 
 def shared_dims() -> np.ndarray:
     """bool [80]: the dims a state and an action mean alike (joint and gripper slots, both
     absolute), whose quantiles must stay shared (relative joints subtract one from the other)."""
-    m = np.zeros(CANONICAL_DIM, bool)
-    for b in range(CANONICAL_DIM // ARM_DIMS):
-        m[b * ARM_DIMS:b * ARM_DIMS + JOINT_DIMS] = True
+    m = _joint_slots()
     m[list(GRIPPER_DIMS)] = True
     return m
 
