@@ -10,13 +10,13 @@ Never imported by production code.
 from __future__ import annotations
 
 import argparse
+import logging
 import os
-import signal
 import subprocess
-import threading
 import time
 
 from tether_bus import Bus, TransportConfig, add_transport_args, open_session
+from tether_bus.process import stop_on_signals
 
 
 def note(path: str, text: str) -> None:
@@ -32,9 +32,7 @@ def main() -> int:
     p.add_argument("--child", action="store_true")
     p.add_argument("--stop-delay", type=float, default=0.2, help="time to 'bring to a hold'")
     args = p.parse_args()
-    stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    stop = stop_on_signals(logging.getLogger("orch_service"))
     session = open_session(TransportConfig.from_args(args))
     bus = Bus(session, name=args.name)
     child = subprocess.Popen(["sleep", "300"]) if args.child else None

@@ -11,13 +11,14 @@ Each line of output is one event; tests read them. Never imported by production 
 from __future__ import annotations
 
 import argparse
+import logging
 import signal
-import threading
 import time
 
 from tether_bus import (
     Bus, BusError, TransportConfig, add_transport_args, open_session,
 )
+from tether_bus.process import stop_on_signals
 from tether_schemas import ActionChunk, InferenceRequest, JointCommand
 
 
@@ -28,8 +29,7 @@ def main() -> int:
     p.add_argument("--duration", type=float, default=120.0)
     add_transport_args(p)
     args = p.parse_args()
-    stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    stop = stop_on_signals(logging.getLogger("remote_agent"), signals=(signal.SIGTERM,))
     try:
         session = open_session(TransportConfig.from_args(args))
     except Exception as e:  # the test asserts on this line (no credentials -> no session)

@@ -14,12 +14,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import signal
 import sys
 import threading
 import time
 
 from tether_bus import Bus, TransportConfig, add_transport_args, open_session
+from tether_bus.process import stop_on_signals
 from tether_schemas import ActionChunk, InferenceRequest, SmootherStatus
 
 _lock = threading.Lock()
@@ -36,8 +38,7 @@ def main() -> int:
     p.add_argument("--robot-id", default="aloha0")
     add_transport_args(p)
     args = p.parse_args()
-    stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    stop = stop_on_signals(logging.getLogger("remote_stack_observer"), signals=(signal.SIGTERM,))
     session = open_session(TransportConfig.from_args(args))
     bus = Bus(session, name="observer", robot_id=args.robot_id)
 

@@ -10,10 +10,9 @@ from __future__ import annotations
 import argparse
 import logging
 import os
-import signal
-import threading
 
 from tether_bus import Bus, TransportConfig, add_transport_args, open_session
+from tether_bus.process import stop_on_signals
 
 log = logging.getLogger("tether.router")
 
@@ -31,9 +30,7 @@ def main(argv: list[str] | None = None) -> int:
     cfg = TransportConfig.from_args(args)
     if not cfg.listen and not cfg.config_file:
         p.error("a router needs a --listen endpoint (or listen/endpoints in --config)")
-    stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    stop = stop_on_signals(log)
     session = open_session(cfg)
     bus = Bus(session, name="router")
     bus.liveliness_token("router", str(session.info.zid()))

@@ -289,13 +289,10 @@ class Supervisor:
 
     # -- main ----------------------------------------------------------------------------
     def install_signal_handlers(self) -> None:
-        def on_signal(signum, _frame) -> None:
-            if not self.stopping.is_set():
-                log.info("%s: stopping (reverse dependency order)", signal.Signals(signum).name)
-            self.stopping.set()
+        """SIGINT/SIGTERM set `stopping` (through a relay thread: see tether_bus.process)."""
+        from tether_bus.process import stop_on_signals
 
-        signal.signal(signal.SIGINT, on_signal)
-        signal.signal(signal.SIGTERM, on_signal)
+        stop_on_signals(log, self.stopping, text="stopping (reverse dependency order)")
 
     def run(self) -> int:
         """Start, supervise until SIGINT/SIGTERM, stop. 0 on a clean stop, 1 if start failed."""

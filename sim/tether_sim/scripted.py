@@ -22,13 +22,13 @@ import argparse
 import json
 import logging
 import math
-import signal
 import sys
 import threading
 import time
 
 import numpy as np
 from tether_bus import Bus, BusError, TransportConfig, add_transport_args, open_session
+from tether_bus.process import stop_on_signals
 from tether_schemas import (
     ActionChunk, EmbodimentDescription, EpisodeStatus, JointState, ResetRequest, SmootherStatus,
 )
@@ -294,9 +294,7 @@ def plan_dt(desc: EmbodimentDescription) -> float:
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = stop_on_signals(log)
     try:
         return run(args, stop)
     except TimeoutError as e:

@@ -10,6 +10,7 @@ and a Rerun file (.rrd) are written under --out.
 from __future__ import annotations
 
 import json
+import logging
 import os
 import signal
 import socket
@@ -20,6 +21,8 @@ import time
 from pathlib import Path
 
 from tether_cli.paths import ROOT
+
+log = logging.getLogger("tether.demo")
 
 SHIPPED_CHECKPOINT = ROOT / "checkpoints" / "tiny"
 
@@ -118,6 +121,7 @@ class _Watch:
 
 def run(args) -> int:
     from tether_bus import Bus, QueryTimeout, TransportConfig, open_session
+    from tether_bus.process import stop_on_signals
     from tether_orchestration import load
     from tether_orchestration.background import BackgroundLaunch
     from tether_schemas import EpisodeStatus, ResetRequest, SmootherState
@@ -138,8 +142,8 @@ def run(args) -> int:
           f"tiny policy ({'trained' if trained else 'UNTRAINED: random motions'}: {ck})")
     print(f"  logs: {log_path}")
     result: dict = {}
-    prev = signal.signal(signal.SIGINT, lambda *_: launch.sup.stopping.set())
-    signal.signal(signal.SIGTERM, lambda *_: launch.sup.stopping.set())
+    prev = signal.getsignal(signal.SIGINT)
+    stop_on_signals(log, launch.sup.stopping)
     bus = None
     episodes: list[dict] = []
     sup = launch.sup

@@ -23,9 +23,6 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    import signal
-    import threading
-
     if args.live == bool(args.file):
         log.error("give either FILE.mcap or --live --robot-id R")
         return 2
@@ -46,15 +43,14 @@ def run(args) -> int:
         log.error("--live needs --robot-id")
         return 2
     from tether_bus import Bus, TransportConfig, TransportConfigError, open_session
+    from tether_bus.process import stop_on_signals
 
     try:
         transport = TransportConfig.from_args(args)
     except TransportConfigError as e:
         log.error("bad transport flags: %s", e)
         return 2
-    stop = threading.Event()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = stop_on_signals(log)
     session = open_session(transport)
     bus = Bus(session, name="viewer", robot_id=args.robot_id)
     try:

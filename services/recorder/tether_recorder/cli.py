@@ -6,8 +6,6 @@ from __future__ import annotations
 import argparse
 import logging
 import os
-import signal
-import threading
 import time
 
 log = logging.getLogger("tether.recorder")
@@ -33,6 +31,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from tether_bus import Bus, TransportConfig, TransportConfigError, open_session
+    from tether_bus.process import stop_on_signals
 
     from tether_recorder.recorder import Recorder, RecorderConfig, RecorderError
     from tether_recorder.mcap_sink import SinkError
@@ -45,11 +44,7 @@ def run(args: argparse.Namespace) -> int:
     except (RecorderError, SinkError, TransportConfigError, KeyError) as e:
         log.error("bad configuration: %s", e)
         return 2
-    stop = threading.Event()
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGTERM, signal.SIGINT):
-            signal.signal(sig, lambda signum, _f: (log.info("signal %d: stopping", signum),
-                                                    stop.set()))
+    stop = stop_on_signals(log)
     session = open_session(transport)
     bus = Bus(session, name="recorder", robot_id=cfg.robot_id)
     rec = Recorder(cfg, bus)

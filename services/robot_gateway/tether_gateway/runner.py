@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import logging
 import os
-import signal
 import threading
 import time
 
 from tether_bus import Bus, TransportConfig, open_session
+from tether_bus.process import stop_on_signals
 
 from tether_gateway.gateway import RobotGateway
 from tether_gateway.node import GatewayNode
@@ -25,11 +25,7 @@ def setup_logging() -> None:
 def serve(gateway: RobotGateway, transport: TransportConfig, *,
           duration_s: float | None = None, stop: threading.Event | None = None) -> GatewayNode:
     """Serve until SIGTERM/SIGINT, `stop` is set, or `duration_s` elapses; then stop safely."""
-    stop = stop or threading.Event()
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGTERM, signal.SIGINT):
-            signal.signal(sig, lambda signum, _f: (log.info("signal %d: stopping", signum),
-                                                    stop.set()))
+    stop = stop_on_signals(log, stop)
     session = open_session(transport)
     node = GatewayNode(gateway, Bus(session, name="gateway", robot_id=gateway.config.robot_id))
     try:
