@@ -2,8 +2,8 @@
 short real recording (the same one test_training.py records): the dataset's camera-frame deltas
 agree with forward kinematics and round-trip through the codec's IK, their normalisation is their
 own while joints stay shared, an ee-trained checkpoint is served by the real processes (IK by
-default, joint slots on request), a joint-trained one refuses ee decoding, and the RTC prefix's
-ee slots are re-expressed from the new observation.
+default, joint slots on request), a joint-trained one refuses ee decoding but fine-tunes into
+ee mode, and the RTC prefix's ee slots are re-expressed from the new observation.
 """
 
 from __future__ import annotations
@@ -113,7 +113,7 @@ def _embed(cols: np.ndarray, dims: np.ndarray) -> np.ndarray:
 
 
 @pytest.mark.timeout(600)  # training plus two served stacks: about 2 min on an idle 2-core VM
-def test_ee_policy_trains_and_is_served_with_ik_and_a_joint_one_refuses(
+def test_ee_policy_trains_and_is_served_with_ik_and_a_joint_one_refuses_then_finetunes(
         recording, tmp_path) -> None:  # noqa: F811 (the imported fixture)
     from tether_expert.checkpoint import load_checkpoint
     from tether_expert.service import PolicyService, ServiceConfig
@@ -153,8 +153,29 @@ def test_ee_policy_trains_and_is_served_with_ik_and_a_joint_one_refuses(
                         "--checkpoint", str(jout), "--action-mode", "ee",
                         "--listen", loopback()], capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "trained in 'joint' mode" in r.stderr, (r.returncode, r.stderr)
-    with pytest.raises(TrainError, match="trained in 'joint' mode"):
-        initial_policy(str(jout), 0, action_mode="ee")
+    # ... but it fine-tunes into ee mode: its weights and state normalisation stay, and the
+    # actions' ee slots get the dataset's own quantiles
+    ft = Trainer(_small_cfg(recording, tmp_path / "ft", steps=1, aux_weight=0.0,
+                            init=str(jout), action_mode="ee"))
+    assert np.isfinite(ft.step())
+    ft_pol = load_checkpoint(ft.save(), expert=True)
+    assert json.loads((Path(ft.cfg.out) / "config.json").read_text())["action_mode"] == "ee"
+    j_stats, ft_stats = pol_stats(jout), ft_pol.stats["robot_ur5e"]
+    ee_stats = pol.stats["robot_ur5e"]   # from scratch in ee mode on the same recording
+    assert ft_pol.cfg.action_mode == "ee" and ft_stats.separate_actions
+    np.testing.assert_array_equal(ft_stats.q01, j_stats.q01)
+    np.testing.assert_array_equal(ft_stats.q99, j_stats.q99)
+    np.testing.assert_array_equal(ft_stats.action_q01[ee], ee_stats.action_q01[ee])
+    np.testing.assert_array_equal(ft_stats.action_q01[~ee], j_stats.q01[~ee])
+    # an ee checkpoint does not go back to joint mode
+    with pytest.raises(TrainError, match="trained in 'ee' mode"):
+        initial_policy(str(out), 0, action_mode="joint")
+
+
+def pol_stats(path):
+    from tether_expert.checkpoint import load_checkpoint
+
+    return load_checkpoint(path, expert=True).stats["robot_ur5e"]
 
 
 def load_codec(recording: Path):

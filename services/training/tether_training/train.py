@@ -267,10 +267,16 @@ def initial_policy(init: str, seed: int, image_size: int = 0, relative_joints: b
                              f"a text-first checkpoint or a preset with --text-first")
         with_target_token(pol, seed)
     if action_mode != pol.cfg.action_mode:
-        # The normalisation of the ee slots (and what the weights learned there) is the mode's.
-        raise TrainError(f"--action-mode {action_mode}: checkpoint {init} was trained in "
-                         f"{pol.cfg.action_mode!r} mode; start from a preset, or pass "
-                         f"--action-mode {pol.cfg.action_mode}")
+        if pol.cfg.action_mode != "joint":
+            # Its joint slots were trained next to the ee deltas; nothing gains from forgetting
+            # those, and its action normalisation is the ee mode's.
+            raise TrainError(f"--action-mode {action_mode}: checkpoint {init} was trained in "
+                             f"{pol.cfg.action_mode!r} mode; start from a preset, or pass "
+                             f"--action-mode {pol.cfg.action_mode}")
+        # joint -> ee fine-tuning: every weight keeps what it learned (joints, grippers, the
+        # state's ee pose); the actions' ee slots start untrained and get their own quantiles
+        # (`finetune_stats`).
+        pol.cfg = replace(pol.cfg, action_mode=action_mode)
     if not state_input and pol.cfg.expert.state_input:
         raise TrainError(f"--no-state-input: checkpoint {init} reads the state (its weights "
                          f"fix that); start from a preset")
@@ -338,6 +344,19 @@ def target_norms(ds) -> dict:
     return out
 
 
+def finetune_stats(init, data):
+    """The normalisation a fine-tuned policy uses: the one its weights learned (`init`), except
+    that a joint-mode checkpoint fine-tuned in ee mode takes the dataset's action quantiles for
+    the ee slots, which it never normalised before (its state quantiles stay)."""
+    from tether_expert.normalize import NormStats
+
+    if init.separate_actions or not data.separate_actions:
+        return init
+    new = (data.action_q01 != data.q01) | (data.action_q99 != data.q99)
+    return NormStats(init.q01, init.q99, np.where(new, data.action_q01, init.q01),
+                     np.where(new, data.action_q99, init.q99))
+
+
 def _is_identity(s) -> bool:
     return bool(np.all(s.q01 == -1) and np.all(s.q99 == 1))
 
@@ -366,7 +385,7 @@ class Trainer:
         stats = compute_stats(self.ds, platforms)
         for name, s in self.policy.stats.items():
             if name in stats and not _is_identity(s):
-                stats[name] = s   # fine-tuning keeps the normalisation the weights learned
+                stats[name] = finetune_stats(s, stats[name])
         self.policy.stats = stats
         self.policy.cfg = replace(pc, embodiments=tuple(sorted(stats)), seed=cfg.seed)
         self.vlm, self.expert = self.policy.vlm, self.policy.expert
