@@ -62,6 +62,9 @@ def test_progress_records_where_the_gripper_first_closed() -> None:
     p.update(st, closed)
     assert p.first_close_nearest == "red_cube"
     assert p.first_close_named_m == pytest.approx(0.10, abs=1e-6)
+    # closed where it started, 10 cm short of the green cube along the way there
+    assert p.first_close_along_m == pytest.approx(-0.10, abs=1e-6)
+    assert p.first_close_across_m == pytest.approx(0.0, abs=1e-6)
     moved = closed.copy()
     moved[0] += 0.3
     p.update(st, moved)                        # still closed, elsewhere: the first stays
@@ -86,18 +89,37 @@ def test_progress_records_where_the_gripper_first_closed() -> None:
     step = np.linalg.norm(kin.fk(0, swung)[0] - tool)
     assert step > 0.01
     assert p2.first_close_speed_m_s == pytest.approx(step / 0.5, rel=1e-6)
+    # The miss split of a swing: the travel is +x (towards green), so the closed tool's miss
+    # is its x offset from green along it and its y offset across it (left is +y).
+    at = kin.fk(0, swung)[0]
+    assert abs(at[1] - tool[1]) > 0.005
+    assert p2.first_close_along_m == pytest.approx(at[0] - (tool[0] + 0.10), abs=1e-6)
+    assert p2.first_close_across_m == pytest.approx(at[1] - tool[1], abs=1e-6)
+    # A target under the tool's start gives no direction to split along.
+    st_red = EpisodeStatus()
+    st_red.CopyFrom(st)
+    st_red.instruction = "pick up the red cube and place it in the grey bin"
+    p3 = Progress(kin, st_red)
+    p3.update(st_red, home)
+    p3.update(st_red, closed)
+    assert p3.first_close_named_m == pytest.approx(0.0, abs=1e-6)
+    assert p3.first_close_along_m is None and p3.first_close_across_m is None
     c = Cell("pick_cube", "original", [
         EpisodeResult("pick_cube", "original", "x", 1, False, None, first_close_named_m=0.10,
                       first_close_nearest="red_cube", target="green_cube", closes=2,
-                      first_close_speed_m_s=0.03),
+                      first_close_speed_m_s=0.03, first_close_along_m=-0.08,
+                      first_close_across_m=0.06),
         EpisodeResult("pick_cube", "original", "x", 2, True, 9.0, first_close_named_m=0.01,
                       first_close_nearest="green_cube", target="green_cube", closes=3,
-                      first_close_speed_m_s=0.01),
+                      first_close_speed_m_s=0.01, first_close_along_m=0.0,
+                      first_close_across_m=-0.01),
         EpisodeResult("pick_cube", "original", "x", 3, False, None)])
     s = c.summary()
     assert (s["closed"], s["first_close_on_named"], s["first_close_nearest_named"]) == (2, 1, 1)
     assert s["first_close_named_m_median"] == pytest.approx(0.055)
     assert s["first_close_speed_m_s_median"] == pytest.approx(0.02)
+    assert s["first_close_along_m_median"] == pytest.approx(-0.04)
+    assert s["first_close_across_abs_m_median"] == pytest.approx(0.035)
     assert (s["regrasped"], s["regrasped_successes"]) == (2, 1)
 
 

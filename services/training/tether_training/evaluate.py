@@ -143,6 +143,12 @@ class EpisodeResult:
     # how fast that tool was moving then (over the poll before): a grasp that closes while
     # the arm still converges on the cube closes short of it (docs/training-results.md)
     first_close_speed_m_s: float | None = None
+    # that tool's horizontal miss split along the line from where it started to the target
+    # (positive: past the target, negative: short of it) and across it (signed, positive to
+    # the left of the travel): a policy that is unsure where the target is shrinks its reach
+    # and stops short, one that picks the wrong place misses across (Progress)
+    first_close_along_m: float | None = None
+    first_close_across_m: float | None = None
     closes: int = 0                               # gripper closes (a retry makes it 2+)
     target: str | None = None                     # the named object (the reset's instruction)
 
@@ -175,9 +181,12 @@ class Progress:
         self.first_close_named_m: float | None = None
         self.first_close_nearest: str | None = None
         self.first_close_speed_m_s: float | None = None
+        self.first_close_along_m: float | None = None
+        self.first_close_across_m: float | None = None
         self.closes = 0
         self._closed: dict[int, bool] = {}
         self._last: tuple[float, dict[int, np.ndarray]] | None = None  # previous poll's tools
+        self._tool0: dict[int, np.ndarray] = {}   # each tool where the episode started
 
     def update(self, status, q, t: float | None = None) -> None:
         """One status poll; `t` is its time in seconds (default: now)."""
@@ -190,6 +199,8 @@ class Progress:
         if q is None or self.kin is None:
             return
         tools = {i: self.kin.fk(i, q)[0] for i in self.kin.arms}
+        for i, xyz in tools.items():
+            self._tool0.setdefault(i, xyz)
         d = min(float(np.linalg.norm(t - p)) for t in tools.values())
         self.d_min = d if self.d_min is None else min(self.d_min, d)
         if self.first_close_nearest is None:
@@ -210,6 +221,18 @@ class Progress:
             self.closes += int(now and not was)
             self._closed[i] = now
 
+    def _split_miss(self, arm: int, xy: np.ndarray, target_xy: np.ndarray) -> None:
+        """The miss `xy - target` along and across the travel from the tool's start to the
+        target; none when the tool started within a centimetre of it (no direction)."""
+        travel = target_xy - self._tool0[arm][:2]
+        n = float(np.hypot(*travel))
+        if n < 0.01:
+            return
+        u = travel / n
+        miss = xy - target_xy
+        self.first_close_along_m = float(miss @ u)
+        self.first_close_across_m = float(u[0] * miss[1] - u[1] * miss[0])
+
     def _first_close(self, status, q, tools, target, now: float) -> None:
         """At the first poll where some gripper is CLOSED_FRACTION of its range below where
         it started: that tool's horizontal distance to the target, the nearest cube, and the
@@ -225,6 +248,7 @@ class Progress:
                          for o in status.objects if o.name.endswith("_cube")}
                 self.first_close_named_m = float(np.hypot(*(target[:2] - xy)))
                 self.first_close_nearest = min(cubes, key=cubes.get) if cubes else ""
+                self._split_miss(i, xy, target[:2])
                 if self._last is not None and now > self._last[0]:
                     step = np.linalg.norm(tools[i] - self._last[1][i])
                     self.first_close_speed_m_s = float(step / (now - self._last[0]))
@@ -246,6 +270,9 @@ class Cell:
                  if r.min_target_distance_m is not None]
         closes = [r for r in self.results if r.first_close_named_m is not None]
         speeds = [r.first_close_speed_m_s for r in closes if r.first_close_speed_m_s is not None]
+        along = [r.first_close_along_m for r in closes if r.first_close_along_m is not None]
+        across = [abs(r.first_close_across_m) for r in closes
+                  if r.first_close_across_m is not None]
         return {"task": self.task, "wording": self.kind, "episodes": n, "successes": k,
                 "rate": k / n if n else 0.0, "ci95": [round(lo, 4), round(hi, 4)],
                 "time_to_success_s_median": times[len(times) // 2] if times else None,
@@ -263,10 +290,20 @@ class Cell:
                     r.first_close_named_m for r in closes), 4) if closes else None,
                 "first_close_speed_m_s_median": round(statistics.median(speeds), 4)
                 if speeds else None,
+                # the miss split (EpisodeResult): median along (signed; < 0 is short of it)
+                # and median |across|
+                "first_close_along_m_median": round(statistics.median(along), 4)
+                if along else None,
+                "first_close_across_abs_m_median": round(statistics.median(across), 4)
+                if across else None,
                 # episodes that closed a gripper again after opening it (a retry, or a
                 # normal release and a stray close), and how many of those succeeded
                 "regrasped": sum(r.closes >= 2 for r in self.results),
                 "regrasped_successes": sum(r.closes >= 2 and r.success for r in self.results)}
+
+
+def _round(v: float | None) -> float | None:
+    return None if v is None else round(v, 4)
 
 
 def pick_wording(instruction: str, kind: str, rng: random.Random) -> str:
@@ -514,6 +551,8 @@ class EvalStack:
                           first_close_nearest=progress.first_close_nearest,
                           first_close_speed_m_s=None if progress.first_close_speed_m_s is None
                           else round(progress.first_close_speed_m_s, 4),
+                          first_close_along_m=_round(progress.first_close_along_m),
+                          first_close_across_m=_round(progress.first_close_across_m),
                           closes=progress.closes, target=progress.name)
         with watch.lock:
             if watch.last is not None:
@@ -588,18 +627,22 @@ def evaluate(cfg: EvalConfig) -> list[Cell]:
 def format_table(cells: list[Cell]) -> str:
     rows = [("task", "wording", "n", "success", "rate", "95% CI", "t_success (median)",
              "lifted", "closest (median)", "1st close: on / nearest named / closed",
-             "speed at 1st close (median)", "regrasped (succeeded)")]
+             "1st close miss: along / |across| (median)", "speed at 1st close (median)",
+             "regrasped (succeeded)")]
     for c in cells:
         s = c.summary()
         t = s["time_to_success_s_median"]
         d = s["min_target_distance_m_median"]
         v = s["first_close_speed_m_s_median"]
+        al, ac = s["first_close_along_m_median"], s["first_close_across_abs_m_median"]
         rows.append((s["task"], s["wording"], str(s["episodes"]), str(s["successes"]),
                      f"{s['rate']:.2f}", f"[{s['ci95'][0]:.2f}, {s['ci95'][1]:.2f}]",
                      "-" if t is None else f"{t:.1f} s", str(s["lifted"]),
                      "-" if d is None else f"{100 * d:.1f} cm",
                      f"{s['first_close_on_named']} / {s['first_close_nearest_named']} / "
-                     f"{s['closed']}", "-" if v is None else f"{100 * v:.1f} cm/s",
+                     f"{s['closed']}",
+                     "-" if al is None else f"{100 * al:+.1f} / {100 * ac:.1f} cm",
+                     "-" if v is None else f"{100 * v:.1f} cm/s",
                      f"{s['regrasped']} ({s['regrasped_successes']})"))
     w = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
     return "\n".join("  ".join(v.ljust(w[i]) for i, v in enumerate(r)) for r in rows)
