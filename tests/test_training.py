@@ -171,13 +171,18 @@ def test_shipped_checkpoint_loads_and_serves(recording, tmp_path) -> None:
 
 
 def _serve_one_request(ck: Path, recording: Path, log_dir: Path | None = None,
-                       action_mode: str | None = None):
+                       action_mode: str | None = None, noise_scale: float | None = None,
+                       encode_too: bool = False):
     """One request to the real VLM encoder and action expert serving `ck` (decoding in
-    `action_mode`, None: the checkpoint's); returns the ActionChunk."""
+    `action_mode`, None: the checkpoint's; sampling at `noise_scale`, None: the checkpoint's);
+    returns the ActionChunk, or with `encode_too` (ActionChunk, VlmFeatures, VlmEncodeRequest):
+    the VLM encoder process also asked directly, with the same views and prompt."""
     from tether_bus import Bus, TransportConfig, open_session
     from tether_recorder.reader import open_episodes
     from tether_schemas.tensors import from_tensor
-    from tether_schemas.v1.policy_pb2 import ActionChunk, InferenceRequest
+    from tether_schemas.v1.policy_pb2 import (
+        ActionChunk, InferenceRequest, VlmEncodeRequest, VlmFeatures,
+    )
     from tether_schemas.v1.robot_pb2 import Image, ImageEncoding
     from tether_training.procs import Stack, loopback
 
@@ -198,9 +203,11 @@ def _serve_one_request(ck: Path, recording: Path, log_dir: Path | None = None,
         stack.need(vlm, "ready", 60)
         exp = stack.python("expert", "tether_expert", "--model", "tiny", "--checkpoint", str(ck),
                            "--vlm-model", "tiny", "--connect", vlm_ep, "--listen", pol_ep,
-                           *(["--action-mode", action_mode] if action_mode else []), env=env)
+                           *(["--action-mode", action_mode] if action_mode else []),
+                           *(["--noise-scale", str(noise_scale)] if noise_scale is not None
+                             else []), env=env)
         stack.need(exp, "ready", 60)
-        session = open_session(TransportConfig(mode="peer", connect=(pol_ep,)))
+        session = open_session(TransportConfig(mode="peer", connect=(pol_ep, vlm_ep)))
         bus = Bus(session, name="test")
         try:
             reply, last = None, None
@@ -212,6 +219,9 @@ def _serve_one_request(ck: Path, recording: Path, log_dir: Path | None = None,
                     last = e
                     time.sleep(0.3)
             assert reply is not None, last
+            if encode_too:
+                enc = VlmEncodeRequest(images=req.observation.images, prompt=req.prompt)
+                feats = bus.query("encode", enc, VlmFeatures, timeout_s=30.0, model="tiny")
         finally:
             bus.close()
             session.close()
@@ -226,7 +236,7 @@ def _serve_one_request(ck: Path, recording: Path, log_dir: Path | None = None,
     if load_config(ck).action_mode == "joint":
         for sl in (L.block(0, L.EE_POS), L.block(0, L.EE_ROTVEC)):
             assert np.all(canonical[:, sl] == 0), canonical[:, sl]
-    return reply
+    return (reply, feats, enc) if encode_too else reply
 
 
 @pytest.mark.parametrize("preset,layout", [("tiny", "images"), ("tiny-context", "images"),

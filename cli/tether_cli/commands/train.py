@@ -46,6 +46,15 @@ def add_arguments(p) -> None:
                    help="the VLM appends one language token saying where it locates the named "
                         "object (needs --text-first, or --init from a text-first checkpoint, "
                         "which gets a fresh one; see docs/training.md)")
+    p.add_argument("--target-input", action="store_true",
+                   help="the expert also reads the target token's location, as an offset from "
+                        "each arm's reference camera in that camera's axes (needs "
+                        "--target-token; trained from the recorded location with noise; see "
+                        "docs/training.md)")
+    p.add_argument("--target-noise", type=float, default=0.015, metavar="M",
+                   help="std (metres) of the noise on the recorded location the expert reads "
+                        "in training with --target-input, about the token's own error "
+                        "(default 0.015)")
     p.add_argument("--action-mode", choices=["joint", "ee"], default="joint",
                    help="action representation to train: joint targets only (default), or also "
                         "the end-effector as camera-frame deltas from the observed pose "
@@ -90,6 +99,7 @@ def run(args) -> int:
                           image_size=args.image_size, relative_joints=args.relative_joints,
                           state_input=not args.no_state_input, state_noise=args.state_noise,
                           text_first=args.text_first, target_token=args.target_token,
+                          target_input=args.target_input, target_noise=args.target_noise,
                           action_mode=args.action_mode,
                           word_noise=args.word_noise, successful_only=args.successful_only,
                           scene_views=tuple(args.scene_views), scene_batch=args.scene_batch,

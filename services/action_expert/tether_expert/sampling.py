@@ -73,6 +73,7 @@ class PolicyInputs:
     reference_poses: np.ndarray      # [N_ee, 4, 4]
     state_mask: np.ndarray | None = None  # bool [80] state dims; None = `mask`
     blocks: tuple[int, ...] = field(default=())  # filled from the masks when empty
+    target: np.ndarray | None = None      # [4] VlmFeatures.target; None = the VLM sent none
 
 
 def soft_mask(h: int, d: int, s: int, schedule: str = "exp") -> np.ndarray:
@@ -125,6 +126,11 @@ def build_context(inp: PolicyInputs, stats: NormStats, token_dim: int,
     refs = np.asarray(inp.reference_poses, np.float64)
     if refs.shape != (len(blocks), 4, 4):
         raise SamplingError(f"reference_poses must be [{len(blocks)}, 4, 4], got {list(refs.shape)}")
+    target = None
+    if inp.target is not None:
+        target = np.asarray(inp.target, np.float64).reshape(-1)
+        if target.shape != (4,) or not np.isfinite(target).all():
+            raise SamplingError(f"target must be 4 finite numbers, got {target.tolist()}")
     state_n = np.where(smask, stats.normalize(np.where(smask, state, 0.0)), 0.0)
     offset = np.where(relative_dims(mask, smask), state_n, 0.0) if relative else None
 
@@ -141,7 +147,8 @@ def build_context(inp: PolicyInputs, stats: NormStats, token_dim: int,
         visual=t(inp.visual_tokens), visual_coords=t(inp.visual_patch_coords),
         visual_camera=t(np.asarray(inp.visual_camera_index, np.int64), torch.long),
         camera_poses=t(inp.camera_poses), reference_poses=t(refs),
-        language=t(inp.language_tokens))
+        language=t(inp.language_tokens),
+        target=None if target is None else t(target))
     return ctx, blocks, offset
 
 

@@ -356,7 +356,9 @@ class PolicyService:
                                        dtype=DType.DTYPE_FLOAT32,
                                        shape=(None, self.policy.cfg.expert.d_vlm)),
                 camera_poses=np.stack([poses[c] for c in cams]),
-                reference_poses=np.stack(refs))
+                reference_poses=np.stack(refs),
+                target=(expect(feats.target, field="target", dtype=DType.DTYPE_FLOAT32,
+                               shape=(4,)) if feats.HasField("target") else None))
         except TensorError as e:
             raise ReplyError(E.ERROR_CODE_INTERNAL, f"VLM features do not fit the expert: {e}"
                              ) from None

@@ -133,6 +133,9 @@ class Batch:
     cube_uv_mask: torch.Tensor | None = None  # [B, 3] bool
     named_cube: torch.Tensor | None = None    # [B] long, CUBE_COLOURS index or -1
     platform: str = ""            # the recorded platform of every sample of the batch
+    # what the expert reads as the VLM's target (ExpertConfig.target_input; Trainer)
+    target_in: torch.Tensor | None = None          # [B, 4] metres + yaw features
+    target_in_present: torch.Tensor | None = None  # [B] bool
 
 
 def collate(samples, stats: dict[str, NormStats], token_dim: int, prompts: list[Prompt],
@@ -213,4 +216,5 @@ def expert_context(batch: Batch, feats: Features) -> ExpertContext:
         ee_types=batch.ee_types, calibrated=batch.calibrated, visual=feats.visual,
         visual_coords=feats.visual_coords, visual_camera=feats.visual_camera,
         camera_poses=batch.camera_poses, reference_poses=batch.reference_poses,
-        language=feats.language, language_valid=feats.language_valid)
+        language=feats.language, language_valid=feats.language_valid,
+        target=batch.target_in, target_present=batch.target_in_present)

@@ -151,7 +151,7 @@ def offline_fit(cfg: OfflineConfig,
                            visual_camera_index=enc.visual_camera_index,
                            visual_patch_coords=enc.visual_patch_coords,
                            language_tokens=enc.language_tokens, camera_poses=s.camera_poses,
-                           reference_poses=s.reference_poses)
+                           reference_poses=s.reference_poses, target=enc.target)
         stats = pol.stats[p.embodiment]
         preds = np.stack([sample(pol.expert, inp, stats, num_steps=flow_steps, seed=k)
                           for k in range(cfg.draws)])                        # [D, H, 80]

@@ -39,6 +39,11 @@ from tether_training.paraphrase import held_out_wordings
 
 log = logging.getLogger("tether.training")
 
+# After the first grasp the recorded target is where the object rested, which the image no
+# longer shows; served, the token then says something else. Broad noise there teaches the
+# expert to stop relying on it once it holds the object.
+POST_GRASP_NOISE_M = 0.08
+
 
 class TrainError(ValueError):
     """A training configuration or input that cannot work."""
@@ -77,6 +82,13 @@ class TrainConfig:
     action_mode: str = "joint"     # "ee": also the camera-frame ee deltas (MODEL.md section 3)
     text_first: bool = False       # a preset's VLM reads the prompt before the images
     target_token: bool = False     # the VLM appends where it locates the named object
+    # The expert reads that location (ExpertConfig.target_input). In training it reads the
+    # recorded one plus noise of std target_noise metres per axis (post-grasp: the rest pose,
+    # which the image no longer shows, with POST_GRASP_NOISE_M), and none in a fraction
+    # target_dropout of the samples, so it also acts without one.
+    target_input: bool = False
+    target_noise: float = 0.015
+    target_dropout: float = 0.15
     scene_views: tuple[str, ...] = ()  # scene_views.py files: localisation-only samples
     scene_batch: int = 8           # scene-view rows per step (0: validation only)
     scene_val: float = 0.1         # fraction of each file's scenes held out for validation
@@ -104,6 +116,12 @@ class TrainConfig:
         if self.target_token and not self.aux_weight:
             raise TrainError("target_token's prediction is trained by the localisation loss: "
                              "it needs aux_weight > 0")
+        if self.target_input and not self.target_token:
+            raise TrainError("target_input reads the target token's location: it needs "
+                             "target_token (--target-token)")
+        if not (0 <= self.target_noise < 1 and 0 <= self.target_dropout <= 1):
+            raise TrainError(f"target_noise {self.target_noise} (metres) in [0, 1), "
+                             f"target_dropout {self.target_dropout} in [0, 1]")
         if not 0 <= self.word_noise <= 1:
             raise TrainError(f"word_noise {self.word_noise}: a probability in [0, 1]")
         if self.action_mode not in ("joint", "ee"):
@@ -226,11 +244,13 @@ class Augmenter:
 
 def initial_policy(init: str, seed: int, image_size: int = 0, relative_joints: bool = False,
                    state_input: bool = True, text_first: bool = False,
-                   target_token: bool = False, action_mode: str = "joint"):
+                   target_token: bool = False, action_mode: str = "joint",
+                   target_input: bool = False):
     """A preset name builds an untrained policy from `seed` (at `image_size` when > 0, with
     relative joint targets if asked); a directory loads a checkpoint (whose image size, target
     parameterisation and action mode its weights fix). `target_token` on a text-first
-    checkpoint without one adds a fresh one (`with_target_token`)."""
+    checkpoint without one adds a fresh one (`with_target_token`), and `target_input` on an
+    expert without it a fresh input MLP (`with_target_input`)."""
     from tether_expert.checkpoint import POLICY_PRESETS, build_policy, load_checkpoint, policy_preset
 
     if init in POLICY_PRESETS:
@@ -242,9 +262,9 @@ def initial_policy(init: str, seed: int, image_size: int = 0, relative_joints: b
                 raise TrainError("--target-token needs --text-first (the pool reads visual "
                                  "tokens, which only then can read the instruction)")
             pc = replace(pc, vlm=replace(pc.vlm, text_first=True, target_token=target_token))
-        if relative_joints or not state_input:
+        if relative_joints or not state_input or target_input:
             pc = replace(pc, expert=replace(pc.expert, relative_joints=relative_joints,
-                                            state_input=state_input))
+                                            state_input=state_input, target_input=target_input))
         return build_policy(replace(pc, action_mode=action_mode), seed=seed)
     path = Path(init)
     if not (path / "config.json").exists():
@@ -280,7 +300,27 @@ def initial_policy(init: str, seed: int, image_size: int = 0, relative_joints: b
     if not state_input and pol.cfg.expert.state_input:
         raise TrainError(f"--no-state-input: checkpoint {init} reads the state (its weights "
                          f"fix that); start from a preset")
+    if target_input and not pol.cfg.expert.target_input:
+        with_target_input(pol, seed)
     return pol
+
+
+def with_target_input(pol, seed: int) -> None:
+    """Give a loaded expert a freshly initialised target input (from `seed`), as
+    `ActionExpert` builds one; the rest of its weights stay."""
+    import torch
+    from torch import nn
+
+    from tether_expert.model.target import FEATURE_DIM
+
+    ecfg = replace(pol.cfg.expert, target_input=True)
+    d = ecfg.hidden
+    with torch.random.fork_rng():
+        torch.manual_seed(seed + 13)
+        mlp = nn.Sequential(nn.Linear(FEATURE_DIM, d), nn.SiLU(), nn.Linear(d, d))  # as built
+    pol.expert.target_mlp = mlp
+    pol.expert.cfg = ecfg
+    pol.cfg = replace(pol.cfg, expert=ecfg)
 
 
 def with_target_token(pol, seed: int) -> None:
@@ -344,6 +384,15 @@ def target_norms(ds) -> dict:
     return out
 
 
+def vlm_target_norms(norms: dict) -> tuple[tuple, ...]:
+    """VlmConfig.target_norms rows from `target_norms`' per-platform "named" (offset, scale)."""
+    rows = []
+    for p in sorted(norms):
+        off, scale = norms[p]["named"]
+        rows.append((p, float(off[0]), float(off[1]), float(scale[0]), float(scale[1])))
+    return tuple(rows)
+
+
 def finetune_stats(init, data):
     """The normalisation a fine-tuned policy uses: the one its weights learned (`init`), except
     that a joint-mode checkpoint fine-tuned in ee mode takes the dataset's action quantiles for
@@ -375,7 +424,7 @@ class Trainer:
         seed_everything(cfg.seed)
         self.policy = initial_policy(cfg.init, cfg.seed, cfg.image_size, cfg.relative_joints,
                                      cfg.state_input, cfg.text_first, cfg.target_token,
-                                     cfg.action_mode)
+                                     cfg.action_mode, cfg.target_input)
         pc = self.policy.cfg
         self.ds = EpisodeDataset(list(cfg.episodes), DatasetConfig(
             chunk_len=pc.chunk_len, image_size=pc.vlm.image_size, stride=cfg.stride,
@@ -390,6 +439,11 @@ class Trainer:
         self.policy.cfg = replace(pc, embodiments=tuple(sorted(stats)), seed=cfg.seed)
         self.vlm, self.expert = self.policy.vlm, self.policy.expert
         self.target_norm = target_norms(self.ds)
+        if self.vlm.target is not None:
+            # the units the token's (x, y) are trained in: the encoder says them in metres
+            vcfg = replace(self.vlm.cfg, target_norms=vlm_target_norms(self.target_norm))
+            self.vlm.cfg = vcfg
+            self.policy.cfg = replace(self.policy.cfg, vlm=vcfg)
         self.aux = aux_heads(self.vlm.cfg.hidden, self.vlm.cfg.tokens_per_view,
                              self.ds.platforms, cfg.seed + 5, cfg.aux_point,
                              self.vlm.cfg.text_first) \
@@ -414,6 +468,7 @@ class Trainer:
         self.aug = Augmenter(cfg, cfg.seed)
         self.gen = torch.Generator().manual_seed(cfg.seed + 3)
         self.state_rng = np.random.default_rng(cfg.seed + 7)
+        self.target_rng = np.random.default_rng(cfg.seed + 9)
         self.losses: list[float] = []
         self.aux_losses: list[float] = []
         self.step_s: list[float] = []
@@ -456,11 +511,32 @@ class Trainer:
         b = collate(samples, self.policy.stats, self.expert.cfg.token_dim, prompts, images,
                     relative_joints=self.expert.cfg.relative_joints,
                     state_noise=self.cfg.state_noise if train else 0.0, rng=self.state_rng)
+        if self.expert.cfg.target_input:
+            b.target_in, b.target_in_present = self.target_inputs(samples, train)
         if train:
             b.images = self.aug.images(b.images)
             if b.history is not None:
                 b.history = (self.aug.images(b.history[0]),) + b.history[1:]
         return b
+
+    def target_inputs(self, samples, train: bool):
+        """What the expert reads as the VLM's target ([B, 4] metres and yaw features, [B]
+        present): the recorded one, in training with noise and dropout (TrainConfig)."""
+        import torch
+
+        b = len(samples)
+        target = np.zeros((b, 4), np.float32)
+        present = np.zeros(b, bool)
+        for i, s in enumerate(samples):
+            if s.target is None:
+                continue
+            target[i] = s.target
+            present[i] = True
+            if train:
+                std = self.cfg.target_noise if s.target_valid else POST_GRASP_NOISE_M
+                target[i, :2] += self.target_rng.normal(0.0, std, 2)
+                present[i] = self.target_rng.random() >= self.cfg.target_dropout
+        return torch.as_tensor(target), torch.as_tensor(present)
 
     def loss(self, batch, *, generator=None, t=None, noise=None):
         from tether_expert.loss import flow_matching_loss, loss_mask

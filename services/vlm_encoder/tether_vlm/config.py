@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 from tether_vlm.configs import ConfigError, preset
@@ -52,11 +53,25 @@ class VlmConfig:
     # (tether_vlm.target). Needs text_first, since only then can visual tokens read the
     # instruction. False in every checkpoint before it.
     target_token: bool = False
+    # Per platform, the units of the target token's (x, y): rows (platform, x offset, y offset,
+    # x scale, y scale), metres, as training normalised them (tether_training.heads). With
+    # them the encoder also returns the target in metres (VlmFeatures.target), for an expert
+    # that reads it (ExpertConfig.target_input). Empty in every checkpoint before it.
+    target_norms: tuple[tuple, ...] = ()
 
     def __post_init__(self) -> None:
         if self.target_token and not self.text_first:
             raise ConfigError("target_token needs text_first: with the images first, no visual "
                               "token can read which object the instruction names")
+        for i, row in enumerate(self.target_norms):
+            ok = (isinstance(row, tuple) and len(row) == 5 and isinstance(row[0], str) and
+                  all(isinstance(v, (int, float)) and math.isfinite(v) for v in row[1:]) and
+                  row[3] > 0 and row[4] > 0)
+            if not ok:
+                raise ConfigError(f"target_norms[{i}] = {row!r}: expected [platform, x offset, "
+                                  "y offset, x scale > 0, y scale > 0] (finite numbers)")
+        if self.target_norms and not self.target_token:
+            raise ConfigError("target_norms without target_token: there is no target to scale")
         if self.image_size % (self.patch_size * self.spatial_merge):
             raise ConfigError(f"image_size {self.image_size} must be a multiple of "
                               f"patch_size*spatial_merge = {self.patch_size * self.spatial_merge}")
@@ -65,6 +80,13 @@ class VlmConfig:
         if 2 * sum(self.mrope_section) != int(self.head_dim * 0.25):
             raise ConfigError(f"mrope_section {self.mrope_section} must sum to head_dim*0.25/2 = "
                               f"{int(self.head_dim * 0.25) // 2}")
+
+    def target_units(self, platform: str) -> tuple[float, float, float, float] | None:
+        """(x offset, y offset, x scale, y scale) of `platform`'s target, or None."""
+        for row in self.target_norms:
+            if row[0] == platform:
+                return tuple(float(v) for v in row[1:])
+        return None
 
     @property
     def tokens_per_view(self) -> int:

@@ -43,6 +43,9 @@ class VlmOutput:
     visual_camera_index: np.ndarray  # int32 [N_vis]
     visual_patch_coords: np.ndarray  # float32 [N_vis, 2]
     language_tokens: np.ndarray      # float32 [N_lang, D] (the target token last, if any)
+    # float32 [4]: the target token's (x, y) in metres in the robot base frame and its
+    # (cos 4 yaw, sin 4 yaw), where the config has the platform's units (target_norms)
+    target: np.ndarray | None = None
 
 
 def qwen_config(cfg: VlmConfig, tok: Tokenizer):
@@ -215,14 +218,21 @@ class VlmEncoder(nn.Module):
         cur = img_pos[len(hist_images) * n_tok:]          # current views only
         lang = h[~is_img]
         vis = h[cur]
+        target = None
         if self.target is not None:
-            lang = torch.cat([lang, self.target(vis[None])[1]], 0)
+            pred, tok = self.target(vis[None])
+            lang = torch.cat([lang, tok], 0)
+            units = cfg.target_units(prompt.embodiment)
+            if units is not None:
+                target = pred[0].float().cpu().numpy().astype(np.float32)
+                target[:2] = target[:2] * np.array(units[2:], np.float32) + \
+                    np.array(units[:2], np.float32)
         n_views = len(images)
         return VlmOutput(
             visual_tokens=vis.cpu().numpy(),
             visual_camera_index=np.repeat(np.arange(n_views, dtype=np.int32), n_tok),
             visual_patch_coords=np.tile(self._coords, (n_views, 1)),
-            language_tokens=lang.cpu().numpy())
+            language_tokens=lang.cpu().numpy(), target=target)
 
 
 def build_encoder(cfg: VlmConfig, *, seed: int = 0, tokenizer_dir: Path | None = None,

@@ -76,6 +76,8 @@ class VlmService:
             visual_patch_coords=to_tensor(out.visual_patch_coords.astype(np.float32)),
             language_tokens=to_tensor(out.language_tokens.astype(np.float32)),
             model_id=self.model_id, encode_ms=ms)
+        if out.target is not None:
+            reply.target.CopyFrom(to_tensor(out.target.astype(np.float32)))
         reply.header.trace_id = req.header.trace_id
         reply.header.robot_id = req.header.robot_id
         return reply

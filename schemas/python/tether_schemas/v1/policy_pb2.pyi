@@ -166,7 +166,7 @@ class VlmEncodeRequest(_message.Message):
     def __init__(self, header: _Optional[_Union[_common_pb2.Header, _Mapping]] = ..., images: _Optional[_Iterable[_Union[_robot_pb2.Image, _Mapping]]] = ..., prompt: _Optional[_Union[PromptFields, _Mapping]] = ..., history: _Optional[_Iterable[_Union[HistoryEntry, _Mapping]]] = ...) -> None: ...
 
 class VlmFeatures(_message.Message):
-    __slots__ = ("header", "visual_tokens", "visual_camera_index", "visual_patch_coords", "language_tokens", "model_id", "encode_ms")
+    __slots__ = ("header", "visual_tokens", "visual_camera_index", "visual_patch_coords", "language_tokens", "model_id", "encode_ms", "target")
     HEADER_FIELD_NUMBER: _ClassVar[int]
     VISUAL_TOKENS_FIELD_NUMBER: _ClassVar[int]
     VISUAL_CAMERA_INDEX_FIELD_NUMBER: _ClassVar[int]
@@ -174,6 +174,7 @@ class VlmFeatures(_message.Message):
     LANGUAGE_TOKENS_FIELD_NUMBER: _ClassVar[int]
     MODEL_ID_FIELD_NUMBER: _ClassVar[int]
     ENCODE_MS_FIELD_NUMBER: _ClassVar[int]
+    TARGET_FIELD_NUMBER: _ClassVar[int]
     header: _common_pb2.Header
     visual_tokens: _common_pb2.Tensor
     visual_camera_index: _common_pb2.Tensor
@@ -181,4 +182,5 @@ class VlmFeatures(_message.Message):
     language_tokens: _common_pb2.Tensor
     model_id: str
     encode_ms: float
-    def __init__(self, header: _Optional[_Union[_common_pb2.Header, _Mapping]] = ..., visual_tokens: _Optional[_Union[_common_pb2.Tensor, _Mapping]] = ..., visual_camera_index: _Optional[_Union[_common_pb2.Tensor, _Mapping]] = ..., visual_patch_coords: _Optional[_Union[_common_pb2.Tensor, _Mapping]] = ..., language_tokens: _Optional[_Union[_common_pb2.Tensor, _Mapping]] = ..., model_id: _Optional[str] = ..., encode_ms: _Optional[float] = ...) -> None: ...
+    target: _common_pb2.Tensor
+    def __init__(self, header: _Optional[_Union[_common_pb2.Header, _Mapping]] = ..., visual_tokens: _Optional[_Union[_common_pb2.Tensor, _Mapping]] = ..., visual_camera_index: _Optional[_Union[_common_pb2.Tensor, _Mapping]] = ..., visual_patch_coords: _Optional[_Union[_common_pb2.Tensor, _Mapping]] = ..., language_tokens: _Optional[_Union[_common_pb2.Tensor, _Mapping]] = ..., model_id: _Optional[str] = ..., encode_ms: _Optional[float] = ..., target: _Optional[_Union[_common_pb2.Tensor, _Mapping]] = ...) -> None: ...

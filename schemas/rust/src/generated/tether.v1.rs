@@ -977,6 +977,11 @@ pub struct VlmFeatures {
     pub model_id: ::prost::alloc::string::String,
     #[prost(double, tag = "7")]
     pub encode_ms: f64,
+    /// float32 \[4\] where the encoder's target token locates the object the instruction names:
+    /// (x, y) in metres in the robot base frame, (cos 4 yaw, sin 4 yaw). Unset when the
+    /// checkpoint has no target token or no units for the prompt's embodiment.
+    #[prost(message, optional, tag = "8")]
+    pub target: ::core::option::Option<Tensor>,
 }
 impl ::prost::Name for VlmFeatures {
     const NAME: &'static str = "VlmFeatures";

@@ -5845,6 +5845,9 @@ impl serde::Serialize for VlmFeatures {
         if self.encode_ms != 0. {
             len += 1;
         }
+        if self.target.is_some() {
+            len += 1;
+        }
         let mut struct_ser = serializer.serialize_struct("tether.v1.VlmFeatures", len)?;
         if let Some(v) = self.header.as_ref() {
             struct_ser.serialize_field("header", v)?;
@@ -5866,6 +5869,9 @@ impl serde::Serialize for VlmFeatures {
         }
         if self.encode_ms != 0. {
             struct_ser.serialize_field("encodeMs", &self.encode_ms)?;
+        }
+        if let Some(v) = self.target.as_ref() {
+            struct_ser.serialize_field("target", v)?;
         }
         struct_ser.end()
     }
@@ -5890,6 +5896,7 @@ impl<'de> serde::Deserialize<'de> for VlmFeatures {
             "modelId",
             "encode_ms",
             "encodeMs",
+            "target",
         ];
 
         #[allow(clippy::enum_variant_names)]
@@ -5901,6 +5908,7 @@ impl<'de> serde::Deserialize<'de> for VlmFeatures {
             LanguageTokens,
             ModelId,
             EncodeMs,
+            Target,
         }
         impl<'de> serde::Deserialize<'de> for GeneratedField {
             fn deserialize<D>(deserializer: D) -> std::result::Result<GeneratedField, D::Error>
@@ -5929,6 +5937,7 @@ impl<'de> serde::Deserialize<'de> for VlmFeatures {
                             "languageTokens" | "language_tokens" => Ok(GeneratedField::LanguageTokens),
                             "modelId" | "model_id" => Ok(GeneratedField::ModelId),
                             "encodeMs" | "encode_ms" => Ok(GeneratedField::EncodeMs),
+                            "target" => Ok(GeneratedField::Target),
                             _ => Err(serde::de::Error::unknown_field(value, FIELDS)),
                         }
                     }
@@ -5955,6 +5964,7 @@ impl<'de> serde::Deserialize<'de> for VlmFeatures {
                 let mut language_tokens__ = None;
                 let mut model_id__ = None;
                 let mut encode_ms__ = None;
+                let mut target__ = None;
                 while let Some(k) = map_.next_key()? {
                     match k {
                         GeneratedField::Header => {
@@ -6001,6 +6011,12 @@ impl<'de> serde::Deserialize<'de> for VlmFeatures {
                                 Some(map_.next_value::<::pbjson::private::NumberDeserialize<_>>()?.0)
                             ;
                         }
+                        GeneratedField::Target => {
+                            if target__.is_some() {
+                                return Err(serde::de::Error::duplicate_field("target"));
+                            }
+                            target__ = map_.next_value()?;
+                        }
                     }
                 }
                 Ok(VlmFeatures {
@@ -6011,6 +6027,7 @@ impl<'de> serde::Deserialize<'de> for VlmFeatures {
                     language_tokens: language_tokens__,
                     model_id: model_id__.unwrap_or_default(),
                     encode_ms: encode_ms__.unwrap_or_default(),
+                    target: target__,
                 })
             }
         }

@@ -35,6 +35,11 @@ class ExpertConfig:
     # demonstration it was in, and the first chunk, where every scene's state is the same,
     # stayed poor.)
     state_input: bool = True
+    # Also read the VLM's target (VlmFeatures.target: the named object's base-frame x, y and
+    # yaw features) as seen from each arm's reference camera: the horizontal offset in that
+    # camera's axes, the axes ee actions are deltas in (tether_expert.model.target). Added to
+    # the arm's state token. False in every checkpoint before it.
+    target_input: bool = False
 
     def __post_init__(self) -> None:
         if self.heads * self.head_dim != self.hidden:

@@ -22,6 +22,7 @@ from tether_expert.model.cape import (
     world_to_camera,
 )
 from tether_expert.model.config import ExpertConfig
+from tether_expert.model.target import FEATURE_DIM, target_features
 
 N_EE_TYPES = 6  # END_EFFECTOR_TYPE_* codebook incl. UNSPECIFIED (used by query tokens)
 
@@ -46,6 +47,9 @@ class ExpertContext:
     state_mask: torch.Tensor | None = None      # [B, N_ee, 40]; None = token_mask
     visual_valid: torch.Tensor | None = None    # [B, N_vis] bool (padding in a batch)
     language_valid: torch.Tensor | None = None  # [B, N_lang] bool
+    # The VLM's target (VlmFeatures.target), read with ExpertConfig.target_input:
+    target: torch.Tensor | None = None          # [B, 4] x, y (m, base), cos/sin 4 yaw
+    target_present: torch.Tensor | None = None  # [B] bool; None: wherever target is set
 
 
 @dataclass
@@ -144,6 +148,10 @@ class ActionExpert(nn.Module):
         self.out = nn.Linear(d, cfg.token_dim)
         self.apply(self._init)
         nn.init.normal_(self.queries, std=0.02)
+        if cfg.target_input:   # last, so the other weights draw the same init either way
+            # torch's default init, not the small one: six numbers through two 0.02-std
+            # layers would move the arm token by about 1e-5 and start out unheard
+            self.target_mlp = nn.Sequential(nn.Linear(FEATURE_DIM, d), nn.SiLU(), nn.Linear(d, d))
 
     @staticmethod
     def _init(m: nn.Module) -> None:
@@ -200,12 +208,25 @@ class ActionExpert(nn.Module):
         state = ctx.state * (ctx.token_mask if ctx.state_mask is None else ctx.state_mask)
         if not cfg.state_input:
             state = torch.zeros_like(state)
-        static = torch.cat([self.queries[None].expand(b, -1, -1).to(dtype),
-                            self.state_mlp(state) + self.pos_emb.weight[0]], 1)
+        arm = self.state_mlp(state) + self.pos_emb.weight[0]
+        if cfg.target_input:
+            arm = arm + self.target_mlp(self._target_features(ctx, refs))
+        static = torch.cat([self.queries[None].expand(b, -1, -1).to(dtype), arm], 1)
         ee_type = torch.cat([torch.zeros(b, cfg.n_query_tokens, dtype=torch.long, device=dev),
                              ctx.ee_types, ctx.ee_types.repeat(1, cfg.chunk_len)], 1)
         cond = self.ee_emb(ee_type) + self.flag_emb(ctx.calibrated.long())[:, None]
         return Prepared(static, cond, ctx.token_mask, cross_kv, q_vis, q_lang, n_ee)
+
+    @staticmethod
+    def _target_features(ctx: ExpertContext, refs: torch.Tensor) -> torch.Tensor:
+        """[B, N_ee, FEATURE_DIM] from the context's target (zeros where it has none)."""
+        b = refs.shape[0]
+        if ctx.target is None:
+            return refs.new_zeros(b, refs.shape[1], FEATURE_DIM)
+        present = (ctx.target_present if ctx.target_present is not None
+                   else torch.ones(b, dtype=torch.bool, device=refs.device))
+        target = torch.where(present[:, None], ctx.target.to(refs.dtype), 0.0)
+        return target_features(target, present, refs)
 
     def velocity(self, prep: Prepared, x_t: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         """x_t [B, H, N_ee, 40] at flow time t [B] -> velocity [B, H, N_ee, 40]."""
