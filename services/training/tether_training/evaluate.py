@@ -543,14 +543,11 @@ class EvalStack:
                 self.stack.stop(link_proc)   # writes its report on SIGTERM
         r = EpisodeResult(task, kind, wording, seed, ok, tts, method=method,
                           rtt_ms=link.rtt_ms if link is not None else None,
-                          min_target_distance_m=None if progress.d_min is None
-                          else round(progress.d_min, 4),
+                          min_target_distance_m=_round(progress.d_min),
                           target_lift_m=round(progress.lift, 4),
-                          first_close_named_m=None if progress.first_close_named_m is None
-                          else round(progress.first_close_named_m, 4),
+                          first_close_named_m=_round(progress.first_close_named_m),
                           first_close_nearest=progress.first_close_nearest,
-                          first_close_speed_m_s=None if progress.first_close_speed_m_s is None
-                          else round(progress.first_close_speed_m_s, 4),
+                          first_close_speed_m_s=_round(progress.first_close_speed_m_s),
                           first_close_along_m=_round(progress.first_close_along_m),
                           first_close_across_m=_round(progress.first_close_across_m),
                           closes=progress.closes, target=progress.name)
