@@ -39,7 +39,7 @@ def test_progress_records_where_the_gripper_first_closed() -> None:
     from tether_sim.embodiment import describe_scene
     from tether_sim.gateway import build_scene
     from tether_sim.ik import Kinematics
-    from tether_training.evaluate import Cell, EpisodeResult, Progress
+    from tether_training.evaluate import Cell, EpisodeResult, Progress, format_table
 
     scene = build_scene("ur5e")
     kin = Kinematics(describe_scene(scene, width=64, height=64, camera_rate_hz=10,
@@ -121,6 +121,16 @@ def test_progress_records_where_the_gripper_first_closed() -> None:
     assert s["first_close_along_m_median"] == pytest.approx(-0.04)
     assert s["first_close_across_abs_m_median"] == pytest.approx(0.035)
     assert (s["regrasped"], s["regrasped_successes"]) == (2, 1)
+    # no served targets logged: no column for them
+    assert s["served_target_error_m_median"] is None
+    assert "served target" not in format_table([c])
+    c.results[0].served_target_error_m, c.results[0].served_target_along_m = 0.03, -0.02
+    c.results[1].served_target_error_m = 0.05
+    s = c.summary()
+    assert s["served_target_error_m_median"] == pytest.approx(0.04)
+    assert s["served_target_along_m_median"] == pytest.approx(-0.02)
+    table = format_table([c])
+    assert "served target error / along (median)" in table and "4.0 / -2.0 cm" in table
 
 
 def test_episode_trace_records_the_gripper_path_and_plots_it(tmp_path) -> None:
@@ -163,3 +173,36 @@ def test_episode_trace_records_the_gripper_path_and_plots_it(tmp_path) -> None:
     assert d["objects_start"]["red_cube"]["pos"] == pytest.approx([0.5, 0.0, 0.025])
     assert [o["red_cube"][2] for o in d["objects"]] == pytest.approx([0.025, 0.1])
     assert png.read_bytes()[:4] == b"\x89PNG"
+
+
+def test_served_targets_split_the_target_error_from_the_reach(tmp_path) -> None:
+    """`tether eval --traces`: the expert's --target-log lines of the episode's robot and time
+    window, before the first close, against the named object: the first chunk's error, the
+    median, and the median along the tool's travel (negative: the target itself was short)."""
+    from tether_training.served_target import read_lines, summarise
+
+    log_path = tmp_path / "served.jsonl"
+    cube = np.array([0.5, 0.1])
+    rows = [  # (t_wall, robot, target xy)
+        (9.0, "r0", (0.0, 0.0)),            # before the episode
+        (10.0, "r0", (0.46, 0.1)),          # 4 cm short along the travel from (0, 0.1)
+        (11.0, "other", (0.0, 0.0)),        # another robot
+        (12.0, "r0", (0.48, 0.13)),         # 2 cm short, 3 cm to a side
+        (13.0, "r0", (0.49, 0.1)),
+        (20.0, "r0", (0.2, 0.1)),           # after the first close
+    ]
+    with log_path.open("w") as f:
+        for t, robot, xy in rows:
+            f.write(json.dumps({"t_wall": t, "robot": robot, "step": 0,
+                                "target": [*xy, 1.0, 0.0]}) + "\n")
+        f.write('{"t_wall": 14.0, "robot": "r0", "targ\n')    # cut off by a stopping service
+    lines = read_lines(log_path, "r0", 10.0, 30.0)
+    assert [ln["t_wall"] for ln in lines] == [10.0, 12.0, 13.0, 20.0]
+    s = summarise(lines, cube, travel_from_xy=(0.0, 0.1), first_close_wall=15.0)
+    assert s.chunks == 3
+    assert s.error_first_m == pytest.approx(0.04)
+    assert s.error_median_m == pytest.approx(float(np.hypot(0.02, 0.03)))
+    assert s.along_median_m == pytest.approx(-0.02)
+    assert summarise(lines, cube, first_close_wall=5.0) is None
+    assert summarise(lines, cube).chunks == 4 and summarise(lines, cube).along_median_m is None
+    assert read_lines(tmp_path / "missing.jsonl", "r0", 0, 1) == []

@@ -106,7 +106,15 @@ def test_no_stall(run) -> None:
         st = trace.statuses[i]
         nxt = next((x for x in sw if x.k > st.chunk_step), None)
         cur = next((x for x in sw if x.k == st.chunk_step), None)
-        assert nxt is not None and cur is not None, f"held at {st.policy_step}, never resumed"
+        assert cur is not None, f"held at {st.policy_step} in chunk {st.chunk_step}, unrecorded"
+        if nxt is None:
+            # Recording stopped while the next answer was in flight (on a loaded machine the
+            # last delay was 22 steps): no later switch to judge by. Holding is then right only
+            # once this chunk has run out (1 step slack: a status reports after its tick).
+            ran = st.policy_step - cur.k
+            assert ran >= rtc.H - 2, \
+                f"HOLDING at step {st.policy_step} with {rtc.H - 1 - ran} actions left: {cur}"
+            continue
         assert cur.delay + nxt.delay >= rtc.H - 1, \
             f"HOLDING at step {st.policy_step} though chunks were feasible: {cur} {nxt}"
     # Commands keep flowing at the control rate: the smoother's tick counter against this

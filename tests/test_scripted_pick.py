@@ -117,18 +117,32 @@ def test_ur5e_deliberate_miss_is_retried(launch) -> None:
         assert moved < 2e-3, f"the arm moved {moved:.4f} rad in the 0.3 s before {t[k0]:.2f}"
 
 
+def test_ur5e_correction_demonstration_succeeds(launch) -> None:
+    """`--correct-fraction 1`: the approach ends off the grasp point and is corrected before
+    the descent (the geometry: test_demonstrator_correction.py); the pick still succeeds
+    within the limits in one grasp."""
+    seed = 3
+    r = run_demo(launch, "ur5e", "pick_cube", seed, extra=("--correct-fraction", "1"))
+    assert_demo_ok(r, seed)
+    line = r["lines"][0]
+    assert line["corrected"] and not line["missed"] and line["first_grasp"] == "done", line
+
+
 def test_miss_fraction_is_refused_where_no_retry_exists(launch) -> None:
-    """ALOHA has no retry demonstrator: --miss-fraction exits 2 with a message, as does a
-    fraction outside 0..1."""
+    """ALOHA has no retry or correcting demonstrator: --miss-fraction and --correct-fraction
+    exit 2 with a message, as does a fraction outside 0..1."""
     sim_ep = loopback_endpoint()
     sim = launch.python_module(
         "sim", "tether_sim", "--robot-id", ROBOT, "--embodiment", "aloha", "--task",
         "transfer_cube", "--no-cameras", "--listen", sim_ep)
     assert sim.wait_for_log("ready", 60), sim.log_text()
-    for frac, want in (("0.5", "no retry demonstrator"), ("1.5", "expected 0..1")):
+    for flag, frac, want in (("--miss-fraction", "0.5", "no retry demonstrator"),
+                             ("--miss-fraction", "1.5", "expected 0..1"),
+                             ("--correct-fraction", "0.5", "no correcting demonstrator"),
+                             ("--correct-fraction", "-1", "expected 0..1")):
         src = launch.python_module(
-            f"demo{frac}", "tether_sim.scripted", "--robot-id", ROBOT, "--pattern", "pick",
-            "--miss-fraction", frac, "--connect", sim_ep)
+            f"demo{flag}{frac}", "tether_sim.scripted", "--robot-id", ROBOT, "--pattern",
+            "pick", flag, frac, "--connect", sim_ep)
         t0 = time.monotonic()
         while src.alive() and time.monotonic() - t0 < 30:
             time.sleep(0.1)

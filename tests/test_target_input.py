@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import math
 import shutil
+import time
 
 import numpy as np
 import pytest
@@ -149,11 +150,11 @@ def test_training_reads_the_recorded_target_with_noise_and_dropout(recording, tm
     assert np.std(err) == pytest.approx(0.02, rel=0.25)
     drop = 1 - np.mean(np.concatenate([r[1].numpy() for r in reps]))
     assert drop == pytest.approx(tr.cfg.target_dropout, abs=0.08)
-    if post:
-        noisy = np.concatenate([(tr.target_inputs(post, True)[0].numpy()
-                                 - np.stack([s.target for s in post]))[:, :2].ravel()
-                                for _ in range(10)])
-        assert np.std(noisy) == pytest.approx(POST_GRASP_NOISE_M, rel=0.3)
+    assert post, "the recording has samples after its grasp"
+    noisy = np.concatenate([(tr.target_inputs(post, True)[0].numpy()
+                             - np.stack([s.target for s in post]))[:, :2].ravel()
+                            for _ in range(10)])
+    assert np.std(noisy) == pytest.approx(POST_GRASP_NOISE_M, rel=0.3)
     # the expert's loss reaches the input MLP
     batch = tr.make_batch([0, 1])
     assert batch.target_in is not None and batch.target_in.shape == (2, 4)
@@ -171,6 +172,7 @@ def test_target_input_is_served_through_the_real_processes(recording, tmp_path  
     with the sampling noise at 0 so that each is deterministic."""
     from tether_expert.checkpoint import load_checkpoint
     from tether_schemas.tensors import from_tensor
+    from tether_training.served_target import read_lines
     from tether_training.train import Trainer
     from tether_vlm.images import decode_image
     from tether_vlm.prompt import Prompt
@@ -182,9 +184,15 @@ def test_target_input_is_served_through_the_real_processes(recording, tmp_path  
     ck = tr.save()
     pol = load_checkpoint(ck, expert=True, vlm=True)
     assert pol.cfg.expert.target_input and pol.cfg.vlm.target_norms == tr.vlm.cfg.target_norms
+    t0 = time.time()
     served, feats, enc = _serve_one_request(ck, recording, tmp_path / "logs-a",
-                                            noise_scale=0.0, encode_too=True)
+                                            noise_scale=0.0, encode_too=True,
+                                            target_log=tmp_path / "served-a.jsonl")
     sent = from_tensor(feats.target)
+    # the expert's --target-log: one line for the one chunk, with the target it sampled with
+    lines = read_lines(tmp_path / "served-a.jsonl", "", t0, time.time())
+    assert len(lines) == 1 and lines[0]["step"] == 0, lines
+    np.testing.assert_allclose(lines[0]["target"], sent, atol=1e-4)
     views = [decode_image(m) for m in enc.images]
     local = pol.vlm.encode(views, Prompt.from_proto(enc.prompt))
     assert local.target is not None and sent.shape == (4,)
@@ -197,7 +205,10 @@ def test_target_input_is_served_through_the_real_processes(recording, tmp_path  
     cfg["vlm"]["target_norms"] = []
     (bare / "config.json").write_text(json.dumps(cfg))
     plain, feats_b, _ = _serve_one_request(bare, recording, tmp_path / "logs-b",
-                                           noise_scale=0.0, encode_too=True)
+                                           noise_scale=0.0, encode_too=True,
+                                           target_log=tmp_path / "served-b.jsonl")
     assert not feats_b.HasField("target")
+    assert read_lines(tmp_path / "served-b.jsonl", "", t0, time.time()) == [], \
+        "no target, no line"
     a, b = from_tensor(served.canonical), from_tensor(plain.canonical)
     assert np.abs(a - b).max() > 1e-5, "the expert process must read the sent target"

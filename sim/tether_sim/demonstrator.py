@@ -199,13 +199,16 @@ def pick_place_segments(cube: Obj, target: Obj, rng: np.random.Generator, *, arm
                         lift: float = 0.15, grasp_dz: float = 0.0, clearance: float = 0.1,
                         close_s: float = 1.6, open_s: float = 1.6, release_grip: float | None = None,
                         go_home: bool = True, home_arms: tuple[int, ...] = (),
-                        settle_s: float = 0.0) -> list[Segment]:
+                        settle_s: float = 0.0, off: np.ndarray | None = None
+                        ) -> list[Segment]:
     """Approach above the cube, descend, close, lift, carry above the target, lower, open,
     retreat, return home. Seeded variety: approach height, speed, grasp offsets, drop point.
     `clearance`: carry height above the drop point, and the retreat. `release_grip`: the
     gripper target of the release (default `open_grip`). `go_home=False` ends
     after the retreat; `home_arms` go home during the approach (another arm's hand-off).
-    `settle_s`: hold still at the grasp point this long before the close."""
+    `settle_s`: hold still at the grasp point this long before the close. `off`: a horizontal
+    offset [2] of the approach point; the arm then corrects, at the approach height, to above
+    the grasp before it descends (`correction_offset`)."""
     speed = rng.uniform(0.15, 0.3)                 # m/s, free Cartesian moves
     slow = 0.5 * speed                             # near the cube and the target
     approach = rng.uniform(0.06, 0.12)             # m above the grasp point
@@ -219,9 +222,14 @@ def pick_place_segments(cube: Obj, target: Obj, rng: np.random.Generator, *, arm
     drop = np.array([*drop_xy, floor + cube.half[2] + rng.uniform(0.01, 0.025)])
     carry_z = max(lift, drop[2] + clearance)
     lifted = np.array([*grasp[:2], carry_z])
+    above = grasp + (0, 0, approach)
+    first = above if off is None else above + (*off, 0.0)
     segs = [
-        Segment("approach", 1.5, speed, ee={arm: (grasp + (0, 0, approach), yaw)},
+        Segment("approach", 1.5, speed, ee={arm: (first, yaw)},
                 grip={arm: open_grip}, free=True, home_arms=home_arms),
+        # Where the approach fell short or wide, the descent waits until the hand is above
+        # the grasp point: the learned policy descended and closed 2-10 cm short (session 17).
+        *([Segment("correct", 0.6, slow, ee={arm: (above, yaw)})] if off is not None else []),
         Segment("descend", 0.8, slow, ee={arm: (grasp, yaw)}),
         # A learned policy closed while its arm was still converging 1.7-3.4 cm short (session 11
         # traces); demonstrations that stop first tie the close to having arrived.
@@ -260,6 +268,25 @@ def miss_offset(rng: np.random.Generator, cube_yaw: float) -> np.ndarray:
     return rot_z(grasp_yaw(cube_yaw)) @ np.array([along, across, 0.0])
 
 
+# m, a correction demonstration's approach ends this far short of above the grasp point along
+# the travel from the start, and up to CORRECT_ACROSS_M to a side: the learned policy's first
+# closes were 2.2-10.5 cm short and 4.8 cm (median) to a side (session 17).
+CORRECT_SHORT_M = (0.02, 0.09)
+CORRECT_ACROSS_M = 0.04
+
+
+def correction_offset(rng: np.random.Generator, start_xy: np.ndarray, goal_xy: np.ndarray
+                      ) -> np.ndarray:
+    """A horizontal approach offset [2] short of `goal_xy` along the travel from `start_xy`
+    (never past the start) and to either side of it."""
+    d = np.asarray(goal_xy, float) - np.asarray(start_xy, float)
+    dist = float(np.linalg.norm(d))
+    u = d / dist if dist > 1e-6 else np.array([1.0, 0.0])
+    short = min(rng.uniform(*CORRECT_SHORT_M), 0.8 * dist)
+    across = rng.uniform(-CORRECT_ACROSS_M, CORRECT_ACROSS_M)
+    return -short * u + across * np.array([-u[1], u[0]])
+
+
 def _ur5e_target(status: EpisodeStatus) -> tuple[Obj, Obj]:
     """The named cube and the bin of a UR5e `pick_*cube` status."""
     objs = objects(status)
@@ -273,20 +300,26 @@ def _ur5e_target(status: EpisodeStatus) -> tuple[Obj, Obj]:
 
 def plan_ur5e_pick(desc: EmbodimentDescription, kin: Kinematics, status: EpisodeStatus,
                    q_start: np.ndarray, rng: np.random.Generator,
-                   miss: np.random.Generator | None = None, settle_s: float = 0.0) -> Plan:
+                   miss: np.random.Generator | None = None, settle_s: float = 0.0,
+                   correct: np.random.Generator | None = None) -> Plan:
     """UR5e `pick_*cube`: the cube the instruction names goes into the bin. `miss`: a
     generator that aims the grasp off the cube (`miss_offset`) and ends the plan at the close
-    (a retry follows). `settle_s`: see `pick_place_segments`."""
+    (a retry follows). `correct`: a generator that ends the approach off the grasp point
+    (`correction_offset`), then corrects above it before the descent. `settle_s`: see
+    `pick_place_segments`."""
     cube, target = _ur5e_target(status)
     g = desc.joints[kin.arms[0].gripper]
+    planner = Planner(desc, kin)
     aim = cube if miss is None else dataclasses.replace(
         cube, pos=cube.pos + miss_offset(miss, cube.yaw))
+    off = None if correct is None else correction_offset(
+        correct, planner.tcp(0, q_start)[0][:2], aim.pos[:2])
     segs = pick_place_segments(aim, target, rng, arm=0, open_grip=g.max_position,
                                closed_grip=g.min_position, home=kin.scene.home,
-                               settle_s=settle_s)
+                               settle_s=settle_s, off=off)
     if miss is not None:
         segs = segs[:[s.name for s in segs].index("close") + 1]
-    return Planner(desc, kin).build(q_start, segs)
+    return planner.build(q_start, segs)
 
 
 def plan_ur5e_retry(desc: EmbodimentDescription, kin: Kinematics, status: EpisodeStatus,
@@ -354,6 +387,8 @@ PLANNERS = {("robot_ur5e", "pick"): plan_ur5e_pick,
 # Where a grasp closed on nothing, these re-plan from the hand's pose; their planners also
 # take `miss=` (deliberate misses: demonstrations of the recovery).
 RETRY_PLANNERS = {("robot_ur5e", "pick"): plan_ur5e_retry}
+# These planners also take `correct=` (approaches that end off the grasp point, corrected).
+CORRECTING = frozenset({("robot_ur5e", "pick")})
 
 
 # -- execution -----------------------------------------------------------------------------

@@ -59,6 +59,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--miss-fraction", type=float, default=0.0, metavar="F",
                    help="pick: in this fraction of episodes aim the first grasp 3.2-4.5 cm "
                         "off the cube, then reopen and retry (demonstrations of the recovery)")
+    p.add_argument("--correct-fraction", type=float, default=0.0, metavar="F",
+                   help="pick: in this fraction of episodes end the approach 2-9 cm short of "
+                        "the grasp point and up to 4 cm to a side, then correct above it "
+                        "before the descent (demonstrations of arriving before descending)")
     p.add_argument("--settle", type=float, default=0.0, metavar="S",
                    help="pick: hold still at the grasp point S seconds before each close "
                         "(0..%g; default 0)" % MAX_SETTLE_S)
@@ -227,6 +231,12 @@ def run_demonstrations(args: argparse.Namespace, src: Source, desc: EmbodimentDe
     if args.miss_fraction > 0 and retry is None:
         log.error("--miss-fraction: no retry demonstrator for %s", desc.platform)
         return 2
+    if not 0.0 <= args.correct_fraction <= 1.0:
+        log.error("--correct-fraction %s: expected 0..1", args.correct_fraction)
+        return 2
+    if args.correct_fraction > 0 and (desc.platform, args.pattern) not in demo.CORRECTING:
+        log.error("--correct-fraction: no correcting demonstrator for %s", desc.platform)
+        return 2
     kin = Kinematics(desc)
     home = kin.scene.home
     for i in range(args.episodes):
@@ -243,9 +253,12 @@ def run_demonstrations(args: argparse.Namespace, src: Source, desc: EmbodimentDe
         # Its own generator: runs without misses plan exactly as before.
         miss_rng = np.random.default_rng([seed, 1])
         miss = miss_rng if miss_rng.random() < args.miss_fraction else None
+        correct_rng = np.random.default_rng([seed, 2])
+        correct = correct_rng if correct_rng.random() < args.correct_fraction else None
+        extra = {**({} if miss is None else {"miss": miss}),
+                 **({} if correct is None else {"correct": correct})}
         try:
-            plan = planner(desc, kin, status, q0, rng, settle_s=args.settle,
-                           **({} if miss is None else {"miss": miss}))
+            plan = planner(desc, kin, status, q0, rng, settle_s=args.settle, **extra)
         except (demo.DemoError, IkError) as e:
             log.error("episode %d (seed %d): no plan: %s", i, seed, e)
             print(json.dumps({"episode": i, "seed": seed, "task": status.task,
@@ -280,7 +293,7 @@ def run_demonstrations(args: argparse.Namespace, src: Source, desc: EmbodimentDe
         print(json.dumps({"episode": i, "seed": seed, "task": final.task,
                           "instruction": final.instruction, "success": final.success,
                           "result": result, "first_grasp": first,
-                          "missed": miss is not None,
+                          "missed": miss is not None, "corrected": correct is not None,
                           "duration_s": round(time.monotonic() - t0, 2)}),
               flush=True)
         log.info("episode %d (seed %d): %s, success %s", i, seed, result, final.success)

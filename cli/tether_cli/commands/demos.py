@@ -22,6 +22,10 @@ def add_arguments(p) -> None:
     p.add_argument("--settle", type=float, default=0.0, metavar="S",
                    help="pick: hold still at the grasp point S seconds (0..3) before each close, "
                         "so the close follows arrival (default 0: plans as before)")
+    p.add_argument("--correct-fraction", type=float, default=0.0, metavar="F",
+                   help="pick (UR5e): end the approach of this fraction of episodes 2-9 cm "
+                        "short of the grasp point and up to 4 cm to a side, then correct above "
+                        "it before descending (teaches arriving before descending; default 0)")
 
 
 def run(args) -> int:
@@ -38,7 +42,8 @@ def run(args) -> int:
             cfg = DemoConfig(task=task, episodes=args.episodes, out=Path(args.out),
                              pattern=args.pattern, seed=args.seed,
                              episode_s=args.episode_timeout, cameras=not args.no_cameras,
-                             miss_fraction=args.miss_fraction, settle_s=args.settle)
+                             miss_fraction=args.miss_fraction, settle_s=args.settle,
+                             correct_fraction=args.correct_fraction)
             path, eps = record_demos(cfg)
         except (ValueError, FileNotFoundError, RuntimeError) as e:
             log.error("%s: %s", task, e)

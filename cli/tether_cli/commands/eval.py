@@ -30,7 +30,8 @@ def add_arguments(p) -> None:
                         "checkpoint's")
     p.add_argument("--traces", action="store_true",
                    help="per episode, the gripper path and object heights as LOG_DIR/"
-                        "<task>-<wording>-<seed>.png (and -trace.json)")
+                        "<task>-<wording>-<seed>.png (and -trace.json); for a policy with a "
+                        "target input also the served target's error (served-targets.jsonl)")
 
 
 def run(args) -> int:

@@ -37,6 +37,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--noise-scale", type=float, default=None, metavar="S",
                     help="multiply the initial flow noise (a temperature; 0: deterministic; "
                          "default: the checkpoint's noise_scale, 1 unless its config sets it)")
+    ap.add_argument("--target-log", default=None, metavar="PATH",
+                    help="append one JSON line per chunk with the VLM target it was sampled "
+                         "with (a checkpoint with a target input; diagnostics)")
     ap.add_argument("--hard-mask-jacobian", choices=["vjp", "identity"], default="vjp")
     ap.add_argument("--threads", type=int, default=2, help="torch CPU threads")
     ap.add_argument("--device", default="cpu")
@@ -63,7 +66,7 @@ def main(argv: list[str] | None = None) -> int:
         cfg = ServiceConfig(model_id=args.model, vlm_model=args.vlm_model or args.model,
                             vlm_timeout_s=args.vlm_timeout, action_mode=args.action_mode,
                             hard_mask_jacobian=args.hard_mask_jacobian, num_steps=args.steps,
-                            noise_scale=args.noise_scale)
+                            noise_scale=args.noise_scale, target_log=args.target_log)
         service = PolicyService(policy, cfg)  # refuses ee decoding of a joint-trained policy
     except (ConfigError, FileNotFoundError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)

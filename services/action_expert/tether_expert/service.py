@@ -8,6 +8,7 @@ Bad requests get an Error reply that says what was wrong; the service keeps serv
 from __future__ import annotations
 
 import hashlib
+import json
 import logging
 import threading
 import time
@@ -50,6 +51,8 @@ class ServiceConfig:
     num_steps: int | None = None       # None: the checkpoint's (4, or 10 with context)
     noise_scale: float | None = None   # initial flow noise x this; None: the checkpoint's
     codec_cache: int = 16
+    target_log: str | None = None      # JSONL path: per chunk the VLM target it was sampled
+                                       # with (diagnostics: `tether eval --traces`)
 
     def __post_init__(self) -> None:
         if self.action_mode not in (None, "joint", "ee"):
@@ -76,6 +79,7 @@ class PolicyService:
         self._codecs: OrderedDict[str, object] = OrderedDict()
         self._lock = threading.Lock()  # one sampling at a time
         self._bus: Bus | None = None
+        self._target_log = None        # opened by start() when cfg.target_log is set
         self.served = 0
 
     # -- lifecycle ------------------------------------------------------------------------
@@ -85,6 +89,9 @@ class PolicyService:
         `vlm_wait_s`: a front door that cannot reach its encoder is not ready, but requests
         still get a clear UNAVAILABLE error rather than silence)."""
         self._bus = bus
+        if self.cfg.target_log:
+            # line-buffered: a reader (tether eval) sees each chunk's line as it is served
+            self._target_log = open(self.cfg.target_log, "a", buffering=1, encoding="utf-8")
         log.info("warm-up: %.0f ms", self.warm_up())
         bus.queryable("infer", InferenceRequest, ActionChunk, self.handle, model=self.cfg.model_id)
         deadline = time.monotonic() + vlm_wait_s
@@ -139,6 +146,9 @@ class PolicyService:
         if self._bus is not None:
             self._bus.close()
             self._bus = None
+        if self._target_log is not None:
+            self._target_log.close()
+            self._target_log = None
 
     @property
     def num_steps(self) -> int:
@@ -306,6 +316,17 @@ class PolicyService:
         except RemoteError as e:
             raise ReplyError(e.error.code, f"VLM encoder: {e.error.message}") from None
 
+    def _log_target(self, req: InferenceRequest, target: np.ndarray) -> None:
+        """One line per chunk: wall time, robot, step and the target (x, y m; cos, sin 4 yaw)
+        that the chunk was sampled with."""
+        line = {"t_wall": round(time.time(), 4), "robot": req.header.robot_id,
+                "step": int(req.step), "target": [round(float(v), 5) for v in target]}
+        try:
+            self._target_log.write(json.dumps(line) + "\n")
+        except OSError as e:   # a diagnostic must not cost the chunk
+            log.warning("target log %s: %s; no longer written", self.cfg.target_log, e)
+            self._target_log = None
+
     # -- the handler ----------------------------------------------------------------------
     def handle(self, req: InferenceRequest) -> ActionChunk:
         t0 = time.perf_counter()
@@ -370,6 +391,8 @@ class PolicyService:
                 chunk = sample(self.policy.expert, inp, stats, num_steps=self.num_steps,
                                chunk_step=int(req.step), rtc=rtc,
                                noise_scale=self.noise_scale)
+                if self._target_log is not None and inp.target is not None:
+                    self._log_target(req, inp.target)   # under the lock: one writer
         except SamplingError as e:
             raise ReplyError(E.ERROR_CODE_INVALID_ARGUMENT, str(e)) from None
         t4 = time.perf_counter()

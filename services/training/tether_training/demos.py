@@ -44,6 +44,7 @@ class DemoConfig:
     cameras: bool = True
     miss_fraction: float = 0.0   # pick: episodes whose first grasp is aimed off, then retried
     settle_s: float = 0.0        # pick: hold still at the grasp point this long before a close
+    correct_fraction: float = 0.0  # pick: episodes whose approach ends off, then corrects
 
     def __post_init__(self) -> None:
         embodiment_for(self.task)
@@ -55,6 +56,10 @@ class DemoConfig:
             raise ValueError(f"miss_fraction {self.miss_fraction}: expected 0..1")
         if self.miss_fraction > 0 and self.pattern != "pick":
             raise ValueError("miss_fraction needs the pick demonstrator")
+        if not 0.0 <= self.correct_fraction <= 1.0:
+            raise ValueError(f"correct_fraction {self.correct_fraction}: expected 0..1")
+        if self.correct_fraction > 0 and self.pattern != "pick":
+            raise ValueError("correct_fraction needs the pick demonstrator")
         from tether_sim.scripted import MAX_SETTLE_S   # the demonstrator's own bound
         if not 0.0 <= self.settle_s <= MAX_SETTLE_S:
             raise ValueError(f"settle_s {self.settle_s}: expected 0..{MAX_SETTLE_S:g} s")
@@ -128,6 +133,7 @@ def _run_pick(cfg: DemoConfig, stack: Stack, bus, sm_bin: Path, sim_ep: str, sm_
                        "pick", "--episodes", str(cfg.episodes), "--seed", str(cfg.seed),
                        "--task", cfg.task, "--horizon", "32",
                        "--miss-fraction", str(cfg.miss_fraction), "--settle", str(cfg.settle_s),
+                       "--correct-fraction", str(cfg.correct_fraction),
                        "--connect", sim_ep,
                        "--connect", sm_ep)
     deadline = time.monotonic() + cfg.episodes * cfg.episode_s + 30
@@ -143,9 +149,10 @@ def _run_pick(cfg: DemoConfig, stack: Stack, bus, sm_bin: Path, sim_ep: str, sm_
             r = json.loads(line)
             out.append(DemoEpisode(int(r["seed"]), bool(r["success"]),
                                    float(r.get("duration_s", 0.0))))
-            log.info("episode seed %d: %s (first grasp %s%s), success=%s", r["seed"],
+            log.info("episode seed %d: %s (first grasp %s%s%s), success=%s", r["seed"],
                      r.get("result"), r.get("first_grasp"),
-                     ", aimed off" if r.get("missed") else "", r["success"])
+                     ", aimed off" if r.get("missed") else "",
+                     ", corrected" if r.get("corrected") else "", r["success"])
     return out
 
 

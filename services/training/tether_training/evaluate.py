@@ -141,7 +141,7 @@ class EpisodeResult:
     first_close_named_m: float | None = None
     first_close_nearest: str | None = None
     # how fast that tool was moving then (over the poll before): a grasp that closes while
-    # the arm still converges on the cube closes short of it (docs/training-results.md)
+    # the arm still converges on the cube closes short of it (docs/training-history.md)
     first_close_speed_m_s: float | None = None
     # that tool's horizontal miss split along the line from where it started to the target
     # (positive: past the target, negative: short of it) and across it (signed, positive to
@@ -151,6 +151,12 @@ class EpisodeResult:
     first_close_across_m: float | None = None
     closes: int = 0                               # gripper closes (a retry makes it 2+)
     target: str | None = None                     # the named object (the reset's instruction)
+    # with traces, for a policy with a target input: the VLM target the expert was served
+    # before the first close, against the named object (`served_target`)
+    served_target_chunks: int | None = None
+    served_target_error_first_m: float | None = None
+    served_target_error_m: float | None = None    # median
+    served_target_along_m: float | None = None    # median, along the tool's travel
 
 
 LIFTED_M = 0.03      # a target raised this much off its start has been grasped
@@ -183,10 +189,11 @@ class Progress:
         self.first_close_speed_m_s: float | None = None
         self.first_close_along_m: float | None = None
         self.first_close_across_m: float | None = None
+        self.first_close_t: float | None = None    # the poll's time (update's clock)
         self.closes = 0
         self._closed: dict[int, bool] = {}
         self._last: tuple[float, dict[int, np.ndarray]] | None = None  # previous poll's tools
-        self._tool0: dict[int, np.ndarray] = {}   # each tool where the episode started
+        self.tool0: dict[int, np.ndarray] = {}   # each tool where the episode started
 
     def update(self, status, q, t: float | None = None) -> None:
         """One status poll; `t` is its time in seconds (default: now)."""
@@ -200,7 +207,7 @@ class Progress:
             return
         tools = {i: self.kin.fk(i, q)[0] for i in self.kin.arms}
         for i, xyz in tools.items():
-            self._tool0.setdefault(i, xyz)
+            self.tool0.setdefault(i, xyz)
         d = min(float(np.linalg.norm(t - p)) for t in tools.values())
         self.d_min = d if self.d_min is None else min(self.d_min, d)
         if self.first_close_nearest is None:
@@ -224,7 +231,7 @@ class Progress:
     def _split_miss(self, arm: int, xy: np.ndarray, target_xy: np.ndarray) -> None:
         """The miss `xy - target` along and across the travel from the tool's start to the
         target; none when the tool started within a centimetre of it (no direction)."""
-        travel = target_xy - self._tool0[arm][:2]
+        travel = target_xy - self.tool0[arm][:2]
         n = float(np.hypot(*travel))
         if n < 0.01:
             return
@@ -247,6 +254,7 @@ class Progress:
                                           o.pose.translation.y - xy[1])
                          for o in status.objects if o.name.endswith("_cube")}
                 self.first_close_named_m = float(np.hypot(*(target[:2] - xy)))
+                self.first_close_t = now
                 self.first_close_nearest = min(cubes, key=cubes.get) if cubes else ""
                 self._split_miss(i, xy, target[:2])
                 if self._last is not None and now > self._last[0]:
@@ -298,8 +306,18 @@ class Cell:
                 if across else None,
                 # episodes that closed a gripper again after opening it (a retry, or a
                 # normal release and a stray close), and how many of those succeeded
+                # the VLM target the expert was served, where logged (traces)
+                "served_target_error_m_median": _median(
+                    [r.served_target_error_m for r in self.results]),
+                "served_target_along_m_median": _median(
+                    [r.served_target_along_m for r in self.results]),
                 "regrasped": sum(r.closes >= 2 for r in self.results),
                 "regrasped_successes": sum(r.closes >= 2 and r.success for r in self.results)}
+
+
+def _median(vals: list[float | None]) -> float | None:
+    v = [x for x in vals if x is not None]
+    return round(statistics.median(v), 4) if v else None
 
 
 def _round(v: float | None) -> float | None:
@@ -353,6 +371,8 @@ class EvalStack:
         self._q = None       # the gateway's latest joint positions (for Progress)
         self._trace = None   # the running episode's EpisodeTrace (cfg.traces)
         self._early = None   # (task, proc, endpoint): the first gateway, started early
+        # traces: the expert's per-chunk log of the VLM target it sampled with
+        self.target_log = self.log_dir / "served-targets.jsonl" if cfg.traces else None
 
     def __enter__(self) -> "EvalStack":
         if not self.sm_bin.exists():
@@ -361,6 +381,8 @@ class EvalStack:
             raise FileNotFoundError(f"{self.cfg.checkpoint}: not a checkpoint (no config.json)")
         self.log_dir.mkdir(parents=True, exist_ok=True)
         self.zenoh_config.write_text(ZENOH_CONFIG)
+        if self.target_log is not None:
+            self.target_log.unlink(missing_ok=True)   # an earlier run's lines
         try:
             if self.cfg.tasks:   # the first gateway starts while the policy loads
                 self._early = (self.cfg.tasks[0], *self._spawn_gateway(self.cfg.tasks[0]))
@@ -398,6 +420,7 @@ class EvalStack:
                        *(["--noise-scale", f"{cfg.noise_scale:g}"]
                          if cfg.noise_scale is not None else []),
                        *(["--action-mode", cfg.action_mode] if cfg.action_mode else []),
+                       *(["--target-log", str(self.target_log)] if self.target_log else []),
                        "--connect", vlm_ep, "--listen", self.policy_ep)
         self.stack.need(exp, "ready", 120)
 
@@ -509,7 +532,7 @@ class EvalStack:
                 self.sim_ep, "--connect", policy_ep, "--listen", sm_ep, "--config",
                 str(self.zenoh_config)], env={"RUST_LOG": "info"})
             self.stack.need(sm, "described", 30)
-            t0 = time.monotonic()
+            t0, w0 = time.monotonic(), time.time()
             if cfg.traces and tag != "warmup":
                 from tether_training.trace import EpisodeTrace
 
@@ -534,6 +557,7 @@ class EvalStack:
                 time.sleep(0.25)
         finally:
             self._trace = None
+            w1 = time.time()
             if sm_bus is not None:
                 sm_bus.close()
                 sm_session.close()
@@ -551,6 +575,9 @@ class EvalStack:
                           first_close_along_m=_round(progress.first_close_along_m),
                           first_close_across_m=_round(progress.first_close_across_m),
                           closes=progress.closes, target=progress.name)
+        if self.target_log is not None and trace is not None:
+            fc = progress.first_close_t
+            self._served_targets(r, st, progress, None if fc is None else w0 + (fc - t0), w0, w1)
         with watch.lock:
             if watch.last is not None:
                 r.chunks_received = int(watch.last.chunks_received)
@@ -577,6 +604,30 @@ class EvalStack:
             except (OSError, ValueError, RuntimeError) as e:   # a plot must not lose the result
                 log.warning("trace of %s not written: %s", name, e)
         return r
+
+    def _served_targets(self, r: EpisodeResult, st, progress: Progress,
+                        first_close_wall: float | None, w0: float, w1: float) -> None:
+        """The episode's served targets against the named object where it started."""
+        from tether_training import served_target
+
+        obj = target_object(st)
+        if obj is None:
+            return
+        true_xy = (obj.pose.translation.x, obj.pose.translation.y)
+        # along the travel only for one arm (which arm reaches is the policy's choice)
+        tool0 = next(iter(progress.tool0.values())) if len(progress.tool0) == 1 else None
+        s = served_target.summarise(
+            served_target.read_lines(self.target_log, self.cfg.robot_id, w0, w1), true_xy,
+            None if tool0 is None else tool0[:2], first_close_wall)
+        if s is None:
+            return
+        r.served_target_chunks = s.chunks
+        r.served_target_error_first_m = _round(s.error_first_m)
+        r.served_target_error_m = _round(s.error_median_m)
+        r.served_target_along_m = _round(s.along_median_m)
+        log.info("%s seed %d: served target %.1f cm off at the first chunk, %.1f cm (median) "
+                 "over %d chunks before the first close", r.task, r.seed,
+                 100 * s.error_first_m, 100 * s.error_median_m, s.chunks)
 
     def warm_up(self, task: str, chunks: int = 2, timeout_s: float = 90.0) -> EpisodeResult:
         """One uncounted episode (no link) until the policy has answered `chunks` times. The
@@ -641,5 +692,12 @@ def format_table(cells: list[Cell]) -> str:
                      "-" if al is None else f"{100 * al:+.1f} / {100 * ac:.1f} cm",
                      "-" if v is None else f"{100 * v:.1f} cm/s",
                      f"{s['regrasped']} ({s['regrasped_successes']})"))
+    if any(c.summary()["served_target_error_m_median"] is not None for c in cells):
+        rows[0] += ("served target error / along (median)",)
+        for i, c in enumerate(cells, 1):
+            e, a = (c.summary()[k] for k in ("served_target_error_m_median",
+                                             "served_target_along_m_median"))
+            rows[i] += ("-" if e is None else
+                        f"{100 * e:.1f} / {'-' if a is None else f'{100 * a:+.1f}'} cm",)
     w = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
     return "\n".join("  ".join(v.ljust(w[i]) for i, v in enumerate(r)) for r in rows)

@@ -110,6 +110,16 @@ def localisation_norms(targets: np.ndarray, cubes: np.ndarray, cubes_mask: np.nd
     return {"named": (off, scale), "cubes": (c_off, c_scale)}
 
 
+def vlm_target_norms(norms: dict[str, Norms]) -> tuple[tuple, ...]:
+    """VlmConfig.target_norms rows (platform, x off, y off, x scale, y scale) from per-platform
+    `localisation_norms`' "named" (offset, scale)."""
+    rows = []
+    for p in sorted(norms):
+        off, scale = norms[p]["named"]
+        rows.append((p, float(off[0]), float(off[1]), float(scale[0]), float(scale[1])))
+    return tuple(rows)
+
+
 @dataclass
 class LocalisationErrors:
     """Per-row results on held-out samples, gathered over batches (`Localisation.errors`)."""

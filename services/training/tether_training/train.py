@@ -309,16 +309,13 @@ def with_target_input(pol, seed: int) -> None:
     """Give a loaded expert a freshly initialised target input (from `seed`), as
     `ActionExpert` builds one; the rest of its weights stay."""
     import torch
-    from torch import nn
 
-    from tether_expert.model.target import FEATURE_DIM
+    from tether_expert.model.target import target_mlp
 
     ecfg = replace(pol.cfg.expert, target_input=True)
-    d = ecfg.hidden
     with torch.random.fork_rng():
         torch.manual_seed(seed + 13)
-        mlp = nn.Sequential(nn.Linear(FEATURE_DIM, d), nn.SiLU(), nn.Linear(d, d))  # as built
-    pol.expert.target_mlp = mlp
+        pol.expert.target_mlp = target_mlp(ecfg.hidden)
     pol.expert.cfg = ecfg
     pol.cfg = replace(pol.cfg, expert=ecfg)
 
@@ -384,15 +381,6 @@ def target_norms(ds) -> dict:
     return out
 
 
-def vlm_target_norms(norms: dict) -> tuple[tuple, ...]:
-    """VlmConfig.target_norms rows from `target_norms`' per-platform "named" (offset, scale)."""
-    rows = []
-    for p in sorted(norms):
-        off, scale = norms[p]["named"]
-        rows.append((p, float(off[0]), float(off[1]), float(scale[0]), float(scale[1])))
-    return tuple(rows)
-
-
 def finetune_stats(init, data):
     """The normalisation a fine-tuned policy uses: the one its weights learned (`init`), except
     that a joint-mode checkpoint fine-tuned in ee mode takes the dataset's action quantiles for
@@ -417,7 +405,7 @@ class Trainer:
         import torch
 
         from tether_training.dataset import DatasetConfig, EpisodeDataset
-        from tether_training.heads import Localisation, aux_heads
+        from tether_training.heads import Localisation, aux_heads, vlm_target_norms
 
         self.cfg = cfg
         torch.set_num_threads(cfg.threads)

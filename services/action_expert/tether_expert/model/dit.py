@@ -22,7 +22,7 @@ from tether_expert.model.cape import (
     world_to_camera,
 )
 from tether_expert.model.config import ExpertConfig
-from tether_expert.model.target import FEATURE_DIM, target_features
+from tether_expert.model.target import FEATURE_DIM, target_features, target_mlp
 
 N_EE_TYPES = 6  # END_EFFECTOR_TYPE_* codebook incl. UNSPECIFIED (used by query tokens)
 
@@ -149,9 +149,7 @@ class ActionExpert(nn.Module):
         self.apply(self._init)
         nn.init.normal_(self.queries, std=0.02)
         if cfg.target_input:   # last, so the other weights draw the same init either way
-            # torch's default init, not the small one: six numbers through two 0.02-std
-            # layers would move the arm token by about 1e-5 and start out unheard
-            self.target_mlp = nn.Sequential(nn.Linear(FEATURE_DIM, d), nn.SiLU(), nn.Linear(d, d))
+            self.target_mlp = target_mlp(d)
 
     @staticmethod
     def _init(m: nn.Module) -> None:

@@ -18,6 +18,7 @@ yaw - camera yaw), and a present flag. With no target (flag 0) every feature is 
 from __future__ import annotations
 
 import torch
+from torch import nn
 
 FEATURE_DIM = 6
 OFFSET_UNIT_M = 0.2   # offsets up to about 0.6 m on the tables here -> |feature| <~ 3
@@ -40,3 +41,10 @@ def target_features(target: torch.Tensor, present: torch.Tensor, refs: torch.Ten
     rel = torch.stack([tc * c4 + ts * s4, ts * c4 - tc * s4], -1)      # 4 (object - camera)
     flag = present.to(dtype)[:, None, None].expand(-1, refs.shape[1], 1)
     return torch.cat([offset, rel, torch.ones_like(flag)], -1) * flag
+
+
+def target_mlp(width: int) -> nn.Module:
+    """The MLP from the features to an addition to the arm's state token. Torch's default
+    init, not the expert's small one: six numbers through two 0.02-std layers would move the
+    arm token by about 1e-5 and start out unheard."""
+    return nn.Sequential(nn.Linear(FEATURE_DIM, width), nn.SiLU(), nn.Linear(width, width))
