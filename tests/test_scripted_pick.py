@@ -59,9 +59,10 @@ def run_demo(launch, embodiment: str, task: str, seed: int, episodes: int = 1,
         status = bus.query("episode_status", None, EpisodeStatus, timeout_s=5.0, robot=ROBOT)
         with rec.lock:
             commands = list(rec.commands)
+            chunk_ids = [c.model_id for _, c in rec.chunks]   # as the smoother re-published
         last: SmootherStatus | None = rec.last_status()
         return dict(desc=desc, lines=lines, status=status, commands=commands, last=last,
-                    elapsed=elapsed, log=source.log_text())
+                    elapsed=elapsed, log=source.log_text(), chunk_ids=chunk_ids)
     finally:
         bus.close()
         session.close()
@@ -83,8 +84,12 @@ def assert_demo_ok(r: dict, seed: int, episodes: int = 1) -> None:
 
 
 def test_ur5e_pick_succeeds_within_limits(launch) -> None:
+    from tether_sim.demonstrator import PERTURBATION_MODEL_ID
+
     seed = 3
-    assert_demo_ok(run_demo(launch, "ur5e", "pick_cube", seed), seed)
+    r = run_demo(launch, "ur5e", "pick_cube", seed)
+    assert_demo_ok(r, seed)
+    assert r["chunk_ids"] and PERTURBATION_MODEL_ID not in r["chunk_ids"]
 
 
 def test_ur5e_deliberate_miss_is_retried(launch) -> None:
@@ -120,12 +125,19 @@ def test_ur5e_deliberate_miss_is_retried(launch) -> None:
 def test_ur5e_correction_demonstration_succeeds(launch) -> None:
     """`--correct-fraction 1`: the approach ends off the grasp point and is corrected before
     the descent (the geometry: test_demonstrator_correction.py); the pick still succeeds
-    within the limits in one grasp."""
+    within the limits in one grasp. The approach's chunks, as the smoother re-published them
+    (so as the recorder files them), are marked as the perturbation; all later ones are not."""
+    from tether_sim.demonstrator import PERTURBATION_MODEL_ID
+
     seed = 3
     r = run_demo(launch, "ur5e", "pick_cube", seed, extra=("--correct-fraction", "1"))
     assert_demo_ok(r, seed)
     line = r["lines"][0]
     assert line["corrected"] and not line["missed"] and line["first_grasp"] == "done", line
+    ids = r["chunk_ids"]
+    n = ids.count(PERTURBATION_MODEL_ID)
+    assert n >= 3 and ids[:n] == [PERTURBATION_MODEL_ID] * n, ids[:n + 3]
+    assert len(ids) > n + 10 and set(ids[n:]) == {"scripted"}, set(ids[n:])
 
 
 def test_miss_fraction_is_refused_where_no_retry_exists(launch) -> None:

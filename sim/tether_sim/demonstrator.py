@@ -107,6 +107,14 @@ class Plan:
     waypoints: np.ndarray                  # [N, n_joints], waypoints[0] = start
     gates: list[tuple[int, tuple[int, ...]]]   # (waypoint index, arms) in order
     names: list[str]                       # segment name per waypoint (logs)
+    # waypoints before this index are a deliberate perturbation (a correction's off-target
+    # approach): their chunks carry PERTURBATION_MODEL_ID, and training does not imitate them
+    perturbed_until: int = 0
+
+
+# ActionChunk.model_id of the chunks that execute a deliberate perturbation; training drops
+# the samples observed before the last of them (tether_training.dataset)
+PERTURBATION_MODEL_ID = "scripted-perturbation"
 
 
 class Planner:
@@ -319,7 +327,11 @@ def plan_ur5e_pick(desc: EmbodimentDescription, kin: Kinematics, status: Episode
                                settle_s=settle_s, off=off)
     if miss is not None:
         segs = segs[:[s.name for s in segs].index("close") + 1]
-    return planner.build(q_start, segs)
+    plan = planner.build(q_start, segs)
+    if off is not None:
+        # the approach to the off point is the perturbation; the correction is the lesson
+        plan.perturbed_until = max(i for i, n in enumerate(plan.names) if n == "approach") + 1
+    return plan
 
 
 def plan_ur5e_retry(desc: EmbodimentDescription, kin: Kinematics, status: EpisodeStatus,
@@ -394,7 +406,8 @@ CORRECTING = frozenset({("robot_ur5e", "pick")})
 # -- execution -----------------------------------------------------------------------------
 class ChunkSink(Protocol):
     def smoother_step(self, dt: float) -> int | None: ...
-    def publish(self, k: int, wp: np.ndarray, dt: float) -> None: ...
+    def publish(self, k: int, wp: np.ndarray, dt: float, model_id: str = "scripted"
+                ) -> None: ...
     def joint_state(self) -> tuple[np.ndarray, np.ndarray]: ...
 
 
@@ -486,7 +499,9 @@ def execute(plan: Plan, sink: ChunkSink, desc: EmbodimentDescription, kin: Kinem
             elif "empty" in results or time.monotonic() - gate_t > grasp_timeout_s:
                 log.warning("grasp failed (%s, gripper q, v %s) at step %d", results, grips, k)
                 return "empty", plan.waypoints[ex.ceiling]
-        sink.publish(k, ex.waypoints(k, horizon), dt)
+        perturbed = int(ex.index(np.array([k]))[0]) < plan.perturbed_until
+        sink.publish(k, ex.waypoints(k, horizon), dt,
+                     PERTURBATION_MODEL_ID if perturbed else "scripted")
         if ex.done(k):
             return "done", plan.waypoints[-1]
         stop.wait(every * dt)

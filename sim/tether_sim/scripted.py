@@ -161,9 +161,9 @@ class Source:
         age = max(0.0, time.time_ns() - s.header.stamp_ns) * 1e-9
         return int(s.policy_step + math.floor(age / dt))
 
-    def publish(self, k: int, wp: np.ndarray, dt: float) -> None:
+    def publish(self, k: int, wp: np.ndarray, dt: float, model_id: str = "scripted") -> None:
         h = wp.shape[0]
-        msg = ActionChunk(step=k, dt=dt, model_id="scripted")
+        msg = ActionChunk(step=k, dt=dt, model_id=model_id)
         msg.waypoints.CopyFrom(to_tensor(np.ascontiguousarray(wp, dtype=np.float64)))
         msg.canonical.CopyFrom(to_tensor(np.zeros((h, 80), dtype=np.float32)))
         msg.mask.CopyFrom(to_tensor(np.zeros(80, dtype=bool)))

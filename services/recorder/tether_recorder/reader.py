@@ -171,6 +171,7 @@ class Chunks:
     waypoints: np.ndarray          # float64 [C, H, n_joints]
     request_time_ns: np.ndarray    # int64 [C] when the request of step k was sent; -1 unknown
     delay_ms: np.ndarray           # float64 [C] arrival - request; NaN unknown
+    model_id: tuple[str, ...] = ()  # [C] ActionChunk.model_id (who made each chunk)
 
     def __len__(self) -> int:
         return int(self.step.shape[0])
@@ -269,7 +270,7 @@ def _image_rgb(msg) -> np.ndarray:
 
 
 def _chunks(chunk_msgs: list[RecordedMessage], requests: dict[int, int]) -> Chunks:
-    t, steps, dts, canon, wps, req_t, delay = [], [], [], [], [], [], []
+    t, steps, dts, canon, wps, req_t, delay, ids = [], [], [], [], [], [], [], []
     for m in chunk_msgs:
         c = m.message
         try:
@@ -279,6 +280,7 @@ def _chunks(chunk_msgs: list[RecordedMessage], requests: dict[int, int]) -> Chun
             log.warning("skipping chunk of step %d on %s: %s", c.step, m.topic, e)
             continue
         t.append(m.publish_time_ns)
+        ids.append(c.model_id)
         steps.append(c.step)
         dts.append(c.dt)
         canon.append(canonical.reshape(canonical.shape[0], -1))
@@ -289,7 +291,8 @@ def _chunks(chunk_msgs: list[RecordedMessage], requests: dict[int, int]) -> Chun
     return Chunks(time_ns=np.array(t, np.int64), step=np.array(steps, np.uint64),
                   dt=np.array(dts, np.float64), canonical=_pad_stack(canon, np.float32, (80,)),
                   waypoints=_pad_stack(wps, np.float64, (0,)),
-                  request_time_ns=np.array(req_t, np.int64), delay_ms=np.array(delay))
+                  request_time_ns=np.array(req_t, np.int64), delay_ms=np.array(delay),
+                  model_id=tuple(ids))
 
 
 def open_episodes(path: str | Path, *, decode_images: bool = True) -> list[Episode]:

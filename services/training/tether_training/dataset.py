@@ -60,6 +60,10 @@ class DatasetConfig:
     # observed before the first close had finished are dropped: they teach the miss itself
     # (deliberate in `tether demos --miss-fraction`); the recovery from it is kept.
     drop_missed_grasps: bool = True
+    # Samples observed before the last chunk of a deliberate perturbation (`tether demos
+    # --correct-fraction`: an approach aimed off the grasp point on purpose) are dropped too:
+    # they teach the perturbation; the correction after it is kept.
+    drop_perturbations: bool = True
     successful_only: bool = False  # skip episodes whose success predicate ended false
 
     def __post_init__(self) -> None:
@@ -146,6 +150,16 @@ def first_grasp_ns(ep, desc) -> int | None:
             t = int(ep.command_time_ns[hit[0]])
             first = t if first is None else min(first, t)
     return first
+
+
+def perturbation_end_ns(ep) -> int | None:
+    """When the last chunk marked as a deliberate perturbation was accepted (the smoother's
+    re-published stamp), or None."""
+    from tether_sim.demonstrator import PERTURBATION_MODEL_ID
+
+    t = [int(ep.chunks.time_ns[i]) for i, m in enumerate(ep.chunks.model_id)
+         if m == PERTURBATION_MODEL_ID]
+    return max(t) if t else None
 
 
 def missed_grasp_end_ns(ep, desc) -> int | None:
@@ -320,11 +334,15 @@ def _episode_samples(ep, path: str, index: int, cfg: DatasetConfig, codec) -> _E
     if n_steps < cfg.min_valid_steps:
         return None
     steps = np.arange(0, n_steps - cfg.min_valid_steps + 2, cfg.stride)
-    t_missed = missed_grasp_end_ns(ep, desc) if cfg.drop_missed_grasps else None
-    if t_missed is not None:
-        keep = t_first + steps * dt_ns >= t_missed
-        log.debug("%s episode %d: a missed grasp; %d samples before it dropped", path,
-                  ep.index, int((~keep).sum()))
+    for why, t_drop in (("a missed grasp",
+                         missed_grasp_end_ns(ep, desc) if cfg.drop_missed_grasps else None),
+                        ("a deliberate perturbation",
+                         perturbation_end_ns(ep) if cfg.drop_perturbations else None)):
+        if t_drop is None:
+            continue
+        keep = t_first + steps * dt_ns >= t_drop
+        log.debug("%s episode %d: %s; %d samples before it dropped", path, ep.index, why,
+                  int((~keep).sum()))
         steps = steps[keep]
         if not len(steps):
             return None
