@@ -447,11 +447,16 @@ def test_samples_before_a_deliberate_perturbation_are_dropped(recording) -> None
     ep = [e for e in open_episodes(recording) if e.description][-1]
     assert perturbation_end_ns(ep) is None and len(ep.chunks) > 10
     cut = len(ep.chunks) // 3
-    ids = tuple(PERTURBATION_MODEL_ID if i < cut else m
+    # marked: the leading third, and the last chunk, as when the next episode's first chunk
+    # is filed at the end of this one (the recorder polls episode/status): only the lead counts
+    ids = tuple(PERTURBATION_MODEL_ID if i < cut or i == len(ep.chunks) - 1 else m
                 for i, m in enumerate(ep.chunks.model_id))
     marked = replace(ep, chunks=replace(ep.chunks, model_id=ids))
     t_end = perturbation_end_ns(marked)
     assert t_end == int(ep.chunks.time_ns[cut - 1])
+    tail_only = ("scripted",) * (len(ep.chunks) - 1) + (PERTURBATION_MODEL_ID,)
+    assert perturbation_end_ns(replace(ep, chunks=replace(ep.chunks, model_id=tail_only))) \
+        is None
 
     cfg = DatasetConfig(chunk_len=32, image_size=160, stride=4)
     codec = _Codecs()(ep.description)

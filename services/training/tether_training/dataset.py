@@ -153,13 +153,19 @@ def first_grasp_ns(ep, desc) -> int | None:
 
 
 def perturbation_end_ns(ep) -> int | None:
-    """When the last chunk marked as a deliberate perturbation was accepted (the smoother's
-    re-published stamp), or None."""
+    """When the last chunk of the episode's leading run of chunks marked as a deliberate
+    perturbation was accepted (the smoother's re-published stamp), or None. Only the leading
+    run: a perturbation opens its episode (a correction's approach), and the recorder, which
+    polls episode/status every 0.5 s, can file the next episode's first chunks at the end of
+    this one."""
     from tether_sim.demonstrator import PERTURBATION_MODEL_ID
 
-    t = [int(ep.chunks.time_ns[i]) for i, m in enumerate(ep.chunks.model_id)
-         if m == PERTURBATION_MODEL_ID]
-    return max(t) if t else None
+    end = None
+    for t, m in zip(ep.chunks.time_ns, ep.chunks.model_id):
+        if m != PERTURBATION_MODEL_ID:
+            break
+        end = int(t)
+    return end
 
 
 def missed_grasp_end_ns(ep, desc) -> int | None:
