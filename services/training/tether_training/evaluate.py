@@ -677,8 +677,8 @@ def format_table(cells: list[Cell]) -> str:
              "lifted", "closest (median)", "1st close: on / nearest named / closed",
              "1st close miss: along / |across| (median)", "speed at 1st close (median)",
              "regrasped (succeeded)")]
-    for c in cells:
-        s = c.summary()
+    sums = [c.summary() for c in cells]
+    for s in sums:
         t = s["time_to_success_s_median"]
         d = s["min_target_distance_m_median"]
         v = s["first_close_speed_m_s_median"]
@@ -692,11 +692,10 @@ def format_table(cells: list[Cell]) -> str:
                      "-" if al is None else f"{100 * al:+.1f} / {100 * ac:.1f} cm",
                      "-" if v is None else f"{100 * v:.1f} cm/s",
                      f"{s['regrasped']} ({s['regrasped_successes']})"))
-    if any(c.summary()["served_target_error_m_median"] is not None for c in cells):
+    if any(s["served_target_error_m_median"] is not None for s in sums):
         rows[0] += ("served target error / along (median)",)
-        for i, c in enumerate(cells, 1):
-            e, a = (c.summary()[k] for k in ("served_target_error_m_median",
-                                             "served_target_along_m_median"))
+        for i, s in enumerate(sums, 1):
+            e, a = s["served_target_error_m_median"], s["served_target_along_m_median"]
             rows[i] += ("-" if e is None else
                         f"{100 * e:.1f} / {'-' if a is None else f'{100 * a:+.1f}'} cm",)
     w = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
