@@ -65,7 +65,8 @@ class NormStats:
         return ((np.asarray(y, np.float64) + 1.0) * (np.maximum(hi - lo, _EPS) / 2.0) + lo
                 ).astype(np.float32)
 
-    def _action_range(self) -> tuple[np.ndarray, np.ndarray]:
+    def action_range(self) -> tuple[np.ndarray, np.ndarray]:
+        """(q01, q99) the actions are normalised with."""
         return (self.q01, self.q99) if self.action_q01 is None else \
             (self.action_q01, self.action_q99)
 
@@ -78,10 +79,10 @@ class NormStats:
 
     def normalize_action(self, x: np.ndarray, *, clip: bool = True) -> np.ndarray:
         """An action row (or chunk) -> normalised, with the action quantiles where separate."""
-        return self._norm(x, *self._action_range(), clip)
+        return self._norm(x, *self.action_range(), clip)
 
     def unnormalize_action(self, y: np.ndarray) -> np.ndarray:
-        return self._unnorm(y, *self._action_range())
+        return self._unnorm(y, *self.action_range())
 
     def to_json(self) -> dict:
         out = {"q01": self.q01.tolist(), "q99": self.q99.tolist()}

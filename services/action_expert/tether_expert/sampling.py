@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from tether_expert.anchor import anchor_offset
 from tether_expert.model.dit import ActionExpert, ExpertContext
 from tether_expert.model.packing import CANONICAL_DIM, arm_blocks, pack, unpack
 from tether_expert.normalize import NormStats, clip_normalized, relative_dims
@@ -106,10 +107,13 @@ def align_prefix(prefix: np.ndarray, prefix_start_step: int, chunk_step: int, h:
 
 
 def build_context(inp: PolicyInputs, stats: NormStats, token_dim: int,
-                  dtype: torch.dtype = torch.float32, relative: bool = False
+                  dtype: torch.dtype = torch.float32, relative: bool = False,
+                  anchor: bool = False
                   ) -> tuple[ExpertContext, list[int], np.ndarray | None]:
-    """The expert's context, its arm blocks, and (with `relative`) the normalised offset [80]
-    that the model's relative joint slots are measured from: the state there, 0 elsewhere."""
+    """The expert's context, its arm blocks, and the normalised offset [80] that the modelled
+    chunk is measured from (None when it would be 0): with `relative`, the state at the
+    relative joint slots; with `anchor`, the target-anchored translation shift
+    (`tether_expert.anchor`)."""
     mask = np.asarray(inp.mask, bool).reshape(-1)
     smask = mask if inp.state_mask is None else np.asarray(inp.state_mask, bool).reshape(-1)
     state = np.asarray(inp.state, np.float64).reshape(-1)
@@ -133,6 +137,10 @@ def build_context(inp: PolicyInputs, stats: NormStats, token_dim: int,
             raise SamplingError(f"target must be 4 finite numbers, got {target.tolist()}")
     state_n = np.where(smask, stats.normalize(np.where(smask, state, 0.0)), 0.0)
     offset = np.where(relative_dims(mask, smask), state_n, 0.0) if relative else None
+    if anchor and target is not None:
+        shift = anchor_offset(state, state_n, target, refs, bool(inp.calibrated), blocks,
+                              *stats.action_range())
+        offset = np.where(mask, shift, 0.0) + (0.0 if offset is None else offset)
 
     def t(x, dt=dtype):
         return torch.as_tensor(np.array(x), dtype=dt)[None]  # copy: inputs may be read-only
@@ -173,7 +181,8 @@ def sample(model: ActionExpert, inp: PolicyInputs, stats: NormStats, *, num_step
     h = cfg.chunk_len
     dtype = next(model.parameters()).dtype
     ctx, blocks, offset = build_context(inp, stats, cfg.token_dim, dtype,
-                                        relative=cfg.relative_joints)
+                                        relative=cfg.relative_joints,
+                                        anchor=cfg.anchor_target)
     mask80 = np.asarray(inp.mask, bool)
     if noise is None:
         g = torch.Generator().manual_seed(seed) if seed is not None else None

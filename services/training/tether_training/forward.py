@@ -210,6 +210,37 @@ def collate(samples, stats: dict[str, NormStats], token_dim: int, prompts: list[
         platform=s0.prompt.embodiment)
 
 
+def any_gripper_open(s, stats: dict[str, NormStats]) -> bool:
+    """Whether some arm of sample `s` has its gripper open (`tether_expert.anchor`)."""
+    from tether_expert.anchor import gripper_open
+
+    n = stats[s.prompt.embodiment]
+    state_n = n.normalize(np.where(s.state_mask, s.state, 0.0))
+    return any(gripper_open(state_n, b) for b in s.blocks)
+
+
+def anchor_actions(batch: Batch, samples, stats: dict[str, NormStats]) -> torch.Tensor:
+    """The batch's modelled actions under ExpertConfig.anchor_target: each sample's chunk minus
+    its anchor shift (`tether_expert.anchor`), computed from the clean state and the target the
+    expert reads (`batch.target_in`, noise and dropout included), exactly as sampling adds it
+    back from the served state and target."""
+    from tether_expert.anchor import anchor_offset
+
+    if batch.target_in is None:
+        raise ValueError("anchor_actions needs the batch's target input (target_in)")
+    shifts = []
+    for i, s in enumerate(samples):
+        n = stats[s.prompt.embodiment]
+        state_n = np.where(s.state_mask, n.normalize(np.where(s.state_mask, s.state, 0.0)), 0.0)
+        target = batch.target_in[i].numpy() if bool(batch.target_in_present[i]) else None
+        shift = anchor_offset(s.state, state_n, target, s.reference_poses, s.calibrated,
+                              s.blocks, *n.action_range())
+        shifts.append(np.where(s.action_mask, shift, 0.0))
+    packed = pack(torch.as_tensor(np.stack(shifts), dtype=batch.actions.dtype),
+                  list(samples[0].blocks), batch.actions.shape[-1])
+    return batch.actions - packed[:, None]
+
+
 def expert_context(batch: Batch, feats: Features) -> ExpertContext:
     return ExpertContext(
         state=batch.state, token_mask=batch.token_mask, state_mask=batch.state_mask,

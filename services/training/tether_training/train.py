@@ -35,6 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
+from tether_training.grow import with_target_input, with_target_token
 from tether_training.paraphrase import held_out_wordings
 
 log = logging.getLogger("tether.training")
@@ -87,6 +88,7 @@ class TrainConfig:
     # which the image no longer shows, with POST_GRASP_NOISE_M), and none in a fraction
     # target_dropout of the samples, so it also acts without one.
     target_input: bool = False
+    anchor_target: bool = False    # ExpertConfig.anchor_target (tether_expert.anchor)
     target_noise: float = 0.015
     target_dropout: float = 0.15
     scene_views: tuple[str, ...] = ()  # scene_views.py files: localisation-only samples
@@ -119,6 +121,9 @@ class TrainConfig:
         if self.target_input and not self.target_token:
             raise TrainError("target_input reads the target token's location: it needs "
                              "target_token (--target-token)")
+        if self.anchor_target and not (self.target_input and self.action_mode == "ee"):
+            raise TrainError("anchor_target models the ee translation from the target input: "
+                             "it needs target_input (--target-input) and action_mode ee")
         if not (0 <= self.target_noise < 1 and 0 <= self.target_dropout <= 1):
             raise TrainError(f"target_noise {self.target_noise} (metres) in [0, 1), "
                              f"target_dropout {self.target_dropout} in [0, 1]")
@@ -245,12 +250,13 @@ class Augmenter:
 def initial_policy(init: str, seed: int, image_size: int = 0, relative_joints: bool = False,
                    state_input: bool = True, text_first: bool = False,
                    target_token: bool = False, action_mode: str = "joint",
-                   target_input: bool = False):
+                   target_input: bool = False, anchor_target: bool = False):
     """A preset name builds an untrained policy from `seed` (at `image_size` when > 0, with
     relative joint targets if asked); a directory loads a checkpoint (whose image size, target
     parameterisation and action mode its weights fix). `target_token` on a text-first
     checkpoint without one adds a fresh one (`with_target_token`), and `target_input` on an
-    expert without it a fresh input MLP (`with_target_input`)."""
+    expert without it a fresh input MLP (`with_target_input`); `anchor_target` has no weights,
+    so it can be turned on for any checkpoint with a target input."""
     from tether_expert.checkpoint import POLICY_PRESETS, build_policy, load_checkpoint, policy_preset
 
     if init in POLICY_PRESETS:
@@ -262,10 +268,11 @@ def initial_policy(init: str, seed: int, image_size: int = 0, relative_joints: b
                 raise TrainError("--target-token needs --text-first (the pool reads visual "
                                  "tokens, which only then can read the instruction)")
             pc = replace(pc, vlm=replace(pc.vlm, text_first=True, target_token=target_token))
+        expert = pc.expert
         if relative_joints or not state_input or target_input:
-            pc = replace(pc, expert=replace(pc.expert, relative_joints=relative_joints,
-                                            state_input=state_input, target_input=target_input))
-        return build_policy(replace(pc, action_mode=action_mode), seed=seed)
+            expert = replace(expert, relative_joints=relative_joints, state_input=state_input,
+                             target_input=target_input, anchor_target=anchor_target)
+        return build_policy(replace(pc, action_mode=action_mode, expert=expert), seed=seed)
     path = Path(init)
     if not (path / "config.json").exists():
         raise TrainError(f"--init {init!r}: neither a policy preset ({', '.join(POLICY_PRESETS)}) "
@@ -302,36 +309,10 @@ def initial_policy(init: str, seed: int, image_size: int = 0, relative_joints: b
                          f"fix that); start from a preset")
     if target_input and not pol.cfg.expert.target_input:
         with_target_input(pol, seed)
+    if anchor_target and not pol.cfg.expert.anchor_target:
+        ecfg = replace(pol.cfg.expert, anchor_target=True)
+        pol.expert.cfg, pol.cfg = ecfg, replace(pol.cfg, expert=ecfg)
     return pol
-
-
-def with_target_input(pol, seed: int) -> None:
-    """Give a loaded expert a freshly initialised target input (from `seed`), as
-    `ActionExpert` builds one; the rest of its weights stay."""
-    import torch
-
-    from tether_expert.model.target import target_mlp
-
-    ecfg = replace(pol.cfg.expert, target_input=True)
-    with torch.random.fork_rng():
-        torch.manual_seed(seed + 13)
-        pol.expert.target_mlp = target_mlp(ecfg.hidden)
-    pol.expert.cfg = ecfg
-    pol.cfg = replace(pol.cfg, expert=ecfg)
-
-
-def with_target_token(pol, seed: int) -> None:
-    """Give a loaded text-first policy a freshly initialised target token (from `seed`)."""
-    import torch
-
-    from tether_vlm.target import TargetToken
-
-    vcfg = replace(pol.cfg.vlm, target_token=True)
-    with torch.random.fork_rng():
-        torch.manual_seed(seed + 11)
-        pol.vlm.target = TargetToken(vcfg.hidden)
-    pol.vlm.cfg = vcfg
-    pol.cfg = replace(pol.cfg, vlm=vcfg)
 
 
 def _quantiles(vals: np.ndarray, ok: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -412,7 +393,7 @@ class Trainer:
         seed_everything(cfg.seed)
         self.policy = initial_policy(cfg.init, cfg.seed, cfg.image_size, cfg.relative_joints,
                                      cfg.state_input, cfg.text_first, cfg.target_token,
-                                     cfg.action_mode, cfg.target_input)
+                                     cfg.action_mode, cfg.target_input, cfg.anchor_target)
         pc = self.policy.cfg
         self.ds = EpisodeDataset(list(cfg.episodes), DatasetConfig(
             chunk_len=pc.chunk_len, image_size=pc.vlm.image_size, stride=cfg.stride,
@@ -491,7 +472,7 @@ class Trainer:
         return src
 
     def make_batch(self, idx: list[int], train: bool = True):
-        from tether_training.forward import collate
+        from tether_training.forward import anchor_actions, collate
 
         samples = [self.ds[i] for i in idx]
         prompts = [self.aug.prompt(s.prompt, train) for s in samples]
@@ -501,6 +482,8 @@ class Trainer:
                     state_noise=self.cfg.state_noise if train else 0.0, rng=self.state_rng)
         if self.expert.cfg.target_input:
             b.target_in, b.target_in_present = self.target_inputs(samples, train)
+        if self.expert.cfg.anchor_target:
+            b.actions = anchor_actions(b, samples, self.policy.stats)
         if train:
             b.images = self.aug.images(b.images)
             if b.history is not None:
@@ -512,6 +495,8 @@ class Trainer:
         present): the recorded one, in training with noise and dropout (TrainConfig)."""
         import torch
 
+        from tether_training.forward import any_gripper_open
+
         b = len(samples)
         target = np.zeros((b, 4), np.float32)
         present = np.zeros(b, bool)
@@ -521,7 +506,11 @@ class Trainer:
             target[i] = s.target
             present[i] = True
             if train:
-                std = self.cfg.target_noise if s.target_valid else POST_GRASP_NOISE_M
+                # Anchored, an open gripper's chunk is modelled from the target (after a miss
+                # the object rests near where it did), so it gets the pre-grasp noise.
+                std = self.cfg.target_noise if s.target_valid or (
+                    self.expert.cfg.anchor_target and any_gripper_open(s, self.policy.stats)
+                ) else POST_GRASP_NOISE_M
                 target[i, :2] += self.target_rng.normal(0.0, std, 2)
                 present[i] = self.target_rng.random() >= self.cfg.target_dropout
         return torch.as_tensor(target), torch.as_tensor(present)

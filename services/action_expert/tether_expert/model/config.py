@@ -40,8 +40,15 @@ class ExpertConfig:
     # camera's axes, the axes ee actions are deltas in (tether_expert.model.target). Added to
     # the arm's state token. False in every checkpoint before it.
     target_input: bool = False
+    # Model each arm's ee translation relative to the target while its gripper is open
+    # (tether_expert.anchor: a fixed shift of the normalised chunk, added back in sampling).
+    # Needs target_input, so that the expert knows the shift it is modelled under.
+    anchor_target: bool = False
 
     def __post_init__(self) -> None:
+        if self.anchor_target and not self.target_input:
+            raise ConfigError("anchor_target models actions relative to the target input: "
+                              "it needs target_input")
         if self.heads * self.head_dim != self.hidden:
             raise ConfigError(f"heads*head_dim = {self.heads * self.head_dim} != hidden {self.hidden}")
         rope = self.head_dim - self.cape_dims

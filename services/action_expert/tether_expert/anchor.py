@@ -1,0 +1,68 @@
+"""Target-anchored translation (`ExpertConfig.anchor_target`): while an arm's gripper is open and
+the VLM has named a target, that arm's ee translation slots are modelled relative to the point
+above the target, not relative to the hand.
+
+An ee-mode action's translation is the hand's displacement from its observation-time position,
+in the reference camera's axes (`codec.se3.encode_camera_delta`): t_k = R_c^T (p_k - p_obs).
+Every reach then ends at a value that differs per scene (the whole offset to the object), and
+the policies of sessions 16-18 fell short of it by a few centimetres on every close: a learned
+copy of a scene-dependent offset shrinks towards the average one. Anchored, the modelled value
+is t_k - A with A = R_c^T (x_t - x_obs, y_t - y_obs, 0): the hand's position relative to the
+target's (x, y) at the hand's height. A reach then ends at the same value (0 horizontally) in
+every scene, and the VLM's estimate of the target enters the chunk exactly, not through a
+learned copy.
+
+It is a fixed, invertible shift of the normalised actions per chunk, like the relative joint
+slots: training subtracts it from the demonstrated chunk, sampling adds it to the sampled one
+(and subtracts it from an RTC prefix), so nothing outside the expert sees anchored values. It
+depends only on what the expert has at inference: the state (hand position, gripper opening),
+the reference camera and the target it is sent. With the gripper closed (carrying) or no
+target, the shift is zero.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from tether_expert.model.packing import ARM_DIMS, GRIPPER_DIMS
+
+EE_POS = slice(7, 10)   # codec.layout.EE_POS (the codec loads Pinocchio; sampling must not)
+# An arm counts as open when its normalised gripper state (quantiles [q01, q99] -> [-1, 1]) is at
+# least this: the top eighth of its range. UR5e (0 .. 0.04 m per finger): >= 0.035, where a 5 cm
+# cube holds the fingers at about 0.025. Both sides use the same rule on the same state.
+OPEN_GRIPPER_NORM = 0.75
+
+
+def gripper_open(state_norm: np.ndarray, block: int) -> bool:
+    """Whether arm block `block`'s gripper is open in a normalised state [80]."""
+    return bool(np.asarray(state_norm, np.float64).reshape(-1)[GRIPPER_DIMS[block]]
+                >= OPEN_GRIPPER_NORM)
+
+
+def anchor_offset(state: np.ndarray, state_norm: np.ndarray, target: np.ndarray | None,
+                  reference_poses: np.ndarray, calibrated: bool, blocks, action_q01: np.ndarray,
+                  action_q99: np.ndarray) -> np.ndarray:
+    """The normalised shift [80] that anchored modelling subtracts from a chunk's rows.
+
+    state: canonical [80] (absolute ee position in the base frame at slots 7-9 of each block);
+    state_norm: the same, normalised (for the gripper test); target: [4] (x, y, yaw features)
+    or None; reference_poses: [N_ee, 4, 4] T_base_cam per block in `blocks` order (identity
+    axes when not calibrated, as the codec encodes base-frame deltas then); action_q01/q99:
+    the action quantiles the chunk is normalised with. Zero where a gripper is closed and
+    everywhere without a target."""
+    out = np.zeros(len(np.asarray(state).reshape(-1)), np.float64)
+    if target is None:
+        return out
+    target = np.asarray(target, np.float64).reshape(-1)
+    state = np.asarray(state, np.float64).reshape(-1)
+    refs = np.asarray(reference_poses, np.float64)
+    half = np.maximum(np.asarray(action_q99, np.float64) - np.asarray(action_q01, np.float64),
+                      1e-6) / 2.0
+    for i, b in enumerate(blocks):
+        if not gripper_open(state_norm, b):
+            continue
+        pos = slice(b * ARM_DIMS + EE_POS.start, b * ARM_DIMS + EE_POS.stop)
+        d = np.array([target[0] - state[pos][0], target[1] - state[pos][1], 0.0])
+        rot = refs[i][:3, :3] if calibrated else np.eye(3)
+        out[pos] = (rot.T @ d) / half[pos]
+    return out

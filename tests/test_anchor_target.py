@@ -1,0 +1,185 @@
+"""Target-anchored translation (`ExpertConfig.anchor_target`, `tether_expert.anchor`): on the
+real recording and the real UR5e kinematics, the anchored translation is the commanded hand
+position relative to the target at the hand's height; it is zero with the gripper closed or
+without a target; sampling adds exactly that shift back (and aims an RTC prefix under it);
+training subtracts the same shift from the demonstrated chunk; an anchored checkpoint is
+served by the real processes; and the configurations that cannot work are refused."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from test_training import _serve_one_request, _small_cfg, recording  # noqa: F401 (fixture)
+
+
+@pytest.fixture(scope="module")
+def ee_dataset(recording):  # noqa: F811 (the imported fixture)
+    from tether_training.dataset import DatasetConfig, EpisodeDataset
+
+    return EpisodeDataset(str(recording), DatasetConfig(chunk_len=32, image_size=160, stride=4,
+                                                        action_mode="ee"))
+
+
+def _with_gripper(s, value: float):
+    state = s.state.copy()
+    state[16] = value
+    return dataclasses.replace(s, state=state)
+
+
+UNIT = (-np.ones(80), np.ones(80))   # action quantiles for which normalised == metres
+GRIP = (np.zeros(80), np.full(80, 0.04))   # the UR5e finger's range at the gripper slot
+
+
+def _norm_state(s):
+    from tether_expert.normalize import NormStats
+
+    return NormStats(*GRIP).normalize(np.where(s.state_mask, s.state, 0.0))
+
+
+def test_anchored_translation_is_the_hand_relative_to_the_target(ee_dataset) -> None:
+    from tether_expert.anchor import anchor_offset, gripper_open
+
+    s = _with_gripper(ee_dataset[len(ee_dataset) // 2], 0.04)   # open
+    codec = ee_dataset.episodes[0].codec
+    target = np.array([0.52, -0.08, 1.0, 0.0])
+    sn = _norm_state(s)
+    assert gripper_open(sn, 0)
+    shift = anchor_offset(s.state, sn, target, s.reference_poses, s.calibrated, s.blocks, *UNIT)
+    assert np.flatnonzero(shift).tolist() in ([7, 8, 9], [7, 8]), "translation slots only"
+    # Real FK of the demonstrated joints: the anchored value, turned back into base axes, is
+    # the commanded hand position minus (target x, target y, hand height at observation).
+    q_obs = ee_dataset.episodes[0].joints[len(ee_dataset) // 2]
+    v = s.step_valid
+    p_cmd = np.array([codec.ee_poses(q)[0][:3, 3] for q in codec.decode_chunk(
+        s.actions, q_obs, mode="joint")[v]])
+    rot = s.reference_poses[0][:3, :3]
+    anchored = s.actions[v][:, 7:10] - shift[7:10]
+    above = np.array([target[0], target[1], s.state[9]])
+    np.testing.assert_allclose(anchored @ rot.T, p_cmd - above, atol=2e-3)
+    # a closed gripper (carrying) or no target: nothing is shifted
+    closed = _with_gripper(s, 0.025)
+    assert not gripper_open(_norm_state(closed), 0)
+    assert not anchor_offset(closed.state, _norm_state(closed), target, s.reference_poses,
+                             s.calibrated, s.blocks, *UNIT).any()
+    assert not anchor_offset(s.state, sn, None, s.reference_poses, s.calibrated, s.blocks,
+                             *UNIT).any()
+    # uncalibrated: base-frame axes, as the codec encodes deltas then
+    base = anchor_offset(s.state, sn, target, s.reference_poses, False, s.blocks, *UNIT)
+    np.testing.assert_allclose(base[7:10], [target[0] - s.state[7], target[1] - s.state[8], 0],
+                               atol=1e-9)
+
+
+def _policy_inputs(s, target, rng):
+    from tether_expert.sampling import PolicyInputs
+
+    return PolicyInputs(state=s.state, mask=s.action_mask, state_mask=s.state_mask,
+                        ee_types=s.ee_types, calibrated=s.calibrated,
+                        visual_tokens=rng.normal(0, 1, (12, 128)).astype(np.float32),
+                        visual_camera_index=np.zeros(12, np.int64),
+                        visual_patch_coords=rng.uniform(0, 1, (12, 2)).astype(np.float32),
+                        language_tokens=rng.normal(0, 1, (5, 128)).astype(np.float32),
+                        camera_poses=s.camera_poses, reference_poses=s.reference_poses,
+                        target=target)
+
+
+def test_sampling_adds_the_shift_back_and_aims_the_rtc_prefix_under_it(ee_dataset) -> None:
+    import torch
+
+    from tether_expert.anchor import anchor_offset
+    from tether_expert.checkpoint import build_policy, policy_preset
+    from tether_expert.normalize import NormStats
+    from tether_expert.sampling import RtcConfig, sample
+
+    pc = policy_preset("tiny")
+    pc = dataclasses.replace(pc, action_mode="ee", expert=dataclasses.replace(
+        pc.expert, target_input=True, anchor_target=True))
+    anchored = build_policy(pc, seed=3).expert
+    plain = build_policy(dataclasses.replace(pc, expert=dataclasses.replace(
+        pc.expert, anchor_target=False)), seed=3).expert
+    plain.load_state_dict(anchored.state_dict())     # the same weights: only the frame differs
+    stats = NormStats(*GRIP, action_q01=np.full(80, -0.3), action_q99=np.full(80, 0.3))
+    rng = np.random.default_rng(0)
+    s = _with_gripper(ee_dataset[len(ee_dataset) // 2], 0.04)
+    # 6 cm from the hand: the shift stays well inside the clip of the normalised chunk
+    target = np.array([s.state[7] + 0.05, s.state[8] - 0.03, 1.0, 0.0])
+    inp = _policy_inputs(s, target, rng)
+    with torch.no_grad():
+        a = sample(anchored, inp, stats, noise_scale=0.0)
+        b = sample(plain, inp, stats, noise_scale=0.0)
+    want = anchor_offset(s.state, stats.normalize(s.state), target, s.reference_poses,
+                         s.calibrated, s.blocks, *stats.action_range())[7:10] * 0.3
+    assert np.linalg.norm(want) > 0.04
+    np.testing.assert_allclose(a[:, 7:10] - b[:, 7:10], np.broadcast_to(want, (32, 3)),
+                               atol=1e-5)
+    other = np.ones(80, bool)
+    other[7:10] = False
+    np.testing.assert_allclose(a[:, other], b[:, other], atol=1e-6)
+    # closed gripper: the anchored expert samples what the plain one does
+    closed = _policy_inputs(_with_gripper(s, 0.025), target, rng)
+    np.testing.assert_allclose(sample(anchored, closed, stats, noise_scale=0.0),
+                               sample(plain, closed, stats, noise_scale=0.0), atol=1e-6)
+    # RTC: the prefix is canonical, so the anchored sampler must shift it too, or guidance
+    # would pull the executed steps towards prefix - shift (a 6 cm jump at the chunk's start)
+    prefix = b.copy()
+    prefix[:, 7:10] += np.array([0.02, -0.01, 0.0])
+    rtc = RtcConfig(prefix=prefix, prefix_start_step=0, delay_steps=8, execution_horizon=8,
+                    schedule="hard", jacobian="identity", beta=5.0)
+    guided = sample(anchored, inp, stats, noise_scale=0.0, rtc=rtc, num_steps=10)
+    err = np.linalg.norm(guided[:8, 7:10] - prefix[:8, 7:10], axis=1).max()
+    print(f"\nanchored RTC: prefix steps within {err * 1e3:.1f} mm of the prefix (shift "
+          f"{np.linalg.norm(want) * 1e3:.0f} mm)")
+    assert err < 0.25 * np.linalg.norm(want), err
+
+
+def test_training_subtracts_the_shift_and_serves_anchored(recording, ee_dataset,  # noqa: F811
+                                                          tmp_path) -> None:
+    from tether_expert.anchor import anchor_offset
+    from tether_expert.checkpoint import load_checkpoint
+    from tether_schemas.tensors import from_tensor
+    from tether_training.forward import collate
+    from tether_training.train import TrainError, Trainer
+
+    with pytest.raises(TrainError, match="anchor_target"):
+        _small_cfg(recording, tmp_path / "x", text_first=True, target_token=True,
+                   target_input=True, anchor_target=True)              # joint mode
+    with pytest.raises(TrainError, match="anchor_target"):
+        _small_cfg(recording, tmp_path / "y", action_mode="ee", anchor_target=True)
+    kw = dict(steps=2, text_first=True, target_token=True, target_input=True, action_mode="ee")
+    tr = Trainer(_small_cfg(recording, tmp_path / "a", anchor_target=True, **kw))
+    assert tr.expert.cfg.anchor_target
+    idx = list(range(0, len(tr.ds), max(1, len(tr.ds) // 8)))[:8]
+    samples = [tr.ds[i] for i in idx]
+    b = tr.make_batch(idx, train=False)                  # exact targets, none dropped
+    plain = collate(samples, tr.policy.stats, 40, b.prompts, relative_joints=False)
+    stats = tr.policy.stats["robot_ur5e"]
+    opened = 0
+    for i, s in enumerate(samples):
+        diff = (plain.actions[i] - b.actions[i]).numpy()          # [H, 1, 40]
+        assert np.allclose(diff, diff[0], atol=1e-6), "one shift for the whole chunk"
+        sn = stats.normalize(np.where(s.state_mask, s.state, 0.0))
+        want = anchor_offset(s.state, sn, s.target, s.reference_poses, s.calibrated, s.blocks,
+                             *stats.action_range())
+        np.testing.assert_allclose(diff[0, 0], np.concatenate([want[:29], np.zeros(11)]),
+                                   atol=1e-5)
+        opened += bool(np.abs(want).max() > 0)
+    print(f"\n{opened} of {len(samples)} samples anchored (gripper open)")
+    assert 0 < opened, "the sinusoid opens the gripper in some samples"
+    for _ in range(2):
+        assert np.isfinite(tr.step())
+    ck = tr.save()
+    assert json.loads((Path(ck) / "config.json").read_text())["expert"]["anchor_target"]
+    # an anchored checkpoint is served by the real VLM encoder and action expert processes
+    reply = _serve_one_request(ck, recording, tmp_path / "logs", noise_scale=0.0)
+    assert np.isfinite(from_tensor(reply.canonical)).all()
+    # and --init from a checkpoint without it turns it on (no weights are added)
+    base = Trainer(_small_cfg(recording, tmp_path / "b", **kw))
+    base.step()
+    ft = Trainer(_small_cfg(recording, tmp_path / "ft", init=str(base.save()),
+                            anchor_target=True, **kw))
+    assert ft.expert.cfg.anchor_target and ft.policy.cfg.expert.anchor_target
+    assert load_checkpoint(ft.save(), expert=True).cfg.expert.anchor_target
