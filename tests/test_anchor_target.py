@@ -1,7 +1,7 @@
-"""Target-anchored translation (`ExpertConfig.anchor_target`, `tether_expert.anchor`): on the
-real recording and the real UR5e kinematics, the anchored translation is the commanded hand
-position relative to the target at the hand's height; it is zero with the gripper closed or
-without a target; sampling adds exactly that shift back (and aims an RTC prefix under it);
+"""Anchored translation (`ExpertConfig.anchor_target` / `anchor_carry`, `tether_expert.anchor`):
+on the real recording and the real UR5e kinematics, the anchored translation is the commanded
+hand position relative to the target at the hand's height while the gripper is open, and (with
+anchor_carry) its base-frame position while it is closed; otherwise it is unchanged; sampling adds exactly that shift back (and aims an RTC prefix under it);
 training subtracts the same shift from the demonstrated chunk; an anchored checkpoint is
 served by the real processes; and the configurations that cannot work are refused."""
 
@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -68,6 +69,13 @@ def test_anchored_translation_is_the_hand_relative_to_the_target(ee_dataset) -> 
                              s.calibrated, s.blocks, *UNIT).any()
     assert not anchor_offset(s.state, sn, None, s.reference_poses, s.calibrated, s.blocks,
                              *UNIT).any()
+    # with anchor_carry a closed arm is anchored at the base origin: its horizontal position
+    carried = anchor_offset(closed.state, _norm_state(closed), target, s.reference_poses,
+                            s.calibrated, s.blocks, *UNIT, carry=True)
+    np.testing.assert_allclose((s.actions[v][:, 7:10] - carried[7:10]) @ rot.T,
+                               p_cmd - [0.0, 0.0, s.state[9]], atol=2e-3)
+    assert not anchor_offset(s.state, sn, target, s.reference_poses, s.calibrated, s.blocks,
+                             *UNIT, reach=False, carry=True).any(), "carry leaves open arms"
     # uncalibrated: base-frame axes, as the codec encodes deltas then
     base = anchor_offset(s.state, sn, target, s.reference_poses, False, s.blocks, *UNIT)
     np.testing.assert_allclose(base[7:10], [target[0] - s.state[7], target[1] - s.state[8], 0],
@@ -123,6 +131,18 @@ def test_sampling_adds_the_shift_back_and_aims_the_rtc_prefix_under_it(ee_datase
     closed = _policy_inputs(_with_gripper(s, 0.025), target, rng)
     np.testing.assert_allclose(sample(anchored, closed, stats, noise_scale=0.0),
                                sample(plain, closed, stats, noise_scale=0.0), atol=1e-6)
+    # anchor_carry: a closed arm is shifted to its base-frame position, target or not
+    carry = build_policy(dataclasses.replace(pc, expert=dataclasses.replace(
+        pc.expert, anchor_carry=True)), seed=3).expert
+    carry.load_state_dict(anchored.state_dict())
+    closed_s = _with_gripper(s, 0.025)
+    want_c = anchor_offset(closed_s.state, stats.normalize(closed_s.state), None,
+                           s.reference_poses, s.calibrated, s.blocks, *stats.action_range(),
+                           reach=False, carry=True)[7:10] * 0.3
+    closed_nt = _policy_inputs(closed_s, None, rng)
+    np.testing.assert_allclose(sample(carry, closed_nt, stats, noise_scale=0.0)[:, 7:10]
+                               - sample(plain, closed_nt, stats, noise_scale=0.0)[:, 7:10],
+                               np.broadcast_to(want_c, (32, 3)), atol=1e-5)
     # RTC: the prefix is canonical, so the anchored sampler must shift it too, or guidance
     # would pull the executed steps towards prefix - shift (a 6 cm jump at the chunk's start)
     prefix = b.copy()
@@ -136,50 +156,65 @@ def test_sampling_adds_the_shift_back_and_aims_the_rtc_prefix_under_it(ee_datase
     assert err < 0.25 * np.linalg.norm(want), err
 
 
-def test_training_subtracts_the_shift_and_serves_anchored(recording, ee_dataset,  # noqa: F811
-                                                          tmp_path) -> None:
+def test_training_subtracts_the_shift_and_serves_anchored(recording, tmp_path,  # noqa: F811
+                                                          monkeypatch) -> None:
     from tether_expert.anchor import anchor_offset
     from tether_expert.checkpoint import load_checkpoint
     from tether_schemas.tensors import from_tensor
-    from tether_training.forward import collate
-    from tether_training.train import TrainError, Trainer
+    from tether_training.forward import any_gripper_open, collate
+    from tether_training.train import TrainError, Trainer, initial_policy
 
     with pytest.raises(TrainError, match="anchor_target"):
         _small_cfg(recording, tmp_path / "x", text_first=True, target_token=True,
                    target_input=True, anchor_target=True)              # joint mode
     with pytest.raises(TrainError, match="anchor_target"):
         _small_cfg(recording, tmp_path / "y", action_mode="ee", anchor_target=True)
+    with pytest.raises(TrainError, match="anchor_carry"):
+        _small_cfg(recording, tmp_path / "z", anchor_carry=True)         # joint mode
     kw = dict(steps=2, text_first=True, target_token=True, target_input=True, action_mode="ee")
-    tr = Trainer(_small_cfg(recording, tmp_path / "a", anchor_target=True, **kw))
-    assert tr.expert.cfg.anchor_target
-    idx = list(range(0, len(tr.ds), max(1, len(tr.ds) // 8)))[:8]
+    tr = Trainer(_small_cfg(recording, tmp_path / "a", anchor_target=True, anchor_carry=True,
+                            **kw))
+    assert tr.expert.cfg.anchor_target and tr.expert.cfg.anchor_carry
+    stats = tr.policy.stats["robot_ur5e"]
+    # The sinusoid's gripper need not reach either end of its range: every other sample is
+    # given a fully open one (the quantile's top), the rest a closed one (its bottom).
+    get = type(tr.ds).__getitem__
+    monkeypatch.setattr(type(tr.ds), "__getitem__", lambda ds, i: _with_gripper(
+        get(ds, i), stats.q99[16] if i % 2 == 0 else stats.q01[16]))
+    idx = list(range(0, len(tr.ds), 3))[:8]    # odd and even indices
     samples = [tr.ds[i] for i in idx]
     b = tr.make_batch(idx, train=False)                  # exact targets, none dropped
     plain = collate(samples, tr.policy.stats, 40, b.prompts, relative_joints=False)
-    stats = tr.policy.stats["robot_ur5e"]
     opened = 0
     for i, s in enumerate(samples):
         diff = (plain.actions[i] - b.actions[i]).numpy()          # [H, 1, 40]
         assert np.allclose(diff, diff[0], atol=1e-6), "one shift for the whole chunk"
         sn = stats.normalize(np.where(s.state_mask, s.state, 0.0))
         want = anchor_offset(s.state, sn, s.target, s.reference_poses, s.calibrated, s.blocks,
-                             *stats.action_range())
+                             *stats.action_range(), carry=True)
         np.testing.assert_allclose(diff[0, 0], np.concatenate([want[:29], np.zeros(11)]),
                                    atol=1e-5)
-        opened += bool(np.abs(want).max() > 0)
-    print(f"\n{opened} of {len(samples)} samples anchored (gripper open)")
-    assert 0 < opened, "the sinusoid opens the gripper in some samples"
-    for _ in range(2):
-        assert np.isfinite(tr.step())
+        assert np.abs(want).max() > 0, "every sample is anchored: open at the target, " \
+            "closed at the base origin"
+        opened += any_gripper_open(s, tr.policy.stats)
+    print(f"\n{opened} of {len(samples)} samples with the gripper open")
+    assert len(samples) > opened >= len(samples) // 2, opened
+    monkeypatch.undo()
+    assert np.isfinite(tr.step())
     ck = tr.save()
     assert json.loads((Path(ck) / "config.json").read_text())["expert"]["anchor_target"]
     # an anchored checkpoint is served by the real VLM encoder and action expert processes
     reply = _serve_one_request(ck, recording, tmp_path / "logs", noise_scale=0.0)
     assert np.isfinite(from_tensor(reply.canonical)).all()
-    # and --init from a checkpoint without it turns it on (no weights are added)
-    base = Trainer(_small_cfg(recording, tmp_path / "b", **kw))
-    base.step()
-    ft = Trainer(_small_cfg(recording, tmp_path / "ft", init=str(base.save()),
-                            anchor_target=True, **kw))
-    assert ft.expert.cfg.anchor_target and ft.policy.cfg.expert.anchor_target
-    assert load_checkpoint(ft.save(), expert=True).cfg.expert.anchor_target
+    # and --init from a checkpoint without it turns it on (it has no weights to add)
+    bare = tmp_path / "bare"
+    shutil.copytree(ck, bare, ignore=shutil.ignore_patterns("logs*", "step-*"))
+    cfg = json.loads((bare / "config.json").read_text())
+    cfg["expert"]["anchor_target"] = cfg["expert"]["anchor_carry"] = False
+    (bare / "config.json").write_text(json.dumps(cfg))
+    assert not load_checkpoint(bare, expert=True).cfg.expert.anchor_target
+    pol = initial_policy(str(bare), 0, action_mode="ee", target_token=True, text_first=True,
+                         target_input=True, anchor_target=True)
+    assert pol.cfg.expert.anchor_target and not pol.cfg.expert.anchor_carry
+    pol = initial_policy(str(bare), 0, action_mode="ee", anchor_carry=True)
+    assert pol.expert.cfg.anchor_carry and not pol.expert.cfg.anchor_target

@@ -56,6 +56,11 @@ def add_arguments(p) -> None:
                         "the target input, so a reach ends at the same modelled value in every "
                         "scene (needs --target-input and --action-mode ee; works with --init "
                         "from a checkpoint without it; see docs/training.md)")
+    p.add_argument("--anchor-carry", action="store_true",
+                   help="while a gripper is closed, model that arm's ee translation as its "
+                        "horizontal position in the base frame, so a carry to a fixed place "
+                        "ends at the same modelled value in every scene (needs --action-mode "
+                        "ee; works with --init; see docs/training.md)")
     p.add_argument("--target-noise", type=float, default=0.015, metavar="M",
                    help="std (metres) of the noise on the recorded location the expert reads "
                         "in training with --target-input, about the token's own error "
@@ -105,7 +110,8 @@ def run(args) -> int:
                           state_input=not args.no_state_input, state_noise=args.state_noise,
                           text_first=args.text_first, target_token=args.target_token,
                           target_input=args.target_input,
-                          anchor_target=args.anchor_target, target_noise=args.target_noise,
+                          anchor_target=args.anchor_target,
+                          anchor_carry=args.anchor_carry, target_noise=args.target_noise,
                           action_mode=args.action_mode,
                           word_noise=args.word_noise, successful_only=args.successful_only,
                           scene_views=tuple(args.scene_views), scene_batch=args.scene_batch,

@@ -17,7 +17,9 @@ slots: training subtracts it from the demonstrated chunk, sampling adds it to th
 (and subtracts it from an RTC prefix), so nothing outside the expert sees anchored values. It
 depends only on what the expert has at inference: the state (hand position, gripper opening),
 the reference camera and the target it is sent. With the gripper closed (carrying) or no
-target, the shift is zero.
+target, the shift is zero, unless `ExpertConfig.anchor_carry` anchors a closed arm at the
+base frame's origin: the hand's horizontal position in the base frame, so that a carry to a
+place that does not move (the UR5e's bin) also ends at one value in every scene.
 """
 
 from __future__ import annotations
@@ -41,28 +43,36 @@ def gripper_open(state_norm: np.ndarray, block: int) -> bool:
 
 def anchor_offset(state: np.ndarray, state_norm: np.ndarray, target: np.ndarray | None,
                   reference_poses: np.ndarray, calibrated: bool, blocks, action_q01: np.ndarray,
-                  action_q99: np.ndarray) -> np.ndarray:
+                  action_q99: np.ndarray, *, reach: bool = True, carry: bool = False
+                  ) -> np.ndarray:
     """The normalised shift [80] that anchored modelling subtracts from a chunk's rows.
 
     state: canonical [80] (absolute ee position in the base frame at slots 7-9 of each block);
     state_norm: the same, normalised (for the gripper test); target: [4] (x, y, yaw features)
     or None; reference_poses: [N_ee, 4, 4] T_base_cam per block in `blocks` order (identity
     axes when not calibrated, as the codec encodes base-frame deltas then); action_q01/q99:
-    the action quantiles the chunk is normalised with. Zero where a gripper is closed and
-    everywhere without a target."""
+    the action quantiles the chunk is normalised with.
+
+    `reach` (ExpertConfig.anchor_target): an open arm is anchored at the target (none without
+    a target). `carry` (ExpertConfig.anchor_carry): a closed arm is anchored at the base
+    frame's origin, so a carry to a fixed place ends at the same value in every scene. Arms
+    that neither applies to get 0."""
     out = np.zeros(len(np.asarray(state).reshape(-1)), np.float64)
-    if target is None:
-        return out
-    target = np.asarray(target, np.float64).reshape(-1)
     state = np.asarray(state, np.float64).reshape(-1)
     refs = np.asarray(reference_poses, np.float64)
     half = np.maximum(np.asarray(action_q99, np.float64) - np.asarray(action_q01, np.float64),
                       1e-6) / 2.0
     for i, b in enumerate(blocks):
-        if not gripper_open(state_norm, b):
+        if gripper_open(state_norm, b):
+            if not reach or target is None:
+                continue
+            point = np.asarray(target, np.float64).reshape(-1)[:2]
+        elif carry:
+            point = np.zeros(2)
+        else:
             continue
         pos = slice(b * ARM_DIMS + EE_POS.start, b * ARM_DIMS + EE_POS.stop)
-        d = np.array([target[0] - state[pos][0], target[1] - state[pos][1], 0.0])
+        d = np.array([point[0] - state[pos][0], point[1] - state[pos][1], 0.0])
         rot = refs[i][:3, :3] if calibrated else np.eye(3)
         out[pos] = (rot.T @ d) / half[pos]
     return out

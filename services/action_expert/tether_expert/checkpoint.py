@@ -62,9 +62,9 @@ class PolicyConfig:
             raise ConfigError(f"noise_scale {self.noise_scale}: must be finite and >= 0")
         if self.action_mode not in ACTION_MODES:
             raise ConfigError(f"action_mode {self.action_mode!r}: expected one of {ACTION_MODES}")
-        if self.expert.anchor_target and self.action_mode != "ee":
-            raise ConfigError("expert.anchor_target shifts the ee translation slots: it needs "
-                              "action_mode 'ee'")
+        if (self.expert.anchor_target or self.expert.anchor_carry) and self.action_mode != "ee":
+            raise ConfigError("expert.anchor_target / anchor_carry shift the ee translation "
+                              "slots: they need action_mode 'ee'")
 
     @property
     def chunk_len(self) -> int:

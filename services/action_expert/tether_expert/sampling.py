@@ -108,12 +108,12 @@ def align_prefix(prefix: np.ndarray, prefix_start_step: int, chunk_step: int, h:
 
 def build_context(inp: PolicyInputs, stats: NormStats, token_dim: int,
                   dtype: torch.dtype = torch.float32, relative: bool = False,
-                  anchor: bool = False
+                  anchor: bool = False, carry: bool = False
                   ) -> tuple[ExpertContext, list[int], np.ndarray | None]:
     """The expert's context, its arm blocks, and the normalised offset [80] that the modelled
     chunk is measured from (None when it would be 0): with `relative`, the state at the
-    relative joint slots; with `anchor`, the target-anchored translation shift
-    (`tether_expert.anchor`)."""
+    relative joint slots; with `anchor` / `carry`, the anchored translation shift of open /
+    closed arms (`tether_expert.anchor`)."""
     mask = np.asarray(inp.mask, bool).reshape(-1)
     smask = mask if inp.state_mask is None else np.asarray(inp.state_mask, bool).reshape(-1)
     state = np.asarray(inp.state, np.float64).reshape(-1)
@@ -137,9 +137,9 @@ def build_context(inp: PolicyInputs, stats: NormStats, token_dim: int,
             raise SamplingError(f"target must be 4 finite numbers, got {target.tolist()}")
     state_n = np.where(smask, stats.normalize(np.where(smask, state, 0.0)), 0.0)
     offset = np.where(relative_dims(mask, smask), state_n, 0.0) if relative else None
-    if anchor and target is not None:
+    if anchor or carry:
         shift = anchor_offset(state, state_n, target, refs, bool(inp.calibrated), blocks,
-                              *stats.action_range())
+                              *stats.action_range(), reach=anchor, carry=carry)
         offset = np.where(mask, shift, 0.0) + (0.0 if offset is None else offset)
 
     def t(x, dt=dtype):
@@ -182,7 +182,7 @@ def sample(model: ActionExpert, inp: PolicyInputs, stats: NormStats, *, num_step
     dtype = next(model.parameters()).dtype
     ctx, blocks, offset = build_context(inp, stats, cfg.token_dim, dtype,
                                         relative=cfg.relative_joints,
-                                        anchor=cfg.anchor_target)
+                                        anchor=cfg.anchor_target, carry=cfg.anchor_carry)
     mask80 = np.asarray(inp.mask, bool)
     if noise is None:
         g = torch.Generator().manual_seed(seed) if seed is not None else None

@@ -219,22 +219,24 @@ def any_gripper_open(s, stats: dict[str, NormStats]) -> bool:
     return any(gripper_open(state_n, b) for b in s.blocks)
 
 
-def anchor_actions(batch: Batch, samples, stats: dict[str, NormStats]) -> torch.Tensor:
-    """The batch's modelled actions under ExpertConfig.anchor_target: each sample's chunk minus
-    its anchor shift (`tether_expert.anchor`), computed from the clean state and the target the
-    expert reads (`batch.target_in`, noise and dropout included), exactly as sampling adds it
-    back from the served state and target."""
+def anchor_actions(batch: Batch, samples, stats: dict[str, NormStats], *, reach: bool = True,
+                   carry: bool = False) -> torch.Tensor:
+    """The batch's modelled actions under ExpertConfig.anchor_target (`reach`) and
+    anchor_carry (`carry`): each sample's chunk minus its anchor shift (`tether_expert.anchor`),
+    computed from the clean state and the target the expert reads (`batch.target_in`, noise
+    and dropout included), exactly as sampling adds it back from the served state and target."""
     from tether_expert.anchor import anchor_offset
 
-    if batch.target_in is None:
+    if reach and batch.target_in is None:
         raise ValueError("anchor_actions needs the batch's target input (target_in)")
     shifts = []
     for i, s in enumerate(samples):
         n = stats[s.prompt.embodiment]
         state_n = np.where(s.state_mask, n.normalize(np.where(s.state_mask, s.state, 0.0)), 0.0)
-        target = batch.target_in[i].numpy() if bool(batch.target_in_present[i]) else None
+        target = batch.target_in[i].numpy() if (
+            batch.target_in is not None and bool(batch.target_in_present[i])) else None
         shift = anchor_offset(s.state, state_n, target, s.reference_poses, s.calibrated,
-                              s.blocks, *n.action_range())
+                              s.blocks, *n.action_range(), reach=reach, carry=carry)
         shifts.append(np.where(s.action_mask, shift, 0.0))
     packed = pack(torch.as_tensor(np.stack(shifts), dtype=batch.actions.dtype),
                   list(samples[0].blocks), batch.actions.shape[-1])

@@ -89,6 +89,7 @@ class TrainConfig:
     # target_dropout of the samples, so it also acts without one.
     target_input: bool = False
     anchor_target: bool = False    # ExpertConfig.anchor_target (tether_expert.anchor)
+    anchor_carry: bool = False     # ExpertConfig.anchor_carry
     target_noise: float = 0.015
     target_dropout: float = 0.15
     scene_views: tuple[str, ...] = ()  # scene_views.py files: localisation-only samples
@@ -124,6 +125,8 @@ class TrainConfig:
         if self.anchor_target and not (self.target_input and self.action_mode == "ee"):
             raise TrainError("anchor_target models the ee translation from the target input: "
                              "it needs target_input (--target-input) and action_mode ee")
+        if self.anchor_carry and self.action_mode != "ee":
+            raise TrainError("anchor_carry models the ee translation: it needs action_mode ee")
         if not (0 <= self.target_noise < 1 and 0 <= self.target_dropout <= 1):
             raise TrainError(f"target_noise {self.target_noise} (metres) in [0, 1), "
                              f"target_dropout {self.target_dropout} in [0, 1]")
@@ -250,13 +253,14 @@ class Augmenter:
 def initial_policy(init: str, seed: int, image_size: int = 0, relative_joints: bool = False,
                    state_input: bool = True, text_first: bool = False,
                    target_token: bool = False, action_mode: str = "joint",
-                   target_input: bool = False, anchor_target: bool = False):
+                   target_input: bool = False, anchor_target: bool = False,
+                   anchor_carry: bool = False):
     """A preset name builds an untrained policy from `seed` (at `image_size` when > 0, with
     relative joint targets if asked); a directory loads a checkpoint (whose image size, target
     parameterisation and action mode its weights fix). `target_token` on a text-first
     checkpoint without one adds a fresh one (`with_target_token`), and `target_input` on an
-    expert without it a fresh input MLP (`with_target_input`); `anchor_target` has no weights,
-    so it can be turned on for any checkpoint with a target input."""
+    expert without it a fresh input MLP (`with_target_input`); `anchor_target` and
+    `anchor_carry` have no weights, so they can be turned on for a loaded checkpoint."""
     from tether_expert.checkpoint import POLICY_PRESETS, build_policy, load_checkpoint, policy_preset
 
     if init in POLICY_PRESETS:
@@ -269,9 +273,10 @@ def initial_policy(init: str, seed: int, image_size: int = 0, relative_joints: b
                                  "tokens, which only then can read the instruction)")
             pc = replace(pc, vlm=replace(pc.vlm, text_first=True, target_token=target_token))
         expert = pc.expert
-        if relative_joints or not state_input or target_input:
+        if relative_joints or not state_input or target_input or anchor_carry:
             expert = replace(expert, relative_joints=relative_joints, state_input=state_input,
-                             target_input=target_input, anchor_target=anchor_target)
+                             target_input=target_input, anchor_target=anchor_target,
+                             anchor_carry=anchor_carry)
         return build_policy(replace(pc, action_mode=action_mode, expert=expert), seed=seed)
     path = Path(init)
     if not (path / "config.json").exists():
@@ -309,8 +314,10 @@ def initial_policy(init: str, seed: int, image_size: int = 0, relative_joints: b
                          f"fix that); start from a preset")
     if target_input and not pol.cfg.expert.target_input:
         with_target_input(pol, seed)
-    if anchor_target and not pol.cfg.expert.anchor_target:
-        ecfg = replace(pol.cfg.expert, anchor_target=True)
+    if (anchor_target and not pol.cfg.expert.anchor_target) or (
+            anchor_carry and not pol.cfg.expert.anchor_carry):
+        ecfg = replace(pol.cfg.expert, anchor_target=anchor_target or pol.cfg.expert.anchor_target,
+                       anchor_carry=anchor_carry or pol.cfg.expert.anchor_carry)
         pol.expert.cfg, pol.cfg = ecfg, replace(pol.cfg, expert=ecfg)
     return pol
 
@@ -393,7 +400,8 @@ class Trainer:
         seed_everything(cfg.seed)
         self.policy = initial_policy(cfg.init, cfg.seed, cfg.image_size, cfg.relative_joints,
                                      cfg.state_input, cfg.text_first, cfg.target_token,
-                                     cfg.action_mode, cfg.target_input, cfg.anchor_target)
+                                     cfg.action_mode, cfg.target_input, cfg.anchor_target,
+                                     cfg.anchor_carry)
         pc = self.policy.cfg
         self.ds = EpisodeDataset(list(cfg.episodes), DatasetConfig(
             chunk_len=pc.chunk_len, image_size=pc.vlm.image_size, stride=cfg.stride,
@@ -482,8 +490,10 @@ class Trainer:
                     state_noise=self.cfg.state_noise if train else 0.0, rng=self.state_rng)
         if self.expert.cfg.target_input:
             b.target_in, b.target_in_present = self.target_inputs(samples, train)
-        if self.expert.cfg.anchor_target:
-            b.actions = anchor_actions(b, samples, self.policy.stats)
+        ecfg = self.expert.cfg
+        if ecfg.anchor_target or ecfg.anchor_carry:
+            b.actions = anchor_actions(b, samples, self.policy.stats, reach=ecfg.anchor_target,
+                                       carry=ecfg.anchor_carry)
         if train:
             b.images = self.aug.images(b.images)
             if b.history is not None:

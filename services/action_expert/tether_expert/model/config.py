@@ -44,6 +44,10 @@ class ExpertConfig:
     # (tether_expert.anchor: a fixed shift of the normalised chunk, added back in sampling).
     # Needs target_input, so that the expert knows the shift it is modelled under.
     anchor_target: bool = False
+    # While a gripper is closed, model that arm's translation from the base frame's origin
+    # (its horizontal position in the base frame; tether_expert.anchor): a carry to a fixed
+    # place then ends at one value in every scene. No input needed.
+    anchor_carry: bool = False
 
     def __post_init__(self) -> None:
         if self.anchor_target and not self.target_input:
