@@ -95,6 +95,17 @@ def _policy_inputs(s, target, rng):
                         target=target)
 
 
+def _assert_shifted(a, b, shift_m, stats) -> None:
+    """Chunk `a` is chunk `b` with `shift_m` (metres) added to the translation slots of every
+    row, wherever the shifted value lies inside the normalised clip ([-1, 1]: sampling clips
+    there, and the shift depends on the recorded state); most of it must."""
+    a_n = stats.normalize_action(a, clip=False)[:, 7:10]
+    inside = np.abs(a_n) < 0.999
+    assert inside.mean() > 0.75, f"the clip hides most of the shift ({inside.mean():.0%} inside)"
+    np.testing.assert_allclose((a[:, 7:10] - b[:, 7:10])[inside],
+                               np.broadcast_to(shift_m, (len(a), 3))[inside], atol=1e-5)
+
+
 def test_sampling_adds_the_shift_back_and_aims_the_rtc_prefix_under_it(ee_dataset) -> None:
     import torch
 
@@ -122,8 +133,7 @@ def test_sampling_adds_the_shift_back_and_aims_the_rtc_prefix_under_it(ee_datase
     want = anchor_offset(s.state, stats.normalize(s.state), target, s.reference_poses,
                          s.calibrated, s.blocks, *stats.action_range())[7:10] * 0.3
     assert np.linalg.norm(want) > 0.04
-    np.testing.assert_allclose(a[:, 7:10] - b[:, 7:10], np.broadcast_to(want, (32, 3)),
-                               atol=1e-5)
+    _assert_shifted(a, b, want, stats)
     other = np.ones(80, bool)
     other[7:10] = False
     np.testing.assert_allclose(a[:, other], b[:, other], atol=1e-6)
@@ -131,18 +141,20 @@ def test_sampling_adds_the_shift_back_and_aims_the_rtc_prefix_under_it(ee_datase
     closed = _policy_inputs(_with_gripper(s, 0.025), target, rng)
     np.testing.assert_allclose(sample(anchored, closed, stats, noise_scale=0.0),
                                sample(plain, closed, stats, noise_scale=0.0), atol=1e-6)
-    # anchor_carry: a closed arm is shifted to its base-frame position, target or not
+    # anchor_carry: a closed arm is shifted to its base-frame position, target or not (it can
+    # be tens of centimetres: wider action quantiles keep it inside the clip)
     carry = build_policy(dataclasses.replace(pc, expert=dataclasses.replace(
         pc.expert, anchor_carry=True)), seed=3).expert
     carry.load_state_dict(anchored.state_dict())
     closed_s = _with_gripper(s, 0.025)
-    want_c = anchor_offset(closed_s.state, stats.normalize(closed_s.state), None,
-                           s.reference_poses, s.calibrated, s.blocks, *stats.action_range(),
-                           reach=False, carry=True)[7:10] * 0.3
+    wide = NormStats(*GRIP, action_q01=np.full(80, -1.0), action_q99=np.full(80, 1.0))
+    want_c = anchor_offset(closed_s.state, wide.normalize(closed_s.state), None,
+                           s.reference_poses, s.calibrated, s.blocks, *wide.action_range(),
+                           reach=False, carry=True)[7:10]   # half range 1 m: metres
+    assert np.linalg.norm(want_c) > 0.02, "the hand is away from the base origin"
     closed_nt = _policy_inputs(closed_s, None, rng)
-    np.testing.assert_allclose(sample(carry, closed_nt, stats, noise_scale=0.0)[:, 7:10]
-                               - sample(plain, closed_nt, stats, noise_scale=0.0)[:, 7:10],
-                               np.broadcast_to(want_c, (32, 3)), atol=1e-5)
+    _assert_shifted(sample(carry, closed_nt, wide, noise_scale=0.0),
+                    sample(plain, closed_nt, wide, noise_scale=0.0), want_c, wide)
     # RTC: the prefix is canonical, so the anchored sampler must shift it too, or guidance
     # would pull the executed steps towards prefix - shift (a 6 cm jump at the chunk's start)
     prefix = b.copy()
