@@ -57,8 +57,8 @@ def anchor_offset(state: np.ndarray, state_norm: np.ndarray, target: np.ndarray 
     a target). `carry` (ExpertConfig.anchor_carry): a closed arm is anchored at the base
     frame's origin, so a carry to a fixed place ends at the same value in every scene. Arms
     that neither applies to get 0."""
-    out = np.zeros(len(np.asarray(state).reshape(-1)), np.float64)
     state = np.asarray(state, np.float64).reshape(-1)
+    out = np.zeros(len(state), np.float64)
     refs = np.asarray(reference_poses, np.float64)
     half = np.maximum(np.asarray(action_q99, np.float64) - np.asarray(action_q01, np.float64),
                       1e-6) / 2.0

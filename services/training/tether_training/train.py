@@ -314,10 +314,10 @@ def initial_policy(init: str, seed: int, image_size: int = 0, relative_joints: b
                          f"fix that); start from a preset")
     if target_input and not pol.cfg.expert.target_input:
         with_target_input(pol, seed)
-    if (anchor_target and not pol.cfg.expert.anchor_target) or (
-            anchor_carry and not pol.cfg.expert.anchor_carry):
-        ecfg = replace(pol.cfg.expert, anchor_target=anchor_target or pol.cfg.expert.anchor_target,
-                       anchor_carry=anchor_carry or pol.cfg.expert.anchor_carry)
+    e = pol.cfg.expert
+    ecfg = replace(e, anchor_target=anchor_target or e.anchor_target,
+                   anchor_carry=anchor_carry or e.anchor_carry)
+    if ecfg != e:   # turned on here: no weights to add, only the frame the chunk is modelled in
         pol.expert.cfg, pol.cfg = ecfg, replace(pol.cfg, expert=ecfg)
     return pol
 
