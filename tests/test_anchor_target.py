@@ -1,7 +1,9 @@
-"""Anchored translation (`ExpertConfig.anchor_target` / `anchor_carry`, `tether_expert.anchor`):
-on the real recording and the real UR5e kinematics, the anchored translation is the commanded
-hand position relative to the target at the hand's height while the gripper is open, and (with
-anchor_carry) its base-frame position while it is closed; otherwise it is unchanged; sampling adds exactly that shift back (and aims an RTC prefix under it);
+"""Anchored translation (`ExpertConfig.anchor_target` / `anchor_carry` / `anchor_height`,
+`tether_expert.anchor`): on the real recording and the real UR5e kinematics, the anchored
+translation is the commanded hand position relative to the target at the hand's height while
+the gripper is open, and (with anchor_carry) its base-frame position while it is closed; with
+anchor_height the height is the hand's z in the base frame; otherwise it is unchanged;
+sampling adds exactly that shift back (and aims an RTC prefix under it);
 training subtracts the same shift from the demonstrated chunk; an anchored checkpoint is
 served by the real processes; and the configurations that cannot work are refused."""
 
@@ -76,6 +78,17 @@ def test_anchored_translation_is_the_hand_relative_to_the_target(ee_dataset) -> 
                                p_cmd - [0.0, 0.0, s.state[9]], atol=2e-3)
     assert not anchor_offset(s.state, sn, target, s.reference_poses, s.calibrated, s.blocks,
                              *UNIT, reach=False, carry=True).any(), "carry leaves open arms"
+    # with anchor_height the height is anchored at the base frame's z = 0: the hand's height
+    high = anchor_offset(s.state, sn, target, s.reference_poses, s.calibrated, s.blocks, *UNIT,
+                         height=True)
+    np.testing.assert_allclose((s.actions[v][:, 7:10] - high[7:10]) @ rot.T,
+                               p_cmd - [target[0], target[1], 0.0], atol=2e-3)
+    high_c = anchor_offset(closed.state, _norm_state(closed), target, s.reference_poses,
+                           s.calibrated, s.blocks, *UNIT, carry=True, height=True)
+    np.testing.assert_allclose((s.actions[v][:, 7:10] - high_c[7:10]) @ rot.T, p_cmd, atol=2e-3)
+    assert not anchor_offset(closed.state, _norm_state(closed), target, s.reference_poses,
+                             s.calibrated, s.blocks, *UNIT, height=True).any(), \
+        "height anchors only anchored arms"
     # uncalibrated: base-frame axes, as the codec encodes deltas then
     base = anchor_offset(s.state, sn, target, s.reference_poses, False, s.blocks, *UNIT)
     np.testing.assert_allclose(base[7:10], [target[0] - s.state[7], target[1] - s.state[8], 0],
@@ -155,6 +168,15 @@ def test_sampling_adds_the_shift_back_and_aims_the_rtc_prefix_under_it(ee_datase
     closed_nt = _policy_inputs(closed_s, None, rng)
     _assert_shifted(sample(carry, closed_nt, wide, noise_scale=0.0),
                     sample(plain, closed_nt, wide, noise_scale=0.0), want_c, wide)
+    # anchor_height: an open arm's height is shifted to the hand's base-frame z as well
+    high = build_policy(dataclasses.replace(pc, expert=dataclasses.replace(
+        pc.expert, anchor_height=True)), seed=3).expert
+    high.load_state_dict(anchored.state_dict())
+    want_h = anchor_offset(s.state, wide.normalize(s.state), target, s.reference_poses,
+                           s.calibrated, s.blocks, *wide.action_range(), height=True)[7:10]
+    assert np.linalg.norm(want_h) > np.linalg.norm(want) + 0.05, "the hand is above the table"
+    _assert_shifted(sample(high, inp, wide, noise_scale=0.0),
+                    sample(plain, inp, wide, noise_scale=0.0), want_h, wide)
     # RTC: the prefix is canonical, so the anchored sampler must shift it too, or guidance
     # would pull the executed steps towards prefix - shift (a 6 cm jump at the chunk's start)
     prefix = b.copy()
@@ -183,10 +205,13 @@ def test_training_subtracts_the_shift_and_serves_anchored(recording, tmp_path,  
         _small_cfg(recording, tmp_path / "y", action_mode="ee", anchor_target=True)
     with pytest.raises(TrainError, match="anchor_carry"):
         _small_cfg(recording, tmp_path / "z", anchor_carry=True)         # joint mode
+    with pytest.raises(TrainError, match="anchor_height"):
+        _small_cfg(recording, tmp_path / "w", action_mode="ee", anchor_height=True)
     kw = dict(steps=2, text_first=True, target_token=True, target_input=True, action_mode="ee")
     tr = Trainer(_small_cfg(recording, tmp_path / "a", anchor_target=True, anchor_carry=True,
-                            **kw))
-    assert tr.expert.cfg.anchor_target and tr.expert.cfg.anchor_carry
+                            anchor_height=True, **kw))
+    assert tr.expert.cfg.anchor_target and tr.expert.cfg.anchor_carry and \
+        tr.expert.cfg.anchor_height
     stats = tr.policy.stats["robot_ur5e"]
     # The sinusoid's gripper need not reach either end of its range: every other sample is
     # given a fully open one (the quantile's top), the rest a closed one (its bottom).
@@ -203,7 +228,7 @@ def test_training_subtracts_the_shift_and_serves_anchored(recording, tmp_path,  
         assert np.allclose(diff, diff[0], atol=1e-6), "one shift for the whole chunk"
         sn = stats.normalize(np.where(s.state_mask, s.state, 0.0))
         want = anchor_offset(s.state, sn, s.target, s.reference_poses, s.calibrated, s.blocks,
-                             *stats.action_range(), carry=True)
+                             *stats.action_range(), carry=True, height=True)
         np.testing.assert_allclose(diff[0, 0], np.concatenate([want[:29], np.zeros(11)]),
                                    atol=1e-5)
         assert np.abs(want).max() > 0, "every sample is anchored: open at the target, " \
@@ -223,6 +248,7 @@ def test_training_subtracts_the_shift_and_serves_anchored(recording, tmp_path,  
     shutil.copytree(ck, bare, ignore=shutil.ignore_patterns("logs*", "step-*"))
     cfg = json.loads((bare / "config.json").read_text())
     cfg["expert"]["anchor_target"] = cfg["expert"]["anchor_carry"] = False
+    cfg["expert"]["anchor_height"] = False
     (bare / "config.json").write_text(json.dumps(cfg))
     assert not load_checkpoint(bare, expert=True).cfg.expert.anchor_target
     pol = initial_policy(str(bare), 0, action_mode="ee", target_token=True, text_first=True,
@@ -230,3 +256,5 @@ def test_training_subtracts_the_shift_and_serves_anchored(recording, tmp_path,  
     assert pol.cfg.expert.anchor_target and not pol.cfg.expert.anchor_carry
     pol = initial_policy(str(bare), 0, action_mode="ee", anchor_carry=True)
     assert pol.expert.cfg.anchor_carry and not pol.expert.cfg.anchor_target
+    pol = initial_policy(str(bare), 0, action_mode="ee", anchor_carry=True, anchor_height=True)
+    assert pol.expert.cfg.anchor_height and not pol.expert.cfg.anchor_target

@@ -61,6 +61,11 @@ def add_arguments(p) -> None:
                         "horizontal position in the base frame, so a carry to a fixed place "
                         "ends at the same modelled value in every scene (needs --action-mode "
                         "ee; works with --init; see docs/training.md)")
+    p.add_argument("--anchor-height", action="store_true",
+                   help="with --anchor-target / --anchor-carry, model an anchored arm's height "
+                        "as the hand's z in the base frame, not its change, so a descent to "
+                        "the table ends at the same modelled value in every scene (works with "
+                        "--init; see docs/training.md)")
     p.add_argument("--target-noise", type=float, default=0.015, metavar="M",
                    help="std (metres) of the noise on the recorded location the expert reads "
                         "in training with --target-input, about the token's own error "
@@ -111,7 +116,8 @@ def run(args) -> int:
                           text_first=args.text_first, target_token=args.target_token,
                           target_input=args.target_input,
                           anchor_target=args.anchor_target,
-                          anchor_carry=args.anchor_carry, target_noise=args.target_noise,
+                          anchor_carry=args.anchor_carry, anchor_height=args.anchor_height,
+                          target_noise=args.target_noise,
                           action_mode=args.action_mode,
                           word_noise=args.word_noise, successful_only=args.successful_only,
                           scene_views=tuple(args.scene_views), scene_batch=args.scene_batch,

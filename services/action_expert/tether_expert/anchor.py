@@ -20,6 +20,12 @@ the reference camera and the target it is sent. With the gripper closed (carryin
 target, the shift is zero, unless `ExpertConfig.anchor_carry` anchors a closed arm at the
 base frame's origin: the hand's horizontal position in the base frame, so that a carry to a
 place that does not move (the UR5e's bin) also ends at one value in every scene.
+
+`ExpertConfig.anchor_height` anchors an anchored arm's height too, at the base frame's z = 0:
+A's third component becomes -z_obs, so the modelled value is the hand's height, not its
+height change. A descent ends at the grasp height and a lift at the carry height, the same
+in every scene, where a displacement depends on the height the hand started the chunk at
+(session 19: hands that hovered 1-3 cm above the cube for 30 s).
 """
 
 from __future__ import annotations
@@ -43,8 +49,8 @@ def gripper_open(state_norm: np.ndarray, block: int) -> bool:
 
 def anchor_offset(state: np.ndarray, state_norm: np.ndarray, target: np.ndarray | None,
                   reference_poses: np.ndarray, calibrated: bool, blocks, action_q01: np.ndarray,
-                  action_q99: np.ndarray, *, reach: bool = True, carry: bool = False
-                  ) -> np.ndarray:
+                  action_q99: np.ndarray, *, reach: bool = True, carry: bool = False,
+                  height: bool = False) -> np.ndarray:
     """The normalised shift [80] that anchored modelling subtracts from a chunk's rows.
 
     state: canonical [80] (absolute ee position in the base frame at slots 7-9 of each block);
@@ -56,7 +62,8 @@ def anchor_offset(state: np.ndarray, state_norm: np.ndarray, target: np.ndarray 
     `reach` (ExpertConfig.anchor_target): an open arm is anchored at the target (none without
     a target). `carry` (ExpertConfig.anchor_carry): a closed arm is anchored at the base
     frame's origin, so a carry to a fixed place ends at the same value in every scene. Arms
-    that neither applies to get 0."""
+    that neither applies to get 0. `height` (ExpertConfig.anchor_height): anchored arms are
+    also anchored at z = 0 of the base frame."""
     state = np.asarray(state, np.float64).reshape(-1)
     out = np.zeros(len(state), np.float64)
     refs = np.asarray(reference_poses, np.float64)
@@ -72,7 +79,8 @@ def anchor_offset(state: np.ndarray, state_norm: np.ndarray, target: np.ndarray 
         else:
             continue
         pos = slice(b * ARM_DIMS + EE_POS.start, b * ARM_DIMS + EE_POS.stop)
-        d = np.array([point[0] - state[pos][0], point[1] - state[pos][1], 0.0])
+        hand = state[pos]
+        d = np.array([point[0] - hand[0], point[1] - hand[1], -hand[2] if height else 0.0])
         rot = refs[i][:3, :3] if calibrated else np.eye(3)
         out[pos] = (rot.T @ d) / half[pos]
     return out

@@ -108,12 +108,12 @@ def align_prefix(prefix: np.ndarray, prefix_start_step: int, chunk_step: int, h:
 
 def build_context(inp: PolicyInputs, stats: NormStats, token_dim: int,
                   dtype: torch.dtype = torch.float32, relative: bool = False,
-                  anchor: bool = False, carry: bool = False
+                  anchor: bool = False, carry: bool = False, height: bool = False
                   ) -> tuple[ExpertContext, list[int], np.ndarray | None]:
     """The expert's context, its arm blocks, and the normalised offset [80] that the modelled
     chunk is measured from (None when it would be 0): with `relative`, the state at the
     relative joint slots; with `anchor` / `carry`, the anchored translation shift of open /
-    closed arms (`tether_expert.anchor`)."""
+    closed arms, with `height` their height too (`tether_expert.anchor`)."""
     mask = np.asarray(inp.mask, bool).reshape(-1)
     smask = mask if inp.state_mask is None else np.asarray(inp.state_mask, bool).reshape(-1)
     state = np.asarray(inp.state, np.float64).reshape(-1)
@@ -139,7 +139,7 @@ def build_context(inp: PolicyInputs, stats: NormStats, token_dim: int,
     offset = np.where(relative_dims(mask, smask), state_n, 0.0) if relative else None
     if anchor or carry:
         shift = anchor_offset(state, state_n, target, refs, bool(inp.calibrated), blocks,
-                              *stats.action_range(), reach=anchor, carry=carry)
+                              *stats.action_range(), reach=anchor, carry=carry, height=height)
         offset = np.where(mask, shift, 0.0) + (0.0 if offset is None else offset)
 
     def t(x, dt=dtype):
@@ -182,7 +182,8 @@ def sample(model: ActionExpert, inp: PolicyInputs, stats: NormStats, *, num_step
     dtype = next(model.parameters()).dtype
     ctx, blocks, offset = build_context(inp, stats, cfg.token_dim, dtype,
                                         relative=cfg.relative_joints,
-                                        anchor=cfg.anchor_target, carry=cfg.anchor_carry)
+                                        anchor=cfg.anchor_target, carry=cfg.anchor_carry,
+                                        height=cfg.anchor_height)
     mask80 = np.asarray(inp.mask, bool)
     if noise is None:
         g = torch.Generator().manual_seed(seed) if seed is not None else None

@@ -220,9 +220,9 @@ def any_gripper_open(s, stats: dict[str, NormStats]) -> bool:
 
 
 def anchor_actions(batch: Batch, samples, stats: dict[str, NormStats], *, reach: bool = True,
-                   carry: bool = False) -> torch.Tensor:
-    """The batch's modelled actions under ExpertConfig.anchor_target (`reach`) and
-    anchor_carry (`carry`): each sample's chunk minus its anchor shift (`tether_expert.anchor`),
+                   carry: bool = False, height: bool = False) -> torch.Tensor:
+    """The batch's modelled actions under ExpertConfig.anchor_target (`reach`),
+    anchor_carry (`carry`) and anchor_height (`height`): each sample's chunk minus its anchor shift (`tether_expert.anchor`),
     computed from the clean state and the target the expert reads (`batch.target_in`, noise
     and dropout included), exactly as sampling adds it back from the served state and target."""
     from tether_expert.anchor import anchor_offset
@@ -236,7 +236,8 @@ def anchor_actions(batch: Batch, samples, stats: dict[str, NormStats], *, reach:
         target = batch.target_in[i].numpy() if (
             batch.target_in is not None and bool(batch.target_in_present[i])) else None
         shift = anchor_offset(s.state, state_n, target, s.reference_poses, s.calibrated,
-                              s.blocks, *n.action_range(), reach=reach, carry=carry)
+                              s.blocks, *n.action_range(), reach=reach, carry=carry,
+                              height=height)
         shifts.append(np.where(s.action_mask, shift, 0.0))
     packed = pack(torch.as_tensor(np.stack(shifts), dtype=batch.actions.dtype),
                   list(samples[0].blocks), batch.actions.shape[-1])

@@ -90,6 +90,7 @@ class TrainConfig:
     target_input: bool = False
     anchor_target: bool = False    # ExpertConfig.anchor_target (tether_expert.anchor)
     anchor_carry: bool = False     # ExpertConfig.anchor_carry
+    anchor_height: bool = False    # ExpertConfig.anchor_height
     target_noise: float = 0.015
     target_dropout: float = 0.15
     scene_views: tuple[str, ...] = ()  # scene_views.py files: localisation-only samples
@@ -127,6 +128,9 @@ class TrainConfig:
                              "it needs target_input (--target-input) and action_mode ee")
         if self.anchor_carry and self.action_mode != "ee":
             raise TrainError("anchor_carry models the ee translation: it needs action_mode ee")
+        if self.anchor_height and not (self.anchor_target or self.anchor_carry):
+            raise TrainError("anchor_height anchors the height of anchored arms: it needs "
+                             "anchor_target (--anchor-target) or anchor_carry (--anchor-carry)")
         if not (0 <= self.target_noise < 1 and 0 <= self.target_dropout <= 1):
             raise TrainError(f"target_noise {self.target_noise} (metres) in [0, 1), "
                              f"target_dropout {self.target_dropout} in [0, 1]")
@@ -254,13 +258,14 @@ def initial_policy(init: str, seed: int, image_size: int = 0, relative_joints: b
                    state_input: bool = True, text_first: bool = False,
                    target_token: bool = False, action_mode: str = "joint",
                    target_input: bool = False, anchor_target: bool = False,
-                   anchor_carry: bool = False):
+                   anchor_carry: bool = False, anchor_height: bool = False):
     """A preset name builds an untrained policy from `seed` (at `image_size` when > 0, with
     relative joint targets if asked); a directory loads a checkpoint (whose image size, target
     parameterisation and action mode its weights fix). `target_token` on a text-first
     checkpoint without one adds a fresh one (`with_target_token`), and `target_input` on an
-    expert without it a fresh input MLP (`with_target_input`); `anchor_target` and
-    `anchor_carry` have no weights, so they can be turned on for a loaded checkpoint."""
+    expert without it a fresh input MLP (`with_target_input`); `anchor_target`,
+    `anchor_carry` and `anchor_height` have no weights, so they can be turned on for a loaded
+    checkpoint."""
     from tether_expert.checkpoint import POLICY_PRESETS, build_policy, load_checkpoint, policy_preset
 
     if init in POLICY_PRESETS:
@@ -276,7 +281,7 @@ def initial_policy(init: str, seed: int, image_size: int = 0, relative_joints: b
         if relative_joints or not state_input or target_input or anchor_carry:
             expert = replace(expert, relative_joints=relative_joints, state_input=state_input,
                              target_input=target_input, anchor_target=anchor_target,
-                             anchor_carry=anchor_carry)
+                             anchor_carry=anchor_carry, anchor_height=anchor_height)
         return build_policy(replace(pc, action_mode=action_mode, expert=expert), seed=seed)
     path = Path(init)
     if not (path / "config.json").exists():
@@ -316,7 +321,8 @@ def initial_policy(init: str, seed: int, image_size: int = 0, relative_joints: b
         with_target_input(pol, seed)
     e = pol.cfg.expert
     ecfg = replace(e, anchor_target=anchor_target or e.anchor_target,
-                   anchor_carry=anchor_carry or e.anchor_carry)
+                   anchor_carry=anchor_carry or e.anchor_carry,
+                   anchor_height=anchor_height or e.anchor_height)
     if ecfg != e:   # turned on here: no weights to add, only the frame the chunk is modelled in
         pol.expert.cfg, pol.cfg = ecfg, replace(pol.cfg, expert=ecfg)
     return pol
@@ -401,7 +407,7 @@ class Trainer:
         self.policy = initial_policy(cfg.init, cfg.seed, cfg.image_size, cfg.relative_joints,
                                      cfg.state_input, cfg.text_first, cfg.target_token,
                                      cfg.action_mode, cfg.target_input, cfg.anchor_target,
-                                     cfg.anchor_carry)
+                                     cfg.anchor_carry, cfg.anchor_height)
         pc = self.policy.cfg
         self.ds = EpisodeDataset(list(cfg.episodes), DatasetConfig(
             chunk_len=pc.chunk_len, image_size=pc.vlm.image_size, stride=cfg.stride,
@@ -493,7 +499,7 @@ class Trainer:
         ecfg = self.expert.cfg
         if ecfg.anchor_target or ecfg.anchor_carry:
             b.actions = anchor_actions(b, samples, self.policy.stats, reach=ecfg.anchor_target,
-                                       carry=ecfg.anchor_carry)
+                                       carry=ecfg.anchor_carry, height=ecfg.anchor_height)
         if train:
             b.images = self.aug.images(b.images)
             if b.history is not None:

@@ -48,11 +48,18 @@ class ExpertConfig:
     # (its horizontal position in the base frame; tether_expert.anchor): a carry to a fixed
     # place then ends at one value in every scene. No input needed.
     anchor_carry: bool = False
+    # Anchored arms (the two flags above) also have their height modelled from the base
+    # frame's origin: the hand's z, not its z displacement, so a descent to the table and a
+    # lift to the carry height end at one value in every scene (tether_expert.anchor).
+    anchor_height: bool = False
 
     def __post_init__(self) -> None:
         if self.anchor_target and not self.target_input:
             raise ConfigError("anchor_target models actions relative to the target input: "
                               "it needs target_input")
+        if self.anchor_height and not (self.anchor_target or self.anchor_carry):
+            raise ConfigError("anchor_height anchors the height of anchored arms: it needs "
+                              "anchor_target or anchor_carry")
         if self.heads * self.head_dim != self.hidden:
             raise ConfigError(f"heads*head_dim = {self.heads * self.head_dim} != hidden {self.hidden}")
         rope = self.head_dim - self.cape_dims
