@@ -240,13 +240,9 @@ def test_training_subtracts_the_shift_and_serves_anchored(recording, tmp_path,  
     assert np.isfinite(tr.step())
     ck = tr.save()
     assert json.loads((Path(ck) / "config.json").read_text())["expert"]["anchor_target"]
-    # an anchored checkpoint is served by the real VLM encoder and action expert processes,
-    # here with the target hold on (tether_expert.target_hold)
-    served = tmp_path / "served.jsonl"
-    reply = _serve_one_request(ck, recording, tmp_path / "logs", noise_scale=0.0,
-                               target_log=served, expert_args=("--target-hold", "0.08"))
+    # an anchored checkpoint is served by the real VLM encoder and action expert processes
+    reply = _serve_one_request(ck, recording, tmp_path / "logs", noise_scale=0.0)
     assert np.isfinite(from_tensor(reply.canonical)).all()
-    assert len(json.loads(served.read_text().splitlines()[0])["target"]) == 4
     # and --init from a checkpoint without it turns it on (it has no weights to add)
     bare = tmp_path / "bare"
     shutil.copytree(ck, bare, ignore=shutil.ignore_patterns("logs*", "step-*"))

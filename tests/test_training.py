@@ -172,13 +172,12 @@ def test_shipped_checkpoint_loads_and_serves(recording, tmp_path) -> None:
 
 def _serve_one_request(ck: Path, recording: Path, log_dir: Path | None = None,
                        action_mode: str | None = None, noise_scale: float | None = None,
-                       encode_too: bool = False, target_log: Path | None = None,
-                       expert_args: tuple[str, ...] = ()):
+                       encode_too: bool = False, target_log: Path | None = None):
     """One request to the real VLM encoder and action expert serving `ck` (decoding in
     `action_mode`, None: the checkpoint's; sampling at `noise_scale`, None: the checkpoint's);
     returns the ActionChunk, or with `encode_too` (ActionChunk, VlmFeatures, VlmEncodeRequest):
     the VLM encoder process also asked directly, with the same views and prompt. `target_log`:
-    the expert's --target-log; `expert_args`: more of its flags."""
+    the expert's --target-log."""
     from tether_bus import Bus, TransportConfig, open_session
     from tether_recorder.reader import open_episodes
     from tether_schemas.tensors import from_tensor
@@ -208,8 +207,7 @@ def _serve_one_request(ck: Path, recording: Path, log_dir: Path | None = None,
                            *(["--action-mode", action_mode] if action_mode else []),
                            *(["--noise-scale", str(noise_scale)] if noise_scale is not None
                              else []),
-                           *(["--target-log", str(target_log)] if target_log else []),
-                           *expert_args, env=env)
+                           *(["--target-log", str(target_log)] if target_log else []), env=env)
         stack.need(exp, "ready", 60)
         session = open_session(TransportConfig(mode="peer", connect=(pol_ep, vlm_ep)))
         bus = Bus(session, name="test")

@@ -28,10 +28,6 @@ def add_arguments(p) -> None:
                    help="how the action expert decodes chunks: joint slots, or IK from the "
                         "ee deltas (a policy trained with --action-mode ee); default: the "
                         "checkpoint's")
-    p.add_argument("--target-hold", type=float, default=0.0, metavar="M",
-                   help="the action expert holds the VLM's target while an open hand is "
-                        "within M metres of it, where the hand covers the object (a policy "
-                        "with a target input; default 0: off; see docs/training.md)")
     p.add_argument("--traces", action="store_true",
                    help="per episode, the gripper path and object heights as LOG_DIR/"
                         "<task>-<wording>-<seed>.png (and -trace.json); for a policy with a "
@@ -51,8 +47,7 @@ def run(args) -> int:
                          kinds=tuple(k.strip() for k in args.wordings.split(",") if k.strip()),
                          link_profile=args.link, method=args.method, model_id=args.model,
                          log_dir=Path(args.log_dir), traces=args.traces,
-                         noise_scale=args.noise_scale, action_mode=args.action_mode,
-                         target_hold_m=args.target_hold)
+                         noise_scale=args.noise_scale, action_mode=args.action_mode)
         cells = evaluate(cfg)
     except (ValueError, FileNotFoundError, RuntimeError) as e:
         logging.getLogger("tether.training.eval").error("%s", e)
@@ -65,6 +60,6 @@ def run(args) -> int:
     noise = pc.noise_scale if args.noise_scale is None else args.noise_scale
     mode = args.action_mode or pc.action_mode
     print(json.dumps({"checkpoint": args.checkpoint, "noise_scale": noise, "action_mode": mode,
-                      "method": args.method, "target_hold_m": args.target_hold, "results": [c.summary() for c in cells],
+                      "method": args.method, "results": [c.summary() for c in cells],
                       "episodes": [vars(r) for c in cells for r in c.results]}))
     return 0

@@ -40,10 +40,6 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--target-log", default=None, metavar="PATH",
                     help="append one JSON line per chunk with the VLM target it was sampled "
                          "with (a checkpoint with a target input; diagnostics)")
-    ap.add_argument("--target-hold", type=float, default=0.0, metavar="M",
-                    help="hold the VLM's target while an open hand is within M metres of it, "
-                         "where the hand covers the object and the estimate jumps (a policy "
-                         "with a target input; default 0: off)")
     ap.add_argument("--hard-mask-jacobian", choices=["vjp", "identity"], default="vjp")
     ap.add_argument("--threads", type=int, default=2, help="torch CPU threads")
     ap.add_argument("--device", default="cpu")
@@ -70,8 +66,7 @@ def main(argv: list[str] | None = None) -> int:
         cfg = ServiceConfig(model_id=args.model, vlm_model=args.vlm_model or args.model,
                             vlm_timeout_s=args.vlm_timeout, action_mode=args.action_mode,
                             hard_mask_jacobian=args.hard_mask_jacobian, num_steps=args.steps,
-                            noise_scale=args.noise_scale, target_log=args.target_log,
-                            target_hold_m=args.target_hold)
+                            noise_scale=args.noise_scale, target_log=args.target_log)
         service = PolicyService(policy, cfg)  # refuses ee decoding of a joint-trained policy
     except (ConfigError, FileNotFoundError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)

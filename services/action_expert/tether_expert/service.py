@@ -31,7 +31,6 @@ from tether_expert.normalize import NormStats
 from tether_expert.sampling import (
     PolicyInputs, RtcConfig, SamplingError, sample, valid_noise_scale,
 )
-from tether_expert.target_hold import TargetHold
 from tether_vlm.images import ImageDecodeError, decode_image, resize_rgb, rgb8_message
 
 log = logging.getLogger("tether.expert")
@@ -54,8 +53,6 @@ class ServiceConfig:
     codec_cache: int = 16
     target_log: str | None = None      # JSONL path: per chunk the VLM target it was sampled
                                        # with (diagnostics: `tether eval --traces`)
-    target_hold_m: float = 0.0         # > 0: hold the target while an open hand is this close
-                                       # to it (tether_expert.target_hold); 0: off
 
     def __post_init__(self) -> None:
         if self.action_mode not in (None, "joint", "ee"):
@@ -64,8 +61,6 @@ class ServiceConfig:
             raise ValueError("hard_mask_jacobian must be vjp or identity")
         if self.noise_scale is not None and not valid_noise_scale(self.noise_scale):
             raise ValueError(f"noise_scale {self.noise_scale}: must be finite and >= 0")
-        if not (np.isfinite(self.target_hold_m) and self.target_hold_m >= 0):
-            raise ValueError(f"target_hold_m {self.target_hold_m}: must be finite and >= 0")
 
 
 class PolicyService:
@@ -85,7 +80,6 @@ class PolicyService:
         self._lock = threading.Lock()  # one sampling at a time
         self._bus: Bus | None = None
         self._target_log = None        # opened by start() when cfg.target_log is set
-        self._hold = TargetHold(cfg.target_hold_m) if cfg.target_hold_m > 0 else None
         self.served = 0
 
     # -- lifecycle ------------------------------------------------------------------------
@@ -322,13 +316,11 @@ class PolicyService:
         except RemoteError as e:
             raise ReplyError(e.error.code, f"VLM encoder: {e.error.message}") from None
 
-    def _log_target(self, req: InferenceRequest, target: np.ndarray, vlm: np.ndarray) -> None:
+    def _log_target(self, req: InferenceRequest, target: np.ndarray) -> None:
         """One line per chunk: wall time, robot, step and the target (x, y m; cos, sin 4 yaw)
-        that the chunk was sampled with; `vlm`, the encoder's, where a hold replaced it."""
+        that the chunk was sampled with."""
         line = {"t_wall": round(time.time(), 4), "robot": req.header.robot_id,
                 "step": int(req.step), "target": [round(float(v), 5) for v in target]}
-        if not np.array_equal(target, vlm):
-            line["vlm"] = [round(float(v), 5) for v in vlm]
         try:
             self._target_log.write(json.dumps(line) + "\n")
         except OSError as e:   # a diagnostic must not cost the chunk
@@ -396,17 +388,11 @@ class PolicyService:
                              f"deadline of {req.timeout_ms} ms passed before sampling")
         try:
             with self._lock:
-                vlm_target = inp.target
-                if self._hold is not None and vlm_target is not None:
-                    state_n = stats.normalize(np.where(codec.mask, state, 0.0))
-                    inp = replace(inp, target=self._hold.apply(
-                        req.header.robot_id, int(req.step), req.prompt.instruction, vlm_target,
-                        state, state_n, inp.blocks))
                 chunk = sample(self.policy.expert, inp, stats, num_steps=self.num_steps,
                                chunk_step=int(req.step), rtc=rtc,
                                noise_scale=self.noise_scale)
                 if self._target_log is not None and inp.target is not None:
-                    self._log_target(req, inp.target, vlm_target)   # under the lock: one writer
+                    self._log_target(req, inp.target)   # under the lock: one writer
         except SamplingError as e:
             raise ReplyError(E.ERROR_CODE_INVALID_ARGUMENT, str(e)) from None
         t4 = time.perf_counter()

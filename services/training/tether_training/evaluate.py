@@ -76,7 +76,6 @@ class EvalConfig:
     traces: bool = False            # per episode <name>-trace.json and <name>.png in log_dir
     noise_scale: float | None = None  # the action expert's --noise-scale (None: checkpoint's)
     action_mode: str | None = None    # the action expert's --action-mode (None: checkpoint's)
-    target_hold_m: float = 0.0        # the action expert's --target-hold (0: off)
 
     def __post_init__(self) -> None:
         for t in self.tasks:
@@ -86,8 +85,6 @@ class EvalConfig:
             raise ValueError(f"kinds {bad}: expected some of {KINDS}")
         if self.episodes < 1 or self.timeout_s <= 0:
             raise ValueError("episodes >= 1 and timeout_s > 0 required")
-        if not (math.isfinite(self.target_hold_m) and self.target_hold_m >= 0):
-            raise ValueError(f"target_hold_m {self.target_hold_m}: must be finite and >= 0")
         if self.method not in METHODS:
             raise ValueError(f"method {self.method!r}: expected one of {METHODS}")
         if self.action_mode not in (None, "joint", "ee"):
@@ -424,8 +421,6 @@ class EvalStack:
                          if cfg.noise_scale is not None else []),
                        *(["--action-mode", cfg.action_mode] if cfg.action_mode else []),
                        *(["--target-log", str(self.target_log)] if self.target_log else []),
-                       *(["--target-hold", f"{cfg.target_hold_m:g}"]
-                         if cfg.target_hold_m > 0 else []),
                        "--connect", vlm_ep, "--listen", self.policy_ep)
         self.stack.need(exp, "ready", 120)
 
