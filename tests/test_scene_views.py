@@ -130,3 +130,60 @@ def test_scene_views_command_refuses_an_unknown_task(tmp_path) -> None:
                          capture_output=True, text=True, timeout=300)
     assert bad.returncode == 2 and "task 'nope'" in bad.stderr
     assert not (tmp_path / "x.npz").exists()
+
+
+def test_hand_near_poses_the_open_hand_over_a_cube_and_leaves_the_cubes(views, tmp_path) -> None:
+    """`--hand-near 1`: the same seeds give the same cubes and rows, different views (the arm
+    is posed), and by real IK + FK every pose puts the tool point over some cube, within the
+    height band and its radius, with the gripper as open as at home. ALOHA (two arms) and a
+    fraction outside [0, 1] are refused."""
+    from tether_sim.config import SimConfig
+    from tether_sim.gateway import MujocoGateway
+    from tether_sim.embodiment import describe_scene
+    from tether_sim.gateway import build_scene
+    from tether_training.scene_views import NEAR_HEIGHT, NEAR_RADIUS, HandNear
+
+    out = tmp_path / "near.npz"
+    r = subprocess.run([sys.executable, "-m", "tether_cli", "scene-views", "--scenes", "3",
+                        "--seed", "4", "--hand-near", "1", "--out", str(out), "--no-progress"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    near = SceneViews.load(out)
+    np.testing.assert_allclose(near.cubes, views.cubes[:3], atol=1e-9)
+    assert [row[1] for row in near.rows] == [row[1] for row in views.rows[:len(near.rows)]]
+    assert all(near.jpeg[i][0] != views.jpeg[i][0] for i in range(3)), "the arm moved"
+
+    scene = build_scene("ur5e")
+    desc = describe_scene(scene, width=224, height=224, camera_rate_hz=30.0,
+                          control_rate_hz=500.0)
+    hand = HandNear(desc, scene.home)
+    gw = MujocoGateway(SimConfig(robot_id="hn", embodiment="ur5e", cameras=False))
+    gw.start()
+    try:
+        rng = np.random.default_rng(0)
+        for seed in range(4, 10):
+            objects = [o for o in gw.reset_episode(seed, "pick_cube").objects
+                       if o.name.endswith("cube")]
+            q = hand.pose(objects, rng)
+            assert q is not None, f"seed {seed}: IK failed"
+            tcp = hand.kin.fk(hand.arm, q)[0]
+            ok = []
+            for o in objects:
+                c = np.array([o.pose.translation.x, o.pose.translation.y, o.pose.translation.z])
+                up = tcp[2] - c[2]
+                frac = (up - NEAR_HEIGHT[0]) / (NEAR_HEIGHT[1] - NEAR_HEIGHT[0])
+                radius = NEAR_RADIUS[0] + frac * (NEAR_RADIUS[1] - NEAR_RADIUS[0])
+                ok.append(-1e-3 <= up <= NEAR_HEIGHT[1] + 1e-3 and
+                          np.linalg.norm(tcp[:2] - c[:2]) <= radius + 1e-3)
+            assert any(ok), f"seed {seed}: tool point {np.round(tcp, 3)} over no cube"
+            gripper = [hand.kin.arms[hand.arm].gripper]
+            np.testing.assert_allclose(q[gripper], scene.home[gripper])
+    finally:
+        gw.stop()
+
+    with pytest.raises(SceneViewsError, match="hand_near"):
+        SceneViewsConfig(hand_near=1.5)
+    bad = subprocess.run([sys.executable, "-m", "tether_cli", "scene-views", "--embodiment",
+                          "aloha", "--hand-near", "0.5", "--scenes", "1", "--out",
+                          str(tmp_path / "a.npz")], capture_output=True, text=True, timeout=300)
+    assert bad.returncode == 2 and "hand_near poses one arm" in bad.stderr, bad.stderr

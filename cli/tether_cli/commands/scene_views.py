@@ -17,6 +17,10 @@ def add_arguments(p) -> None:
     p.add_argument("--seed", type=int, default=DEFAULT_SEED,
                    help=f"seed of the first scene, then +1 (default {DEFAULT_SEED}: disjoint "
                         f"from demonstrations 0-279 and evaluation 1000+)")
+    p.add_argument("--hand-near", type=float, default=0.0, metavar="F",
+                   help="in this fraction of the scenes pose the open hand over a random cube "
+                        "(0-12 cm above it, up to 1.5-5 cm off), where it covers the cube as "
+                        "just before a grasp (single-arm scenes; default 0: arm at home)")
     p.add_argument("--out", required=True, metavar="FILE", help=".npz file to write")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -32,7 +36,7 @@ def run(args) -> int:
     t0 = time.perf_counter()
     try:
         cfg = SceneViewsConfig(embodiment=args.embodiment, task=args.task, scenes=args.scenes,
-                               seed=args.seed)
+                               seed=args.seed, hand_near=args.hand_near)
         views = render_scene_views(cfg, progress=not args.no_progress)
     except (SceneViewsError, ValueError) as e:
         log.error("%s", e)

@@ -17,6 +17,13 @@ task's own wording, which the paraphraser varies during training).
 
 Seeds: demonstrations use 0..279 and evaluation starts at 1000, so scene views default to
 seeds from 100,000 on: none of them is an evaluated scene.
+
+`hand_near` (a fraction of the scenes; single-arm scenes): the arm is posed by IK with its open
+hand over a random cube instead of at home, 0-12 cm above the grasp point and up to 1.5-5 cm
+off it horizontally (more the higher it is), as a policy's hand is just before it closes. The
+views at home never show the arm covering a cube, and in closed loop the served target's
+error grew from 1.6 cm (median, hand far away) to a 90th percentile of 4-6 cm with the hand
+within 6 cm of the cube (session 20): the hand then pushed the cube instead of grasping it.
 """
 
 from __future__ import annotations
@@ -48,8 +55,11 @@ class SceneViewsConfig:
     seed: int = DEFAULT_SEED
     image_size: int = 224        # the gateway's camera size (tether_sim.scene.IMAGE_SIZE)
     jpeg_quality: int = 90       # the gateway's default (GatewayConfig.jpeg_quality)
+    hand_near: float = 0.0       # fraction of scenes with the open hand posed over a cube
 
     def __post_init__(self) -> None:
+        if not 0.0 <= self.hand_near <= 1.0:
+            raise SceneViewsError(f"hand_near {self.hand_near}: a fraction in [0, 1]")
         if self.scenes < 1:
             raise SceneViewsError(f"scenes {self.scenes}: at least 1")
         if not 1 <= self.jpeg_quality <= 100:
@@ -161,10 +171,55 @@ def _colour_variants(instruction: str, objects) -> list[tuple[str, object]]:
     return out
 
 
+# m: hand_near poses, above the grasp point (the cube's centre) and the horizontal offset's
+# radius at the lowest and the highest of them
+NEAR_HEIGHT = (0.0, 0.12)
+NEAR_RADIUS = (0.015, 0.05)
+
+
+class HandNear:
+    """Poses a single arm's open hand over a cube by IK (`SceneViewsConfig.hand_near`)."""
+
+    def __init__(self, desc, home: np.ndarray) -> None:
+        from tether_sim.ik import Kinematics
+
+        if len(desc.arms) != 1:
+            raise SceneViewsError(f"hand_near poses one arm; {desc.platform} has "
+                                  f"{len(desc.arms)}")
+        self.kin = Kinematics(desc)
+        self.arm = desc.arms[0].arm_index
+        self.home = np.asarray(home, np.float64)
+        self.rot0 = self.kin.fk(self.arm, self.home)[1]   # the grasp orientation at yaw 0
+        self.failed = 0
+
+    def pose(self, objects, rng: np.random.Generator) -> np.ndarray | None:
+        """Native joints with the open hand over a random cube, or None where IK fails."""
+        from tether_sim.demonstrator import grasp_yaw, quat_yaw, rot_z
+        from tether_sim.ik import IkError
+
+        cubes = [o for o in objects if o.name.endswith("cube")]
+        if not cubes:
+            return None
+        o = cubes[int(rng.integers(len(cubes)))]
+        t, r = o.pose.translation, o.pose.rotation
+        up = rng.uniform(*NEAR_HEIGHT)
+        frac = (up - NEAR_HEIGHT[0]) / (NEAR_HEIGHT[1] - NEAR_HEIGHT[0])
+        radius = NEAR_RADIUS[0] + frac * (NEAR_RADIUS[1] - NEAR_RADIUS[0])
+        ang, rad = rng.uniform(0, 2 * np.pi), radius * np.sqrt(rng.uniform())
+        pos = np.array([t.x + rad * np.cos(ang), t.y + rad * np.sin(ang), t.z + up])
+        yaw = grasp_yaw(quat_yaw(r.w, r.x, r.y, r.z)) + rng.uniform(-0.3, 0.3)
+        try:
+            return self.kin.ik(self.arm, pos, rot_z(yaw) @ self.rot0, self.home, iters=1000)
+        except IkError:
+            self.failed += 1
+            return None
+
+
 def render_scene_views(cfg: SceneViewsConfig, progress: bool = True) -> SceneViews:
     """Reset seeds cfg.seed .. cfg.seed + scenes - 1 exactly as the gateway does (arm at home,
     the task's seeded reset), render every described camera like its render thread, and
-    encode the views like the gateway node."""
+    encode the views like the gateway node. With `cfg.hand_near`, that fraction of the scenes
+    has the arm posed over a cube (`HandNear`) before the render."""
     import mujoco
     from tqdm import tqdm
 
@@ -194,6 +249,8 @@ def render_scene_views(cfg: SceneViewsConfig, progress: bool = True) -> SceneVie
     disable_fancy_flags(renderer.scene)
     opt = hidden_sites_option()
     names = [c.name for c in scene.cameras]
+    near = HandNear(desc, scene.home) if cfg.hand_near > 0 else None
+    posed = 0
     seeds, jpeg, cubes, masks, rows, uvs, uv_masks = [], [], [], [], [], [], []
     t0 = time.perf_counter()
     try:
@@ -204,6 +261,13 @@ def render_scene_views(cfg: SceneViewsConfig, progress: bool = True) -> SceneVie
             scene.set_joints(d, scene.home)
             task.reset(m, d, np.random.default_rng(seed))
             mujoco.mj_forward(m, d)
+            pick = np.random.default_rng([seed, 7])    # apart from the task's reset stream
+            if near is not None and pick.uniform() < cfg.hand_near:
+                q = near.pose(task.objects(m, d), pick)
+                if q is not None:      # teleported, not stepped: the cubes stay where they are
+                    scene.set_joints(d, q)
+                    mujoco.mj_forward(m, d)
+                    posed += 1
             views = []
             for name in names:
                 renderer.update_scene(d, camera=name, scene_option=opt)
@@ -227,8 +291,9 @@ def render_scene_views(cfg: SceneViewsConfig, progress: bool = True) -> SceneVie
     if not rows:
         raise SceneViewsError(f"{cfg.embodiment} {task_name}: its instruction names no cube, "
                               f"so there is nothing to localise")
-    log.info("rendered %d scenes x %d cameras in %.1f s", len(seeds), len(names),
-             time.perf_counter() - t0)
+    log.info("rendered %d scenes x %d cameras in %.1f s (%d with the hand over a cube%s)",
+             len(seeds), len(names), time.perf_counter() - t0, posed,
+             f", IK failed for {near.failed}" if near is not None and near.failed else "")
     return SceneViews(platform=desc.platform, cameras=tuple(names),
                       view_direction=desc.cameras[0].view_direction,
                       fps=int(round(desc.policy_rate_hz)), seeds=np.asarray(seeds, np.int64),
