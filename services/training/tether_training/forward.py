@@ -222,9 +222,10 @@ def any_gripper_open(s, stats: dict[str, NormStats]) -> bool:
 def anchor_actions(batch: Batch, samples, stats: dict[str, NormStats], *, reach: bool = True,
                    carry: bool = False, height: bool = False) -> torch.Tensor:
     """The batch's modelled actions under ExpertConfig.anchor_target (`reach`),
-    anchor_carry (`carry`) and anchor_height (`height`): each sample's chunk minus its anchor shift (`tether_expert.anchor`),
-    computed from the clean state and the target the expert reads (`batch.target_in`, noise
-    and dropout included), exactly as sampling adds it back from the served state and target."""
+    anchor_carry (`carry`) and anchor_height (`height`): each sample's chunk minus its anchor
+    shift (`tether_expert.anchor`), computed from the clean state and the target the expert
+    reads (`batch.target_in`, noise and dropout included), exactly as sampling adds it back
+    from the served state and target."""
     from tether_expert.anchor import anchor_offset
 
     if reach and batch.target_in is None:

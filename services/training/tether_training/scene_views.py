@@ -23,7 +23,8 @@ hand over a random cube instead of at home, 0-12 cm above the grasp point and up
 off it horizontally (more the higher it is), as a policy's hand is just before it closes. The
 views at home never show the arm covering a cube, and in closed loop the served target's
 error grew from 1.6 cm (median, hand far away) to a 90th percentile of 4-6 cm with the hand
-within 6 cm of the cube (session 20): the hand then pushed the cube instead of grasping it.
+within 6 cm of the cube, and the hand pushed the cube instead of grasping it. (Session 20's
+one run with such views did worse: docs/training-history.md.)
 """
 
 from __future__ import annotations
