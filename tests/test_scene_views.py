@@ -138,10 +138,9 @@ def test_hand_near_poses_the_open_hand_over_a_cube_and_leaves_the_cubes(views, t
     height band and its radius, with the gripper as open as at home. ALOHA (two arms) and a
     fraction outside [0, 1] are refused."""
     from tether_sim.config import SimConfig
-    from tether_sim.gateway import MujocoGateway
     from tether_sim.embodiment import describe_scene
-    from tether_sim.gateway import build_scene
-    from tether_training.scene_views import NEAR_HEIGHT, NEAR_RADIUS, HandNear
+    from tether_sim.gateway import MujocoGateway, build_scene
+    from tether_training.scene_views import NEAR_HEIGHT, HandNear, near_radius
 
     out = tmp_path / "near.npz"
     r = subprocess.run([sys.executable, "-m", "tether_cli", "scene-views", "--scenes", "3",
@@ -171,10 +170,8 @@ def test_hand_near_poses_the_open_hand_over_a_cube_and_leaves_the_cubes(views, t
             for o in objects:
                 c = np.array([o.pose.translation.x, o.pose.translation.y, o.pose.translation.z])
                 up = tcp[2] - c[2]
-                frac = (up - NEAR_HEIGHT[0]) / (NEAR_HEIGHT[1] - NEAR_HEIGHT[0])
-                radius = NEAR_RADIUS[0] + frac * (NEAR_RADIUS[1] - NEAR_RADIUS[0])
                 ok.append(-1e-3 <= up <= NEAR_HEIGHT[1] + 1e-3 and
-                          np.linalg.norm(tcp[:2] - c[:2]) <= radius + 1e-3)
+                          np.linalg.norm(tcp[:2] - c[:2]) <= near_radius(up) + 1e-3)
             assert any(ok), f"seed {seed}: tool point {np.round(tcp, 3)} over no cube"
             gripper = [hand.kin.arms[hand.arm].gripper]
             np.testing.assert_allclose(q[gripper], scene.home[gripper])

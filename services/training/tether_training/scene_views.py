@@ -178,6 +178,13 @@ NEAR_HEIGHT = (0.0, 0.12)
 NEAR_RADIUS = (0.015, 0.05)
 
 
+def near_radius(up: float) -> float:
+    """The largest horizontal offset of a hand_near pose `up` metres above the grasp point:
+    from NEAR_RADIUS[0] at the lowest height to NEAR_RADIUS[1] at the highest."""
+    frac = (up - NEAR_HEIGHT[0]) / (NEAR_HEIGHT[1] - NEAR_HEIGHT[0])
+    return NEAR_RADIUS[0] + frac * (NEAR_RADIUS[1] - NEAR_RADIUS[0])
+
+
 class HandNear:
     """Poses a single arm's open hand over a cube by IK (`SceneViewsConfig.hand_near`)."""
 
@@ -204,9 +211,7 @@ class HandNear:
         o = cubes[int(rng.integers(len(cubes)))]
         t, r = o.pose.translation, o.pose.rotation
         up = rng.uniform(*NEAR_HEIGHT)
-        frac = (up - NEAR_HEIGHT[0]) / (NEAR_HEIGHT[1] - NEAR_HEIGHT[0])
-        radius = NEAR_RADIUS[0] + frac * (NEAR_RADIUS[1] - NEAR_RADIUS[0])
-        ang, rad = rng.uniform(0, 2 * np.pi), radius * np.sqrt(rng.uniform())
+        ang, rad = rng.uniform(0, 2 * np.pi), near_radius(up) * np.sqrt(rng.uniform())
         pos = np.array([t.x + rad * np.cos(ang), t.y + rad * np.sin(ang), t.z + up])
         yaw = grasp_yaw(quat_yaw(r.w, r.x, r.y, r.z)) + rng.uniform(-0.3, 0.3)
         try:
