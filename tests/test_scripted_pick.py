@@ -140,9 +140,28 @@ def test_ur5e_correction_demonstration_succeeds(launch) -> None:
     assert len(ids) > n + 10 and set(ids[n:]) == {"scripted"}, set(ids[n:])
 
 
+def test_ur5e_recentre_demonstration_succeeds(launch) -> None:
+    """`--recentre-fraction 1`: the descent ends beside the grasp point and the hand moves
+    over low before the close (the geometry: test_demonstrator_recentre.py); the pick still
+    succeeds within the limits in one grasp, and the chunks up to the re-centring are marked
+    as the perturbation, none after."""
+    from tether_sim.demonstrator import PERTURBATION_MODEL_ID
+
+    seed = 4
+    r = run_demo(launch, "ur5e", "pick_cube", seed, extra=("--recentre-fraction", "1"))
+    assert_demo_ok(r, seed)
+    line = r["lines"][0]
+    assert line["recentred"] and not line["missed"] and line["first_grasp"] == "done", line
+    ids = r["chunk_ids"]
+    n = ids.count(PERTURBATION_MODEL_ID)
+    assert n >= 3 and ids[:n] == [PERTURBATION_MODEL_ID] * n, ids[:n + 3]
+    assert len(ids) > n + 10 and set(ids[n:]) == {"scripted"}, set(ids[n:])
+
+
 def test_miss_fraction_is_refused_where_no_retry_exists(launch) -> None:
-    """ALOHA has no retry or correcting demonstrator: --miss-fraction and --correct-fraction
-    exit 2 with a message, as does a fraction outside 0..1."""
+    """ALOHA has no retry, correcting or re-centring demonstrator: --miss-fraction,
+    --correct-fraction and --recentre-fraction exit 2 with a message, as does a fraction
+    outside 0..1."""
     sim_ep = loopback_endpoint()
     sim = launch.python_module(
         "sim", "tether_sim", "--robot-id", ROBOT, "--embodiment", "aloha", "--task",
@@ -151,7 +170,9 @@ def test_miss_fraction_is_refused_where_no_retry_exists(launch) -> None:
     for flag, frac, want in (("--miss-fraction", "0.5", "no retry demonstrator"),
                              ("--miss-fraction", "1.5", "expected 0..1"),
                              ("--correct-fraction", "0.5", "no correcting demonstrator"),
-                             ("--correct-fraction", "-1", "expected 0..1")):
+                             ("--correct-fraction", "-1", "expected 0..1"),
+                             ("--recentre-fraction", "0.5", "no re-centring demonstrator"),
+                             ("--recentre-fraction", "2", "expected 0..1")):
         src = launch.python_module(
             f"demo{flag}{frac}", "tether_sim.scripted", "--robot-id", ROBOT, "--pattern",
             "pick", flag, frac, "--connect", sim_ep)

@@ -207,8 +207,8 @@ def pick_place_segments(cube: Obj, target: Obj, rng: np.random.Generator, *, arm
                         lift: float = 0.15, grasp_dz: float = 0.0, clearance: float = 0.1,
                         close_s: float = 1.6, open_s: float = 1.6, release_grip: float | None = None,
                         go_home: bool = True, home_arms: tuple[int, ...] = (),
-                        settle_s: float = 0.0, off: np.ndarray | None = None
-                        ) -> list[Segment]:
+                        settle_s: float = 0.0, off: np.ndarray | None = None,
+                        low: np.ndarray | None = None) -> list[Segment]:
     """Approach above the cube, descend, close, lift, carry above the target, lower, open,
     retreat, return home. Seeded variety: approach height, speed, grasp offsets, drop point.
     `clearance`: carry height above the drop point, and the retreat. `release_grip`: the
@@ -216,7 +216,9 @@ def pick_place_segments(cube: Obj, target: Obj, rng: np.random.Generator, *, arm
     after the retreat; `home_arms` go home during the approach (another arm's hand-off).
     `settle_s`: hold still at the grasp point this long before the close. `off`: a horizontal
     offset [2] of the approach point; the arm then corrects, at the approach height, to above
-    the grasp before it descends (`correction_offset`)."""
+    the grasp before it descends (`correction_offset`). `low`: [3] offset (x, y, z) of the
+    descent's end from the grasp point; the hand then re-centres there, low over the table,
+    and descends the rest before it closes (`recentre_offset`)."""
     speed = rng.uniform(0.15, 0.3)                 # m/s, free Cartesian moves
     slow = 0.5 * speed                             # near the cube and the target
     approach = rng.uniform(0.06, 0.12)             # m above the grasp point
@@ -230,7 +232,8 @@ def pick_place_segments(cube: Obj, target: Obj, rng: np.random.Generator, *, arm
     drop = np.array([*drop_xy, floor + cube.half[2] + rng.uniform(0.01, 0.025)])
     carry_z = max(lift, drop[2] + clearance)
     lifted = np.array([*grasp[:2], carry_z])
-    above = grasp + (0, 0, approach)
+    # where the descent starts: above the grasp point, or above the re-centring's start
+    above = grasp + (0, 0, approach) + ((0, 0, 0) if low is None else (*low[:2], 0.0))
     first = above if off is None else above + (*off, 0.0)
     segs = [
         Segment("approach", 1.5, speed, ee={arm: (first, yaw)},
@@ -238,6 +241,11 @@ def pick_place_segments(cube: Obj, target: Obj, rng: np.random.Generator, *, arm
         # Where the approach fell short or wide, the descent waits until the hand is above
         # the grasp point: the learned policy descended and closed 2-10 cm short (session 17).
         *([Segment("correct", 0.6, slow, ee={arm: (above, yaw)})] if off is not None else []),
+        *([Segment("descend_beside", 0.8, slow, ee={arm: (grasp + low, yaw)}),
+           # Learned hands reached grasp height 1-3 cm beside the cube and stayed there
+           # (session 20); these show moving over at that height before the close.
+           Segment("recentre", 0.6, 0.5 * slow, ee={arm: (grasp + (0, 0, low[2]), yaw)})]
+          if low is not None else []),
         Segment("descend", 0.8, slow, ee={arm: (grasp, yaw)}),
         # A learned policy closed while its arm was still converging 1.7-3.4 cm short (session 11
         # traces); demonstrations that stop first tie the close to having arrived.
@@ -295,6 +303,24 @@ def correction_offset(rng: np.random.Generator, start_xy: np.ndarray, goal_xy: n
     return -short * u + across * np.array([-u[1], u[0]])
 
 
+# m, a re-centring demonstration's descent ends this far from the grasp point across the
+# fingers' closing axis (either side), up to RECENTRE_ALONG_M along it, and RECENTRE_DZ_M
+# above it: learned hands stopped 1-3 cm beside the cube at grasp height (session 20). Along
+# the axis a finger would come down on the cube (the open fingers clear it by about 1.5 cm),
+# so the offset is mostly across, where the cube passes between the fingers.
+RECENTRE_ACROSS_M = (0.015, 0.03)
+RECENTRE_ALONG_M = 0.006
+RECENTRE_DZ_M = (0.005, 0.02)
+
+
+def recentre_offset(rng: np.random.Generator, cube_yaw: float) -> np.ndarray:
+    """The offset [3] of a re-centring demonstration's descent end from the grasp point."""
+    across = rng.choice([-1.0, 1.0]) * rng.uniform(*RECENTRE_ACROSS_M)
+    along = rng.uniform(-RECENTRE_ALONG_M, RECENTRE_ALONG_M)
+    xy = rot_z(grasp_yaw(cube_yaw)) @ np.array([along, across, 0.0])
+    return np.array([xy[0], xy[1], rng.uniform(*RECENTRE_DZ_M)])
+
+
 def _ur5e_target(status: EpisodeStatus) -> tuple[Obj, Obj]:
     """The named cube and the bin of a UR5e `pick_*cube` status."""
     objs = objects(status)
@@ -309,28 +335,37 @@ def _ur5e_target(status: EpisodeStatus) -> tuple[Obj, Obj]:
 def plan_ur5e_pick(desc: EmbodimentDescription, kin: Kinematics, status: EpisodeStatus,
                    q_start: np.ndarray, rng: np.random.Generator,
                    miss: np.random.Generator | None = None, settle_s: float = 0.0,
-                   correct: np.random.Generator | None = None) -> Plan:
+                   correct: np.random.Generator | None = None,
+                   recentre: np.random.Generator | None = None) -> Plan:
     """UR5e `pick_*cube`: the cube the instruction names goes into the bin. `miss`: a
     generator that aims the grasp off the cube (`miss_offset`) and ends the plan at the close
     (a retry follows). `correct`: a generator that ends the approach off the grasp point
-    (`correction_offset`), then corrects above it before the descent. `settle_s`: see
+    (`correction_offset`), then corrects above it before the descent. `recentre`: a generator
+    that ends the descent beside the grasp point (`recentre_offset`), then re-centres low
+    over the table before the close; not with `miss`. `settle_s`: see
     `pick_place_segments`."""
+    if miss is not None and recentre is not None:
+        raise DemoError("a deliberate miss cannot also re-centre")
     cube, target = _ur5e_target(status)
     g = desc.joints[kin.arms[0].gripper]
     planner = Planner(desc, kin)
+    low = None if recentre is None else recentre_offset(recentre, cube.yaw)
     aim = cube if miss is None else dataclasses.replace(
         cube, pos=cube.pos + miss_offset(miss, cube.yaw))
     off = None if correct is None else correction_offset(
         correct, planner.tcp(0, q_start)[0][:2], aim.pos[:2])
     segs = pick_place_segments(aim, target, rng, arm=0, open_grip=g.max_position,
                                closed_grip=g.min_position, home=kin.scene.home,
-                               settle_s=settle_s, off=off)
+                               settle_s=settle_s, off=off, low=low)
     if miss is not None:
         segs = segs[:[s.name for s in segs].index("close") + 1]
     plan = planner.build(q_start, segs)
     if off is not None:
         # the approach to the off point is the perturbation; the correction is the lesson
         plan.perturbed_until = max(i for i, n in enumerate(plan.names) if n == "approach") + 1
+    if low is not None:
+        # the descent beside the grasp point is the perturbation; the re-centring the lesson
+        plan.perturbed_until = plan.names.index("recentre")
     return plan
 
 
@@ -399,7 +434,8 @@ PLANNERS = {("robot_ur5e", "pick"): plan_ur5e_pick,
 # Where a grasp closed on nothing, these re-plan from the hand's pose; their planners also
 # take `miss=` (deliberate misses: demonstrations of the recovery).
 RETRY_PLANNERS = {("robot_ur5e", "pick"): plan_ur5e_retry}
-# These planners also take `correct=` (approaches that end off the grasp point, corrected).
+# These planners also take `correct=` (approaches that end off the grasp point, corrected)
+# and `recentre=` (descents that end beside it, re-centred low).
 CORRECTING = frozenset({("robot_ur5e", "pick")})
 
 

@@ -63,6 +63,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help="pick: in this fraction of episodes end the approach 2-9 cm short of "
                         "the grasp point and up to 4 cm to a side, then correct above it "
                         "before the descent (demonstrations of arriving before descending)")
+    p.add_argument("--recentre-fraction", type=float, default=0.0, metavar="F",
+                   help="pick: in this fraction of episodes (not those with a deliberate "
+                        "miss) end the descent 1.5-3 cm beside the grasp point, 0.5-2 cm "
+                        "above it, then move over low before the close (demonstrations of "
+                        "re-centring)")
     p.add_argument("--settle", type=float, default=0.0, metavar="S",
                    help="pick: hold still at the grasp point S seconds before each close "
                         "(0..%g; default 0)" % MAX_SETTLE_S)
@@ -237,6 +242,12 @@ def run_demonstrations(args: argparse.Namespace, src: Source, desc: EmbodimentDe
     if args.correct_fraction > 0 and (desc.platform, args.pattern) not in demo.CORRECTING:
         log.error("--correct-fraction: no correcting demonstrator for %s", desc.platform)
         return 2
+    if not 0.0 <= args.recentre_fraction <= 1.0:
+        log.error("--recentre-fraction %s: expected 0..1", args.recentre_fraction)
+        return 2
+    if args.recentre_fraction > 0 and (desc.platform, args.pattern) not in demo.CORRECTING:
+        log.error("--recentre-fraction: no re-centring demonstrator for %s", desc.platform)
+        return 2
     kin = Kinematics(desc)
     home = kin.scene.home
     for i in range(args.episodes):
@@ -255,8 +266,12 @@ def run_demonstrations(args: argparse.Namespace, src: Source, desc: EmbodimentDe
         miss = miss_rng if miss_rng.random() < args.miss_fraction else None
         correct_rng = np.random.default_rng([seed, 2])
         correct = correct_rng if correct_rng.random() < args.correct_fraction else None
+        recentre_rng = np.random.default_rng([seed, 3])
+        recentre = (recentre_rng if miss is None
+                    and recentre_rng.random() < args.recentre_fraction else None)
         extra = {**({} if miss is None else {"miss": miss}),
-                 **({} if correct is None else {"correct": correct})}
+                 **({} if correct is None else {"correct": correct}),
+                 **({} if recentre is None else {"recentre": recentre})}
         try:
             plan = planner(desc, kin, status, q0, rng, settle_s=args.settle, **extra)
         except (demo.DemoError, IkError) as e:
@@ -294,6 +309,7 @@ def run_demonstrations(args: argparse.Namespace, src: Source, desc: EmbodimentDe
                           "instruction": final.instruction, "success": final.success,
                           "result": result, "first_grasp": first,
                           "missed": miss is not None, "corrected": correct is not None,
+                          "recentred": recentre is not None,
                           "duration_s": round(time.monotonic() - t0, 2)}),
               flush=True)
         log.info("episode %d (seed %d): %s, success %s", i, seed, result, final.success)

@@ -26,6 +26,11 @@ def add_arguments(p) -> None:
                    help="pick (UR5e): end the approach of this fraction of episodes 2-9 cm "
                         "short of the grasp point and up to 4 cm to a side, then correct above "
                         "it before descending (teaches arriving before descending; default 0)")
+    p.add_argument("--recentre-fraction", type=float, default=0.0, metavar="F",
+                   help="pick (UR5e): end the descent of this fraction of episodes (not those "
+                        "with a deliberate miss) 1.5-3 cm beside the grasp point and 0.5-2 cm "
+                        "above it, then move over low before the close (teaches re-centring; "
+                        "default 0)")
 
 
 def run(args) -> int:
@@ -43,7 +48,8 @@ def run(args) -> int:
                              pattern=args.pattern, seed=args.seed,
                              episode_s=args.episode_timeout, cameras=not args.no_cameras,
                              miss_fraction=args.miss_fraction, settle_s=args.settle,
-                             correct_fraction=args.correct_fraction)
+                             correct_fraction=args.correct_fraction,
+                             recentre_fraction=args.recentre_fraction)
             path, eps = record_demos(cfg)
         except (ValueError, FileNotFoundError, RuntimeError) as e:
             log.error("%s: %s", task, e)

@@ -45,6 +45,7 @@ class DemoConfig:
     miss_fraction: float = 0.0   # pick: episodes whose first grasp is aimed off, then retried
     settle_s: float = 0.0        # pick: hold still at the grasp point this long before a close
     correct_fraction: float = 0.0  # pick: episodes whose approach ends off, then corrects
+    recentre_fraction: float = 0.0  # pick: episodes whose descent ends beside, then re-centres
 
     def __post_init__(self) -> None:
         embodiment_for(self.task)
@@ -60,6 +61,10 @@ class DemoConfig:
             raise ValueError(f"correct_fraction {self.correct_fraction}: expected 0..1")
         if self.correct_fraction > 0 and self.pattern != "pick":
             raise ValueError("correct_fraction needs the pick demonstrator")
+        if not 0.0 <= self.recentre_fraction <= 1.0:
+            raise ValueError(f"recentre_fraction {self.recentre_fraction}: expected 0..1")
+        if self.recentre_fraction > 0 and self.pattern != "pick":
+            raise ValueError("recentre_fraction needs the pick demonstrator")
         from tether_sim.scripted import MAX_SETTLE_S   # the demonstrator's own bound
         if not 0.0 <= self.settle_s <= MAX_SETTLE_S:
             raise ValueError(f"settle_s {self.settle_s}: expected 0..{MAX_SETTLE_S:g} s")
@@ -134,6 +139,7 @@ def _run_pick(cfg: DemoConfig, stack: Stack, bus, sm_bin: Path, sim_ep: str, sm_
                        "--task", cfg.task, "--horizon", "32",
                        "--miss-fraction", str(cfg.miss_fraction), "--settle", str(cfg.settle_s),
                        "--correct-fraction", str(cfg.correct_fraction),
+                       "--recentre-fraction", str(cfg.recentre_fraction),
                        "--connect", sim_ep,
                        "--connect", sm_ep)
     deadline = time.monotonic() + cfg.episodes * cfg.episode_s + 30
