@@ -365,6 +365,8 @@ def plan_ur5e_pick(desc: EmbodimentDescription, kin: Kinematics, status: Episode
         plan.perturbed_until = max(i for i, n in enumerate(plan.names) if n == "approach") + 1
     if low is not None:
         # the descent beside the grasp point is the perturbation; the re-centring the lesson
+        # (an episode drawn for both keeps only the re-centring: training drops samples
+        # observed before the last perturbation chunk)
         plan.perturbed_until = plan.names.index("recentre")
     return plan
 
