@@ -83,6 +83,15 @@ def assert_demo_ok(r: dict, seed: int, episodes: int = 1) -> None:
           f"{len(r['commands'])} setpoints")
 
 
+def assert_leading_perturbation(ids: list[str]) -> None:
+    """The episode's first chunks (at least 3), and only those, carry the perturbation id."""
+    from tether_sim.demonstrator import PERTURBATION_MODEL_ID
+
+    n = ids.count(PERTURBATION_MODEL_ID)
+    assert n >= 3 and ids[:n] == [PERTURBATION_MODEL_ID] * n, ids[:n + 3]
+    assert len(ids) > n + 10 and set(ids[n:]) == {"scripted"}, set(ids[n:])
+
+
 def test_ur5e_pick_succeeds_within_limits(launch) -> None:
     from tether_sim.demonstrator import PERTURBATION_MODEL_ID
 
@@ -127,17 +136,12 @@ def test_ur5e_correction_demonstration_succeeds(launch) -> None:
     the descent (the geometry: test_demonstrator_correction.py); the pick still succeeds
     within the limits in one grasp. The approach's chunks, as the smoother re-published them
     (so as the recorder files them), are marked as the perturbation; all later ones are not."""
-    from tether_sim.demonstrator import PERTURBATION_MODEL_ID
-
     seed = 3
     r = run_demo(launch, "ur5e", "pick_cube", seed, extra=("--correct-fraction", "1"))
     assert_demo_ok(r, seed)
     line = r["lines"][0]
     assert line["corrected"] and not line["missed"] and line["first_grasp"] == "done", line
-    ids = r["chunk_ids"]
-    n = ids.count(PERTURBATION_MODEL_ID)
-    assert n >= 3 and ids[:n] == [PERTURBATION_MODEL_ID] * n, ids[:n + 3]
-    assert len(ids) > n + 10 and set(ids[n:]) == {"scripted"}, set(ids[n:])
+    assert_leading_perturbation(r["chunk_ids"])
 
 
 def test_ur5e_recentre_demonstration_succeeds(launch) -> None:
@@ -145,17 +149,12 @@ def test_ur5e_recentre_demonstration_succeeds(launch) -> None:
     over low before the close (the geometry: test_demonstrator_recentre.py); the pick still
     succeeds within the limits in one grasp, and the chunks up to the re-centring are marked
     as the perturbation, none after."""
-    from tether_sim.demonstrator import PERTURBATION_MODEL_ID
-
     seed = 4
     r = run_demo(launch, "ur5e", "pick_cube", seed, extra=("--recentre-fraction", "1"))
     assert_demo_ok(r, seed)
     line = r["lines"][0]
     assert line["recentred"] and not line["missed"] and line["first_grasp"] == "done", line
-    ids = r["chunk_ids"]
-    n = ids.count(PERTURBATION_MODEL_ID)
-    assert n >= 3 and ids[:n] == [PERTURBATION_MODEL_ID] * n, ids[:n + 3]
-    assert len(ids) > n + 10 and set(ids[n:]) == {"scripted"}, set(ids[n:])
+    assert_leading_perturbation(r["chunk_ids"])
 
 
 def test_miss_fraction_is_refused_where_no_retry_exists(launch) -> None:

@@ -61,9 +61,9 @@ class DatasetConfig:
     # (deliberate in `tether demos --miss-fraction`); the recovery from it is kept.
     drop_missed_grasps: bool = True
     # Samples observed before the last chunk of a deliberate perturbation (`tether demos
-    # --correct-fraction`: an approach aimed off the grasp point on purpose; `--recentre-fraction`:
-    # a descent beside it) are dropped too: they teach the perturbation; the correction after
-    # it is kept.
+    # --correct-fraction`: an approach aimed off the grasp point on purpose;
+    # `--recentre-fraction`: a descent beside it) are dropped too: they teach the
+    # perturbation; the correction after it is kept.
     drop_perturbations: bool = True
     successful_only: bool = False  # skip episodes whose success predicate ended false
 
