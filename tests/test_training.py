@@ -432,6 +432,72 @@ def test_samples_before_a_missed_grasp_are_dropped(recording) -> None:
         EpisodeDataset(str(recording), replace(cfg, successful_only=True))
 
 
+
+def test_retry_rise_is_dropped_only_when_asked(recording) -> None:
+    """`drop_retry_rise`: after a missed grasp (close, reopen, close again) the samples from the
+    reopening until the commanded hand is RETRY_RISE_M higher (real Pinocchio FK through the
+    codec) are dropped, the ones before and after are kept; without the flag, or without a
+    miss, nothing more is dropped."""
+    from dataclasses import replace
+
+    from tether_recorder.reader import open_episodes
+    from tether_training.dataset import (
+        RETRY_RISE_M, DatasetConfig, _Codecs, _episode_samples, retry_rise_ns,
+    )
+
+    ep = [e for e in open_episodes(recording) if e.description][-1]
+    desc = ep.description
+    codec = _Codecs()(desc)
+    names = list(ep.joint_names)
+    g = names.index(desc.arms[0].gripper_joint)
+    lo = next(j.min_position for j in desc.joints if j.name == desc.arms[0].gripper_joint)
+    n = len(ep.command_time_ns)
+    m1, m2, m3 = n // 5, 2 * n // 5, 4 * n // 5
+    cmd = ep.command_position.copy()
+    cmd[m1:m2, g], cmd[m3:, g] = lo, lo
+    # From the reopening on, the arm's commands move steadily to a pose 8+ cm higher.
+
+    def z_of(q):   # block 0's EE_POS z in the base frame
+        return codec.encode_state(q)[9]
+
+    qa = cmd[m2].copy()
+    lifts = []
+    for name in desc.arms[0].arm_joints:
+        for d in (-0.5, 0.5):
+            qb = qa.copy()
+            qb[names.index(name)] += d
+            lifts.append((z_of(qb) - z_of(qa), qb))
+    rise, qb = max(lifts, key=lambda x: x[0])
+    assert rise > 2 * RETRY_RISE_M, f"no joint lifts the hand enough ({rise:.3f} m)"
+    s = np.linspace(0.0, 1.0, m3 - m2)[:, None]
+    arm = [names.index(j) for j in desc.arms[0].arm_joints]
+    cmd[m2:m3, arm] = qa[arm] + s * (qb[arm] - qa[arm])
+    missed = replace(ep, command_position=cmd)
+
+    assert retry_rise_ns(ep, desc, codec) is None
+    t0, t1 = retry_rise_ns(missed, desc, codec)
+    t = ep.command_time_ns
+    assert t0 == t[m2]
+    k1 = int(np.searchsorted(t, t1))
+    z0 = z_of(cmd[m2])
+    assert z_of(cmd[k1]) >= z0 + RETRY_RISE_M > z_of(cmd[k1 - 1])
+    assert m2 < k1 < m3
+
+    cfg = DatasetConfig(chunk_len=32, image_size=160, stride=4)
+    plain = _episode_samples(missed, "rec", 0, cfg, codec)
+    dropped = _episode_samples(missed, "rec", 0, replace(cfg, drop_retry_rise=True), codec)
+    dt_ns = 1e9 / desc.policy_rate_hz
+    t_first = max([int(ep.cameras[c].time_ns[0]) for c in plain.cameras] +
+                  [int(ep.command_time_ns[0]), int(ep.time_ns[0])])
+    t_obs = t_first + plain.steps * dt_ns
+    inside = (t_obs >= t0) & (t_obs <= t1)
+    assert inside.any() and (~inside).any()
+    np.testing.assert_array_equal(dropped.steps, plain.steps[~inside])
+    # No miss: the flag drops nothing.
+    np.testing.assert_array_equal(
+        _episode_samples(ep, "rec", 0, replace(cfg, drop_retry_rise=True), codec).steps,
+        _episode_samples(ep, "rec", 0, cfg, codec).steps)
+
 def test_cube_pixels_land_on_the_cube_in_the_rendered_image(dataset) -> None:
     """The projection of each cube's centre (recorded intrinsics, camera pose from the codec's
     FK) falls on pixels of that cube's colour in the frame MuJoCo rendered, and on the token

@@ -84,6 +84,10 @@ def add_arguments(p) -> None:
     p.add_argument("--successful-only", action="store_true",
                    help="skip recorded episodes whose success predicate ended false (e.g. "
                         "demonstrations whose deliberate miss pinched the cube)")
+    p.add_argument("--drop-retry-rise", action="store_true",
+                   help="drop the samples of a retry's reopening and rise after a missed grasp "
+                        "(`tether demos --miss-fraction`): an open hand rising beside the cube "
+                        "(see docs/training.md, \"Data\")")
     p.add_argument("--scene-views", action="append", default=[], metavar="FILE",
                    help="rendered scene views (`tether scene-views`): every step also trains "
                         "the localisation heads on --scene-batch of them (repeatable)")
@@ -120,6 +124,7 @@ def run(args) -> int:
                           target_noise=args.target_noise,
                           action_mode=args.action_mode,
                           word_noise=args.word_noise, successful_only=args.successful_only,
+                          drop_retry_rise=args.drop_retry_rise,
                           scene_views=tuple(args.scene_views), scene_batch=args.scene_batch,
                           scene_val_every=args.scene_val_every, progress=not args.no_progress)
         tr = train(cfg)

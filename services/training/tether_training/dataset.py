@@ -65,6 +65,12 @@ class DatasetConfig:
     # `--recentre-fraction`: a descent beside it) are dropped too: they teach the
     # perturbation; the correction after it is kept.
     drop_perturbations: bool = True
+    # After a missed grasp, the retry reopens at grasp height and rises before it picks
+    # again (`plan_ur5e_retry`). Its samples show an open hand beside the cube going up, the
+    # very state where a policy should close or move over low; session 20's policies rose
+    # open-handed from a centred hand. True drops the samples observed from the reopening
+    # until the commanded hand is RETRY_RISE_M above where it reopened (`retry_rise_ns`).
+    drop_retry_rise: bool = False
     successful_only: bool = False  # skip episodes whose success predicate ended false
 
     def __post_init__(self) -> None:
@@ -169,6 +175,57 @@ def perturbation_end_ns(ep) -> int | None:
     return end
 
 
+def _missed_grasps(ep, desc) -> list[tuple[int, int, int]]:
+    """(arm, first-close command index, reopen command index) of every arm whose gripper
+    command closes (by a quarter of its range from where it started) more than once; the
+    first close lasts until `reopen`, the first index not closed again."""
+    names = list(ep.joint_names)
+    joints = {j.name: j for j in desc.joints}
+    found = []
+    for i, arm in enumerate(desc.arms):
+        g = arm.gripper_joint
+        if not g or g not in names:
+            continue
+        j = joints[g]
+        c = ep.command_position[:, names.index(g)]
+        closed = c < c[0] - 0.25 * (j.max_position - j.min_position)
+        starts = np.flatnonzero(closed[1:] & ~closed[:-1]) + 1
+        if closed[0]:
+            starts = np.r_[0, starts]
+        if len(starts) >= 2:
+            first = int(starts[0])
+            found.append((i, first, first + int(np.argmin(closed[first:]))))
+    return found
+
+
+RETRY_RISE_M = 0.04   # the retry rises 5-9 cm (`plan_ur5e_retry`); 4 cm up it is clear of the cube
+RETRY_RISE_MAX_S = 4.0
+
+
+def retry_rise_ns(ep, desc, codec) -> tuple[int, int] | None:
+    """[start, end] command times of the retry's reopening and rise after a missed grasp
+    (DatasetConfig.drop_retry_rise): from the command index where the missed arm's gripper is
+    no longer closed until its commanded hand (the codec's forward kinematics) is
+    RETRY_RISE_M above where it was then (at most RETRY_RISE_MAX_S later). None without a
+    missed grasp."""
+    from tether_expert.model.packing import ARM_DIMS
+
+    misses = _missed_grasps(ep, desc)
+    if not misses:
+        return None
+    arm, _, reopen = min(misses, key=lambda m: m[1])
+    z_slot = codec.arm_indices[arm] * ARM_DIMS + 9   # EE_POS z (tether_expert.anchor)
+    t = ep.command_time_ns
+    window = np.flatnonzero((t >= t[reopen]) & (t <= t[reopen] + RETRY_RISE_MAX_S * 1e9))
+    z0 = codec.encode_state(ep.command_position[reopen])[z_slot]
+    end = window[-1]
+    for k in window:
+        if codec.encode_state(ep.command_position[k])[z_slot] >= z0 + RETRY_RISE_M:
+            end = k
+            break
+    return int(t[reopen]), int(t[end])
+
+
 def missed_grasp_end_ns(ep, desc) -> int | None:
     """Where some gripper command closes (by a quarter of its range from where it started)
     more than once: when its first close reached closed (within a tenth of the range of its
@@ -176,22 +233,11 @@ def missed_grasp_end_ns(ep, desc) -> int | None:
     names = list(ep.joint_names)
     joints = {j.name: j for j in desc.joints}
     ends = []
-    for arm in desc.arms:
-        g = arm.gripper_joint
-        if not g or g not in names:
-            continue
-        j = joints[g]
-        span = j.max_position - j.min_position
-        c = ep.command_position[:, names.index(g)]
-        closed = c < c[0] - 0.25 * span
-        starts = np.flatnonzero(closed[1:] & ~closed[:-1]) + 1
-        if closed[0]:
-            starts = np.r_[0, starts]
-        if len(starts) < 2:
-            continue
-        first = starts[0]
-        reopen = first + int(np.argmin(closed[first:]))   # first index not closed again
-        shut = np.flatnonzero(c[first:reopen] <= j.min_position + 0.1 * span)
+    for arm, first, reopen in _missed_grasps(ep, desc):
+        j = joints[desc.arms[arm].gripper_joint]
+        c = ep.command_position[:, names.index(j.name)]
+        shut = np.flatnonzero(c[first:reopen] <= j.min_position
+                              + 0.1 * (j.max_position - j.min_position))
         ends.append(int(ep.command_time_ns[first + shut[0] if len(shut) else reopen]))
     return min(ends) if ends else None
 
@@ -349,6 +395,15 @@ def _episode_samples(ep, path: str, index: int, cfg: DatasetConfig, codec) -> _E
             continue
         keep = t_first + steps * dt_ns >= t_drop
         log.debug("%s episode %d: %s; %d samples before it dropped", path, ep.index, why,
+                  int((~keep).sum()))
+        steps = steps[keep]
+        if not len(steps):
+            return None
+    rise = retry_rise_ns(ep, desc, codec) if cfg.drop_retry_rise else None
+    if rise is not None:
+        t = t_first + steps * dt_ns
+        keep = (t < rise[0]) | (t > rise[1])
+        log.debug("%s episode %d: the retry's rise; %d samples in it dropped", path, ep.index,
                   int((~keep).sum()))
         steps = steps[keep]
         if not len(steps):

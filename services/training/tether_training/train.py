@@ -69,6 +69,7 @@ class TrainConfig:
     paraphrase_keep: float = 0.25  # probability of keeping the recorded instruction
     word_noise: float = 0.0        # probability of one made-up-word edit (paraphrase.WordNoise)
     successful_only: bool = False  # train only on episodes that ended successful
+    drop_retry_rise: bool = False  # DatasetConfig.drop_retry_rise: no retry reopen-and-rise
     stride: int = 3                # observation every `stride` policy steps
     checkpoint_every: int = 0      # 0: only at the end
     max_minutes: float = 0.0       # > 0: stop (and save) after this much wall time
@@ -412,7 +413,8 @@ class Trainer:
         self.ds = EpisodeDataset(list(cfg.episodes), DatasetConfig(
             chunk_len=pc.chunk_len, image_size=pc.vlm.image_size, stride=cfg.stride,
             context_chunks=pc.vlm.context_chunks, context_steps=pc.vlm.context_steps,
-            successful_only=cfg.successful_only, action_mode=cfg.action_mode))
+            successful_only=cfg.successful_only, drop_retry_rise=cfg.drop_retry_rise,
+            action_mode=cfg.action_mode))
         platforms = self.ds.platforms
         stats = compute_stats(self.ds, platforms)
         for name, s in self.policy.stats.items():
