@@ -198,7 +198,8 @@ def _missed_grasps(ep, desc) -> list[tuple[int, int, int]]:
     return found
 
 
-RETRY_RISE_M = 0.04   # the retry rises 5-9 cm (`plan_ur5e_retry`); 4 cm up it is clear of the cube
+# m: the retry rises 5-9 cm (`plan_ur5e_retry`); 4 cm up, the hand is clear of the cube
+RETRY_RISE_M = 0.04
 RETRY_RISE_MAX_S = 4.0
 
 
@@ -214,7 +215,8 @@ def retry_rise_ns(ep, desc, codec) -> tuple[int, int] | None:
     if not misses:
         return None
     arm, _, reopen = min(misses, key=lambda m: m[1])
-    z_slot = codec.arm_indices[arm] * ARM_DIMS + 9   # EE_POS z (tether_expert.anchor)
+    # EE_POS z (tether_expert.anchor) of the arm's block; blocks are numbered by arm_index
+    z_slot = desc.arms[arm].arm_index * ARM_DIMS + 9
     t = ep.command_time_ns
     window = np.flatnonzero((t >= t[reopen]) & (t <= t[reopen] + RETRY_RISE_MAX_S * 1e9))
     z0 = codec.encode_state(ep.command_position[reopen])[z_slot]
