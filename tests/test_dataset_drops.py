@@ -99,7 +99,6 @@ def test_samples_before_a_missed_grasp_are_dropped(
         EpisodeDataset(str(recording), replace(cfg, successful_only=True))
 
 
-
 def test_retry_rise_is_dropped_only_when_asked(
         recording,  # noqa: F811
 ) -> None:
@@ -124,11 +123,11 @@ def test_retry_rise_is_dropped_only_when_asked(
     m1, m2, m3 = n // 5, 2 * n // 5, 4 * n // 5
     cmd = ep.command_position.copy()
     cmd[m1:m2, g], cmd[m3:, g] = lo, lo
-    # From the reopening on, the arm's commands move steadily to a pose 8+ cm higher.
 
     def z_of(q):   # block 0's EE_POS z in the base frame
         return codec.encode_state(q)[9]
 
+    # From the reopening on, the arm's commands move steadily to a pose 8+ cm higher.
     qa = cmd[m2].copy()
     lifts = []
     for name in desc.arms[0].arm_joints:
