@@ -108,6 +108,7 @@ def test_retry_rise_is_dropped_only_when_asked(
     miss, nothing more is dropped."""
     from dataclasses import replace
 
+    from tether_expert.codec.layout import EE_POS, block
     from tether_recorder.reader import open_episodes
     from tether_training.dataset import (
         RETRY_RISE_M, DatasetConfig, _Codecs, _episode_samples, retry_rise_ns,
@@ -124,8 +125,8 @@ def test_retry_rise_is_dropped_only_when_asked(
     cmd = ep.command_position.copy()
     cmd[m1:m2, g], cmd[m3:, g] = lo, lo
 
-    def z_of(q):   # block 0's EE_POS z in the base frame
-        return codec.encode_state(q)[9]
+    def z_of(q):   # the hand's base-frame z
+        return codec.encode_state(q)[block(desc.arms[0].arm_index, EE_POS.start + 2)]
 
     # From the reopening on, the arm's commands move steadily to a pose 8+ cm higher.
     qa = cmd[m2].copy()

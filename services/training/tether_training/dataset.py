@@ -209,14 +209,13 @@ def retry_rise_ns(ep, desc, codec) -> tuple[int, int] | None:
     no longer closed until its commanded hand (the codec's forward kinematics) is
     RETRY_RISE_M above where it was then (at most RETRY_RISE_MAX_S later). None without a
     missed grasp."""
-    from tether_expert.model.packing import ARM_DIMS
+    from tether_expert.codec.layout import EE_POS, block
 
     misses = _missed_grasps(ep, desc)
     if not misses:
         return None
     arm, _, reopen = min(misses, key=lambda m: m[1])
-    # EE_POS z (tether_expert.anchor) of the arm's block; blocks are numbered by arm_index
-    z_slot = desc.arms[arm].arm_index * ARM_DIMS + 9
+    z_slot = block(desc.arms[arm].arm_index, EE_POS.start + 2)   # the hand's base-frame z
     t = ep.command_time_ns
     window = np.flatnonzero((t >= t[reopen]) & (t <= t[reopen] + RETRY_RISE_MAX_S * 1e9))
     z0 = codec.encode_state(ep.command_position[reopen])[z_slot]
