@@ -195,7 +195,7 @@ def test_training_subtracts_the_shift_and_serves_anchored(recording, tmp_path,  
     from tether_expert.anchor import anchor_offset
     from tether_expert.checkpoint import load_checkpoint
     from tether_schemas.tensors import from_tensor
-    from tether_training.forward import any_gripper_open, collate
+    from tether_training.forward import collate, reaches_target
     from tether_training.train import TrainError, Trainer, initial_policy
 
     with pytest.raises(TrainError, match="anchor_target"):
@@ -207,11 +207,15 @@ def test_training_subtracts_the_shift_and_serves_anchored(recording, tmp_path,  
         _small_cfg(recording, tmp_path / "z", anchor_carry=True)         # joint mode
     with pytest.raises(TrainError, match="anchor_height"):
         _small_cfg(recording, tmp_path / "w", action_mode="ee", anchor_height=True)
+    with pytest.raises(TrainError, match="anchor_handover"):
+        _small_cfg(recording, tmp_path / "v", action_mode="ee", anchor_carry=True,
+                   anchor_handover=True)
     kw = dict(steps=2, text_first=True, target_token=True, target_input=True, action_mode="ee")
+    # (one arm with a target: anchor_handover anchors as without it; tests/test_anchor_handover)
     tr = Trainer(_small_cfg(recording, tmp_path / "a", anchor_target=True, anchor_carry=True,
-                            anchor_height=True, **kw))
+                            anchor_height=True, anchor_handover=True, **kw))
     assert tr.expert.cfg.anchor_target and tr.expert.cfg.anchor_carry and \
-        tr.expert.cfg.anchor_height
+        tr.expert.cfg.anchor_height and tr.expert.cfg.anchor_handover
     stats = tr.policy.stats["robot_ur5e"]
     # The sinusoid's gripper need not reach either end of its range: every other sample is
     # given a fully open one (the quantile's top), the rest a closed one (its bottom).
@@ -228,12 +232,12 @@ def test_training_subtracts_the_shift_and_serves_anchored(recording, tmp_path,  
         assert np.allclose(diff, diff[0], atol=1e-6), "one shift for the whole chunk"
         sn = stats.normalize(np.where(s.state_mask, s.state, 0.0))
         want = anchor_offset(s.state, sn, s.target, s.reference_poses, s.calibrated, s.blocks,
-                             *stats.action_range(), carry=True, height=True)
+                             *stats.action_range(), carry=True, height=True, handover=True)
         np.testing.assert_allclose(diff[0, 0], np.concatenate([want[:29], np.zeros(11)]),
                                    atol=1e-5)
         assert np.abs(want).max() > 0, "every sample is anchored: open at the target, " \
             "closed at the base origin"
-        opened += any_gripper_open(s, tr.policy.stats)
+        opened += reaches_target(s, tr.policy.stats)
     print(f"\n{opened} of {len(samples)} samples with the gripper open")
     assert len(samples) > opened >= len(samples) // 2, opened
     monkeypatch.undo()
@@ -248,7 +252,7 @@ def test_training_subtracts_the_shift_and_serves_anchored(recording, tmp_path,  
     shutil.copytree(ck, bare, ignore=shutil.ignore_patterns("logs*", "step-*"))
     cfg = json.loads((bare / "config.json").read_text())
     cfg["expert"]["anchor_target"] = cfg["expert"]["anchor_carry"] = False
-    cfg["expert"]["anchor_height"] = False
+    cfg["expert"]["anchor_height"] = cfg["expert"]["anchor_handover"] = False
     (bare / "config.json").write_text(json.dumps(cfg))
     assert not load_checkpoint(bare, expert=True).cfg.expert.anchor_target
     pol = initial_policy(str(bare), 0, action_mode="ee", target_token=True, text_first=True,
@@ -258,3 +262,6 @@ def test_training_subtracts_the_shift_and_serves_anchored(recording, tmp_path,  
     assert pol.expert.cfg.anchor_carry and not pol.expert.cfg.anchor_target
     pol = initial_policy(str(bare), 0, action_mode="ee", anchor_carry=True, anchor_height=True)
     assert pol.expert.cfg.anchor_height and not pol.expert.cfg.anchor_target
+    pol = initial_policy(str(bare), 0, action_mode="ee", target_token=True, text_first=True,
+                         target_input=True, anchor_target=True, anchor_handover=True)
+    assert pol.expert.cfg.anchor_handover and not pol.expert.cfg.anchor_carry

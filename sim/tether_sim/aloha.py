@@ -39,7 +39,10 @@ GRIPPER_GAINS = (800.0, 10.0)   # N/m, N*s/m
 # an out-of-range one (dmin > 1: the finger pads and the cube).
 CONTACT_SOLIMP = (0.9, 0.95, 0.001, 0.5, 2.0)
 HOME_ARM = (0.0, -0.96, 1.16, 0.0, -0.3, 0.0)
-HOME_GRIPPER = 0.044          # m, open (range 0.021 closed .. 0.057 wide open)
+# m, wide open (range 0.021 closed .. 0.057), as UR5e's home is. At 0.044 home read 2 mm from
+# a hand holding the cube (0.042), so no gate on the opening told waiting from carrying
+# (tether_expert.anchor; session 22).
+HOME_GRIPPER = 0.057
 ARM_LIMITS = (3.0, 10.0, 100.0)        # rad/s, rad/s^2, rad/s^3
 GRIPPER_LIMITS = (0.1, 1.0, 10.0)      # m/s, m/s^2, m/s^3 (0.036 m stroke in ~0.4 s)
 WRIST_FOVY = 60.0              # deg, vertical

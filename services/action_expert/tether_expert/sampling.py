@@ -108,12 +108,14 @@ def align_prefix(prefix: np.ndarray, prefix_start_step: int, chunk_step: int, h:
 
 def build_context(inp: PolicyInputs, stats: NormStats, token_dim: int,
                   dtype: torch.dtype = torch.float32, relative: bool = False,
-                  anchor: bool = False, carry: bool = False, height: bool = False
+                  anchor: bool = False, carry: bool = False, height: bool = False,
+                  handover: bool = False
                   ) -> tuple[ExpertContext, list[int], np.ndarray | None]:
     """The expert's context, its arm blocks, and the normalised offset [80] that the modelled
     chunk is measured from (None when it would be 0): with `relative`, the state at the
     relative joint slots; with `anchor` / `carry`, the anchored translation shift of open /
-    closed arms, with `height` their height too (`tether_expert.anchor`)."""
+    closed arms, with `height` their height too, with `handover` which arms reach
+    (`tether_expert.anchor`)."""
     mask = np.asarray(inp.mask, bool).reshape(-1)
     smask = mask if inp.state_mask is None else np.asarray(inp.state_mask, bool).reshape(-1)
     state = np.asarray(inp.state, np.float64).reshape(-1)
@@ -139,7 +141,8 @@ def build_context(inp: PolicyInputs, stats: NormStats, token_dim: int,
     offset = np.where(relative_dims(mask, smask), state_n, 0.0) if relative else None
     if anchor or carry:
         shift = anchor_offset(state, state_n, target, refs, bool(inp.calibrated), blocks,
-                              *stats.action_range(), reach=anchor, carry=carry, height=height)
+                              *stats.action_range(), reach=anchor, carry=carry, height=height,
+                              handover=handover)
         offset = np.where(mask, shift, 0.0) + (0.0 if offset is None else offset)
 
     def t(x, dt=dtype):
@@ -183,7 +186,8 @@ def sample(model: ActionExpert, inp: PolicyInputs, stats: NormStats, *, num_step
     ctx, blocks, offset = build_context(inp, stats, cfg.token_dim, dtype,
                                         relative=cfg.relative_joints,
                                         anchor=cfg.anchor_target, carry=cfg.anchor_carry,
-                                        height=cfg.anchor_height)
+                                        height=cfg.anchor_height,
+                                        handover=cfg.anchor_handover)
     mask80 = np.asarray(inp.mask, bool)
     if noise is None:
         g = torch.Generator().manual_seed(seed) if seed is not None else None

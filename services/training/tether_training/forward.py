@@ -210,22 +210,25 @@ def collate(samples, stats: dict[str, NormStats], token_dim: int, prompts: list[
         platform=s0.prompt.embodiment)
 
 
-def any_gripper_open(s, stats: dict[str, NormStats]) -> bool:
-    """Whether some arm of sample `s` has its gripper open (`tether_expert.anchor`)."""
-    from tether_expert.anchor import gripper_open
+def reaches_target(s, stats: dict[str, NormStats], *, handover: bool = False) -> bool:
+    """Whether some arm of sample `s` is anchored at its (recorded) target under
+    anchor_target: an open gripper, or with `handover` the open arm nearest it while no
+    gripper is closed (`tether_expert.anchor.anchor_roles`)."""
+    from tether_expert.anchor import REACH, anchor_roles
 
     n = stats[s.prompt.embodiment]
     state_n = n.normalize(np.where(s.state_mask, s.state, 0.0))
-    return any(gripper_open(state_n, b) for b in s.blocks)
+    return REACH in anchor_roles(s.state, state_n, s.target, s.blocks, handover=handover)
 
 
 def anchor_actions(batch: Batch, samples, stats: dict[str, NormStats], *, reach: bool = True,
-                   carry: bool = False, height: bool = False) -> torch.Tensor:
+                   carry: bool = False, height: bool = False, handover: bool = False
+                   ) -> torch.Tensor:
     """The batch's modelled actions under ExpertConfig.anchor_target (`reach`),
-    anchor_carry (`carry`) and anchor_height (`height`): each sample's chunk minus its anchor
-    shift (`tether_expert.anchor`), computed from the clean state and the target the expert
-    reads (`batch.target_in`, noise and dropout included), exactly as sampling adds it back
-    from the served state and target."""
+    anchor_carry (`carry`), anchor_height (`height`) and anchor_handover (`handover`): each
+    sample's chunk minus its anchor shift (`tether_expert.anchor`), computed from the clean
+    state and the target the expert reads (`batch.target_in`, noise and dropout included),
+    exactly as sampling adds it back from the served state and target."""
     from tether_expert.anchor import anchor_offset
 
     if reach and batch.target_in is None:
@@ -238,7 +241,7 @@ def anchor_actions(batch: Batch, samples, stats: dict[str, NormStats], *, reach:
             batch.target_in is not None and bool(batch.target_in_present[i])) else None
         shift = anchor_offset(s.state, state_n, target, s.reference_poses, s.calibrated,
                               s.blocks, *n.action_range(), reach=reach, carry=carry,
-                              height=height)
+                              height=height, handover=handover)
         shifts.append(np.where(s.action_mask, shift, 0.0))
     packed = pack(torch.as_tensor(np.stack(shifts), dtype=batch.actions.dtype),
                   list(samples[0].blocks), batch.actions.shape[-1])
