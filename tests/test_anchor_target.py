@@ -207,15 +207,18 @@ def test_training_subtracts_the_shift_and_serves_anchored(recording, tmp_path,  
         _small_cfg(recording, tmp_path / "z", anchor_carry=True)         # joint mode
     with pytest.raises(TrainError, match="anchor_height"):
         _small_cfg(recording, tmp_path / "w", action_mode="ee", anchor_height=True)
-    with pytest.raises(TrainError, match="anchor_handover"):
+    with pytest.raises(TrainError, match="anchor_receiver"):
         _small_cfg(recording, tmp_path / "v", action_mode="ee", anchor_carry=True,
-                   anchor_handover=True)
+                   anchor_receiver="left")
     kw = dict(steps=2, text_first=True, target_token=True, target_input=True, action_mode="ee")
-    # (one arm with a target: anchor_handover anchors as without it; tests/test_anchor_handover)
+    with pytest.raises(TrainError, match="anchor_receiver 'up'"):
+        _small_cfg(recording, tmp_path / "u", anchor_target=True, anchor_receiver="up", **kw)
+    # (a single arm is no dual-arm side: anchor_receiver leaves it as it is; the dual-arm
+    # case is in tests/test_anchor_receiver.py)
     tr = Trainer(_small_cfg(recording, tmp_path / "a", anchor_target=True, anchor_carry=True,
-                            anchor_height=True, anchor_handover=True, **kw))
+                            anchor_height=True, anchor_receiver="left", **kw))
     assert tr.expert.cfg.anchor_target and tr.expert.cfg.anchor_carry and \
-        tr.expert.cfg.anchor_height and tr.expert.cfg.anchor_handover
+        tr.expert.cfg.anchor_height and tr.expert.cfg.anchor_receiver == "left"
     stats = tr.policy.stats["robot_ur5e"]
     # The sinusoid's gripper need not reach either end of its range: every other sample is
     # given a fully open one (the quantile's top), the rest a closed one (its bottom).
@@ -232,7 +235,7 @@ def test_training_subtracts_the_shift_and_serves_anchored(recording, tmp_path,  
         assert np.allclose(diff, diff[0], atol=1e-6), "one shift for the whole chunk"
         sn = stats.normalize(np.where(s.state_mask, s.state, 0.0))
         want = anchor_offset(s.state, sn, s.target, s.reference_poses, s.calibrated, s.blocks,
-                             *stats.action_range(), carry=True, height=True, handover=True)
+                             *stats.action_range(), carry=True, height=True)
         np.testing.assert_allclose(diff[0, 0], np.concatenate([want[:29], np.zeros(11)]),
                                    atol=1e-5)
         assert np.abs(want).max() > 0, "every sample is anchored: open at the target, " \
@@ -252,7 +255,8 @@ def test_training_subtracts_the_shift_and_serves_anchored(recording, tmp_path,  
     shutil.copytree(ck, bare, ignore=shutil.ignore_patterns("logs*", "step-*"))
     cfg = json.loads((bare / "config.json").read_text())
     cfg["expert"]["anchor_target"] = cfg["expert"]["anchor_carry"] = False
-    cfg["expert"]["anchor_height"] = cfg["expert"]["anchor_handover"] = False
+    cfg["expert"]["anchor_height"] = False
+    cfg["expert"]["anchor_receiver"] = ""
     (bare / "config.json").write_text(json.dumps(cfg))
     assert not load_checkpoint(bare, expert=True).cfg.expert.anchor_target
     pol = initial_policy(str(bare), 0, action_mode="ee", target_token=True, text_first=True,
@@ -263,5 +267,5 @@ def test_training_subtracts_the_shift_and_serves_anchored(recording, tmp_path,  
     pol = initial_policy(str(bare), 0, action_mode="ee", anchor_carry=True, anchor_height=True)
     assert pol.expert.cfg.anchor_height and not pol.expert.cfg.anchor_target
     pol = initial_policy(str(bare), 0, action_mode="ee", target_token=True, text_first=True,
-                         target_input=True, anchor_target=True, anchor_handover=True)
-    assert pol.expert.cfg.anchor_handover and not pol.expert.cfg.anchor_carry
+                         target_input=True, anchor_target=True, anchor_receiver="left")
+    assert pol.expert.cfg.anchor_receiver == "left" and not pol.expert.cfg.anchor_carry

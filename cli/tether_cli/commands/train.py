@@ -66,12 +66,11 @@ def add_arguments(p) -> None:
                         "as the hand's z in the base frame, not its change, so a descent to "
                         "the table ends at the same modelled value in every scene (works with "
                         "--init; see docs/training.md)")
-    p.add_argument("--anchor-handover", action="store_true",
-                   help="with --anchor-target on more than one arm: only the open arm nearest "
-                        "the target, while no gripper is closed, is anchored at it; the others "
-                        "are in the carry frame (--anchor-carry), e.g. ALOHA's left arm "
-                        "waiting for and reaching the hand-off point (works with --init; see "
-                        "docs/training.md)")
+    p.add_argument("--anchor-receiver", choices=("left", "right"), default="",
+                   help="with --anchor-target on a dual-arm robot: the arm of this side "
+                        "receives a hand-off and is never anchored at the target, only in the "
+                        "carry frame (--anchor-carry): ALOHA's transfer_cube is 'left' (works "
+                        "with --init; see docs/training.md)")
     p.add_argument("--target-noise", type=float, default=0.015, metavar="M",
                    help="std (metres) of the noise on the recorded location the expert reads "
                         "in training with --target-input, about the token's own error "
@@ -127,7 +126,7 @@ def run(args) -> int:
                           target_input=args.target_input,
                           anchor_target=args.anchor_target,
                           anchor_carry=args.anchor_carry, anchor_height=args.anchor_height,
-                          anchor_handover=args.anchor_handover,
+                          anchor_receiver=args.anchor_receiver,
                           target_noise=args.target_noise,
                           action_mode=args.action_mode,
                           word_noise=args.word_noise, successful_only=args.successful_only,

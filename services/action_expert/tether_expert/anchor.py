@@ -27,15 +27,17 @@ height change. A descent ends at the grasp height and a lift at the carry height
 in every scene, where a displacement depends on the height the hand started the chunk at
 (session 19: hands that hovered 1-3 cm above the cube for 30 s).
 
-`ExpertConfig.anchor_handover` is for more than one arm, where only one of the open arms is
-going for the target. Without it every open arm is anchored at the target, so on ALOHA the
-left arm, waiting at home while the right one picks the cube, has a "stay" whose modelled
-value is its whole offset to the cube: a different value in every scene. With it, only the
-open arm nearest the target (horizontally) is anchored there, and only while no arm holds
-(a closed gripper); every other arm is in the carry frame (with anchor_carry; else 0).
-The left arm's wait and its reach to the fixed hand-off point then end at one value in
-every scene, as does the right arm's return home once the left one is nearer the cube.
-With one arm and a target, it is the same as without.
+`ExpertConfig.anchor_receiver` ("left" or "right") is for a dual-arm hand-off. Without it every
+open arm is anchored at the target. In ALOHA's transfer the left arm waits at home while the
+right one picks the cube, so its "stay" would be modelled as its whole offset to the cube, a
+different value in every scene; and it then grasps the cube where the right arm set it down,
+a fixed point, while the target stays where the cube started (the auxiliary target is the
+object's initial pose). Which open hand is nearer the target does not tell the two apart:
+on the demonstrator's plans (session 23), the left hand at the hand-off point is nearer the
+cube's starting point than the right hand at home in some scenes and not in others. So the
+receiving side is named: that arm is always in the carry frame (with anchor_carry; else unshifted), and its
+wait, its reach to the hand-off point and its carry end at one value in every scene. The other
+arms, and single arms, are anchored as without it.
 """
 
 from __future__ import annotations
@@ -58,38 +60,38 @@ def gripper_open(state_norm: np.ndarray, block: int) -> bool:
 
 
 REACH, CARRY = "reach", "carry"
+# EndEffectorType (schemas/proto/tether/v1/robot.proto) of each dual-arm side
+RECEIVER_EE_TYPES = {"left": 2, "right": 3}
 
 
-def anchor_roles(state: np.ndarray, state_norm: np.ndarray, target: np.ndarray | None, blocks,
-                 *, reach: bool = True, carry: bool = False, handover: bool = False
+def anchor_roles(state_norm: np.ndarray, target: np.ndarray | None, blocks, ee_types=(), *,
+                 reach: bool = True, carry: bool = False, receiver: str = ""
                  ) -> list[str | None]:
     """Per arm block in `blocks`: REACH (anchored at the target), CARRY (at the base frame's
-    origin) or None (not anchored). See `anchor_offset` for the arguments; `handover`
-    (ExpertConfig.anchor_handover): only the open arm nearest the target reaches, and only
-    while no gripper is closed; the other arms are in the carry frame."""
-    state = np.asarray(state, np.float64).reshape(-1)
-    opened = [gripper_open(state_norm, b) for b in blocks]
-    aim = None if target is None or not reach else np.asarray(target, np.float64).reshape(-1)[:2]
-    reacher = None
-    if aim is not None and handover and all(opened):
-        x = [b * ARM_DIMS + EE_POS.start for b in blocks]      # each hand's base-frame x slot
-        dist = [np.hypot(state[i] - aim[0], state[i + 1] - aim[1]) for i in x]
-        reacher = blocks[int(np.argmin(dist))]
+    origin) or None (not anchored). `ee_types`: EndEffectorType per block (needed with a
+    `receiver`); see `anchor_offset` for the rest. `receiver`
+    (ExpertConfig.anchor_receiver): the arm of that dual-arm side never reaches; it is in the
+    carry frame under `carry`, open or closed."""
+    if receiver and len(ee_types) != len(blocks):
+        raise ValueError(f"anchor receiver {receiver!r} needs one end-effector type per arm "
+                         f"block, got {len(ee_types)} for {len(blocks)}")
+    recv = RECEIVER_EE_TYPES[receiver] if receiver else None
     roles: list[str | None] = []
-    for b, is_open in zip(blocks, opened):
-        if is_open and aim is not None and (not handover or b == reacher):
-            roles.append(REACH)
-        elif carry and (handover or not is_open):
-            roles.append(CARRY)
+    for i, b in enumerate(blocks):
+        is_open = gripper_open(state_norm, b)
+        if recv is not None and int(ee_types[i]) == recv:
+            roles.append(CARRY if carry else None)
+        elif is_open:
+            roles.append(REACH if reach and target is not None else None)
         else:
-            roles.append(None)
+            roles.append(CARRY if carry else None)
     return roles
 
 
 def anchor_offset(state: np.ndarray, state_norm: np.ndarray, target: np.ndarray | None,
                   reference_poses: np.ndarray, calibrated: bool, blocks, action_q01: np.ndarray,
                   action_q99: np.ndarray, *, reach: bool = True, carry: bool = False,
-                  height: bool = False, handover: bool = False) -> np.ndarray:
+                  height: bool = False, ee_types=(), receiver: str = "") -> np.ndarray:
     """The normalised shift [80] that anchored modelling subtracts from a chunk's rows.
 
     state: canonical [80] (absolute ee position in the base frame at slots 7-9 of each block);
@@ -102,15 +104,16 @@ def anchor_offset(state: np.ndarray, state_norm: np.ndarray, target: np.ndarray 
     a target). `carry` (ExpertConfig.anchor_carry): a closed arm is anchored at the base
     frame's origin, so a carry to a fixed place ends at the same value in every scene. Arms
     that neither applies to get 0. `height` (ExpertConfig.anchor_height): anchored arms are
-    also anchored at z = 0 of the base frame. `handover` (ExpertConfig.anchor_handover):
-    which arms reach and which carry, for more than one arm (`anchor_roles`)."""
+    also anchored at z = 0 of the base frame. `receiver` (ExpertConfig.anchor_receiver) with
+    `ee_types` (per block): the dual-arm side that is always in the carry frame
+    (`anchor_roles`)."""
     state = np.asarray(state, np.float64).reshape(-1)
     out = np.zeros(len(state), np.float64)
     refs = np.asarray(reference_poses, np.float64)
     half = np.maximum(np.asarray(action_q99, np.float64) - np.asarray(action_q01, np.float64),
                       1e-6) / 2.0
-    roles = anchor_roles(state, state_norm, target, blocks, reach=reach, carry=carry,
-                         handover=handover)
+    roles = anchor_roles(state_norm, target, blocks, ee_types, reach=reach, carry=carry,
+                         receiver=receiver)
     for i, (b, role) in enumerate(zip(blocks, roles)):
         if role is None:
             continue

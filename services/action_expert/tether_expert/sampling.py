@@ -109,12 +109,12 @@ def align_prefix(prefix: np.ndarray, prefix_start_step: int, chunk_step: int, h:
 def build_context(inp: PolicyInputs, stats: NormStats, token_dim: int,
                   dtype: torch.dtype = torch.float32, relative: bool = False,
                   anchor: bool = False, carry: bool = False, height: bool = False,
-                  handover: bool = False
+                  receiver: str = ""
                   ) -> tuple[ExpertContext, list[int], np.ndarray | None]:
     """The expert's context, its arm blocks, and the normalised offset [80] that the modelled
     chunk is measured from (None when it would be 0): with `relative`, the state at the
     relative joint slots; with `anchor` / `carry`, the anchored translation shift of open /
-    closed arms, with `height` their height too, with `handover` which arms reach
+    closed arms, with `height` their height too, with `receiver` the dual-arm side that never reaches
     (`tether_expert.anchor`)."""
     mask = np.asarray(inp.mask, bool).reshape(-1)
     smask = mask if inp.state_mask is None else np.asarray(inp.state_mask, bool).reshape(-1)
@@ -142,7 +142,7 @@ def build_context(inp: PolicyInputs, stats: NormStats, token_dim: int,
     if anchor or carry:
         shift = anchor_offset(state, state_n, target, refs, bool(inp.calibrated), blocks,
                               *stats.action_range(), reach=anchor, carry=carry, height=height,
-                              handover=handover)
+                              ee_types=inp.ee_types, receiver=receiver)
         offset = np.where(mask, shift, 0.0) + (0.0 if offset is None else offset)
 
     def t(x, dt=dtype):
@@ -187,7 +187,7 @@ def sample(model: ActionExpert, inp: PolicyInputs, stats: NormStats, *, num_step
                                         relative=cfg.relative_joints,
                                         anchor=cfg.anchor_target, carry=cfg.anchor_carry,
                                         height=cfg.anchor_height,
-                                        handover=cfg.anchor_handover)
+                                        receiver=cfg.anchor_receiver)
     mask80 = np.asarray(inp.mask, bool)
     if noise is None:
         g = torch.Generator().manual_seed(seed) if seed is not None else None

@@ -210,22 +210,22 @@ def collate(samples, stats: dict[str, NormStats], token_dim: int, prompts: list[
         platform=s0.prompt.embodiment)
 
 
-def reaches_target(s, stats: dict[str, NormStats], *, handover: bool = False) -> bool:
+def reaches_target(s, stats: dict[str, NormStats], *, receiver: str = "") -> bool:
     """Whether some arm of sample `s` is anchored at its (recorded) target under
-    anchor_target: an open gripper, or with `handover` the open arm nearest it while no
-    gripper is closed (`tether_expert.anchor.anchor_roles`)."""
+    anchor_target: an open gripper, other than the `receiver` side's
+    (`tether_expert.anchor.anchor_roles`)."""
     from tether_expert.anchor import REACH, anchor_roles
 
     n = stats[s.prompt.embodiment]
     state_n = n.normalize(np.where(s.state_mask, s.state, 0.0))
-    return REACH in anchor_roles(s.state, state_n, s.target, s.blocks, handover=handover)
+    return REACH in anchor_roles(state_n, s.target, s.blocks, s.ee_types, receiver=receiver)
 
 
 def anchor_actions(batch: Batch, samples, stats: dict[str, NormStats], *, reach: bool = True,
-                   carry: bool = False, height: bool = False, handover: bool = False
+                   carry: bool = False, height: bool = False, receiver: str = ""
                    ) -> torch.Tensor:
     """The batch's modelled actions under ExpertConfig.anchor_target (`reach`),
-    anchor_carry (`carry`), anchor_height (`height`) and anchor_handover (`handover`): each
+    anchor_carry (`carry`), anchor_height (`height`) and anchor_receiver (`receiver`): each
     sample's chunk minus its anchor shift (`tether_expert.anchor`), computed from the clean
     state and the target the expert reads (`batch.target_in`, noise and dropout included),
     exactly as sampling adds it back from the served state and target."""
@@ -241,7 +241,7 @@ def anchor_actions(batch: Batch, samples, stats: dict[str, NormStats], *, reach:
             batch.target_in is not None and bool(batch.target_in_present[i])) else None
         shift = anchor_offset(s.state, state_n, target, s.reference_poses, s.calibrated,
                               s.blocks, *n.action_range(), reach=reach, carry=carry,
-                              height=height, handover=handover)
+                              height=height, ee_types=s.ee_types, receiver=receiver)
         shifts.append(np.where(s.action_mask, shift, 0.0))
     packed = pack(torch.as_tensor(np.stack(shifts), dtype=batch.actions.dtype),
                   list(samples[0].blocks), batch.actions.shape[-1])

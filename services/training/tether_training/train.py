@@ -92,7 +92,7 @@ class TrainConfig:
     anchor_target: bool = False    # ExpertConfig.anchor_target (tether_expert.anchor)
     anchor_carry: bool = False     # ExpertConfig.anchor_carry
     anchor_height: bool = False    # ExpertConfig.anchor_height
-    anchor_handover: bool = False  # ExpertConfig.anchor_handover
+    anchor_receiver: str = ""      # ExpertConfig.anchor_receiver
     target_noise: float = 0.015
     target_dropout: float = 0.15
     scene_views: tuple[str, ...] = ()  # scene_views.py files: localisation-only samples
@@ -133,9 +133,12 @@ class TrainConfig:
         if self.anchor_height and not (self.anchor_target or self.anchor_carry):
             raise TrainError("anchor_height anchors the height of anchored arms: it needs "
                              "anchor_target (--anchor-target) or anchor_carry (--anchor-carry)")
-        if self.anchor_handover and not self.anchor_target:
-            raise TrainError("anchor_handover picks which arm anchor_target anchors: it needs "
-                             "anchor_target (--anchor-target)")
+        if self.anchor_receiver not in ("", "left", "right"):
+            raise TrainError(f"anchor_receiver {self.anchor_receiver!r}: expected 'left' or "
+                             f"'right' (or '' for none)")
+        if self.anchor_receiver and not self.anchor_target:
+            raise TrainError("anchor_receiver keeps one arm out of anchor_target's anchoring: "
+                             "it needs anchor_target (--anchor-target)")
         if not (0 <= self.target_noise < 1 and 0 <= self.target_dropout <= 1):
             raise TrainError(f"target_noise {self.target_noise} (metres) in [0, 1), "
                              f"target_dropout {self.target_dropout} in [0, 1]")
@@ -264,13 +267,13 @@ def initial_policy(init: str, seed: int, image_size: int = 0, relative_joints: b
                    target_token: bool = False, action_mode: str = "joint",
                    target_input: bool = False, anchor_target: bool = False,
                    anchor_carry: bool = False, anchor_height: bool = False,
-                   anchor_handover: bool = False):
+                   anchor_receiver: str = ""):
     """A preset name builds an untrained policy from `seed` (at `image_size` when > 0, with
     relative joint targets if asked); a directory loads a checkpoint (whose image size, target
     parameterisation and action mode its weights fix). `target_token` on a text-first
     checkpoint without one adds a fresh one (`with_target_token`), and `target_input` on an
     expert without it a fresh input MLP (`with_target_input`); `anchor_target`,
-    `anchor_carry`, `anchor_height` and `anchor_handover` have no weights, so they can be
+    `anchor_carry`, `anchor_height` and `anchor_receiver` have no weights, so they can be
     turned on for a loaded checkpoint."""
     from tether_expert.checkpoint import POLICY_PRESETS, build_policy, load_checkpoint, policy_preset
 
@@ -288,7 +291,7 @@ def initial_policy(init: str, seed: int, image_size: int = 0, relative_joints: b
             expert = replace(expert, relative_joints=relative_joints, state_input=state_input,
                              target_input=target_input, anchor_target=anchor_target,
                              anchor_carry=anchor_carry, anchor_height=anchor_height,
-                             anchor_handover=anchor_handover)
+                             anchor_receiver=anchor_receiver)
         return build_policy(replace(pc, action_mode=action_mode, expert=expert), seed=seed)
     path = Path(init)
     if not (path / "config.json").exists():
@@ -330,7 +333,7 @@ def initial_policy(init: str, seed: int, image_size: int = 0, relative_joints: b
     ecfg = replace(e, anchor_target=anchor_target or e.anchor_target,
                    anchor_carry=anchor_carry or e.anchor_carry,
                    anchor_height=anchor_height or e.anchor_height,
-                   anchor_handover=anchor_handover or e.anchor_handover)
+                   anchor_receiver=anchor_receiver or e.anchor_receiver)
     if ecfg != e:   # turned on here: no weights to add, only the frame the chunk is modelled in
         pol.expert.cfg, pol.cfg = ecfg, replace(pol.cfg, expert=ecfg)
     return pol
@@ -415,7 +418,7 @@ class Trainer:
         self.policy = initial_policy(cfg.init, cfg.seed, cfg.image_size, cfg.relative_joints,
                                      cfg.state_input, cfg.text_first, cfg.target_token,
                                      cfg.action_mode, cfg.target_input, cfg.anchor_target,
-                                     cfg.anchor_carry, cfg.anchor_height, cfg.anchor_handover)
+                                     cfg.anchor_carry, cfg.anchor_height, cfg.anchor_receiver)
         pc = self.policy.cfg
         self.ds = EpisodeDataset(list(cfg.episodes), DatasetConfig(
             chunk_len=pc.chunk_len, image_size=pc.vlm.image_size, stride=cfg.stride,
@@ -509,7 +512,7 @@ class Trainer:
         if ecfg.anchor_target or ecfg.anchor_carry:
             b.actions = anchor_actions(b, samples, self.policy.stats, reach=ecfg.anchor_target,
                                        carry=ecfg.anchor_carry, height=ecfg.anchor_height,
-                                       handover=ecfg.anchor_handover)
+                                       receiver=ecfg.anchor_receiver)
         if train:
             b.images = self.aug.images(b.images)
             if b.history is not None:
@@ -537,7 +540,7 @@ class Trainer:
                 ecfg = self.expert.cfg
                 std = self.cfg.target_noise if s.target_valid or (
                     ecfg.anchor_target and reaches_target(s, self.policy.stats,
-                                                          handover=ecfg.anchor_handover)
+                                                          receiver=ecfg.anchor_receiver)
                 ) else POST_GRASP_NOISE_M
                 target[i, :2] += self.target_rng.normal(0.0, std, 2)
                 present[i] = self.target_rng.random() >= self.cfg.target_dropout

@@ -52,10 +52,10 @@ class ExpertConfig:
     # frame's origin: the hand's z, not its z displacement, so a descent to the table and a
     # lift to the carry height end at one value in every scene (tether_expert.anchor).
     anchor_height: bool = False
-    # With several arms, only the open arm nearest the target, while no gripper is closed, is
-    # anchored at the target; the others are in the carry frame (tether_expert.anchor). For
-    # ALOHA's hand-off, where the other arm waits at home and then reaches a fixed point.
-    anchor_handover: bool = False
+    # "left" / "right": on a dual-arm robot, the arm of that side receives a hand-off and is
+    # never anchored at the target: it works in the carry frame (tether_expert.anchor). ALOHA's
+    # transfer: "left". "" = every open arm reaches.
+    anchor_receiver: str = ""
 
     def __post_init__(self) -> None:
         if self.anchor_target and not self.target_input:
@@ -64,9 +64,12 @@ class ExpertConfig:
         if self.anchor_height and not (self.anchor_target or self.anchor_carry):
             raise ConfigError("anchor_height anchors the height of anchored arms: it needs "
                               "anchor_target or anchor_carry")
-        if self.anchor_handover and not self.anchor_target:
-            raise ConfigError("anchor_handover picks which arm anchor_target anchors: it needs "
-                              "anchor_target")
+        if self.anchor_receiver not in ("", "left", "right"):
+            raise ConfigError(f"anchor_receiver {self.anchor_receiver!r}: expected '', 'left' "
+                              f"or 'right'")
+        if self.anchor_receiver and not self.anchor_target:
+            raise ConfigError("anchor_receiver keeps one arm out of anchor_target's anchoring: "
+                              "it needs anchor_target")
         if self.heads * self.head_dim != self.hidden:
             raise ConfigError(f"heads*head_dim = {self.heads * self.head_dim} != hidden {self.hidden}")
         rope = self.head_dim - self.cape_dims
