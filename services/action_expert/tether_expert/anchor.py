@@ -35,9 +35,9 @@ a fixed point, while the target stays where the cube started (the auxiliary targ
 object's initial pose). Which open hand is nearer the target does not tell the two apart:
 on the demonstrator's plans (session 23), the left hand at the hand-off point is nearer the
 cube's starting point than the right hand at home in some scenes and not in others. So the
-receiving side is named: that arm is always in the carry frame (with anchor_carry; else unshifted), and its
-wait, its reach to the hand-off point and its carry end at one value in every scene. The other
-arms, and single arms, are anchored as without it.
+receiving side is named: that arm is always in the carry frame (with anchor_carry; else
+unshifted), and its wait, its reach to the hand-off point and its carry end at one value in
+every scene. The other arms, and single arms, are anchored as without it.
 """
 
 from __future__ import annotations

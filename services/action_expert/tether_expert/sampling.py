@@ -114,8 +114,8 @@ def build_context(inp: PolicyInputs, stats: NormStats, token_dim: int,
     """The expert's context, its arm blocks, and the normalised offset [80] that the modelled
     chunk is measured from (None when it would be 0): with `relative`, the state at the
     relative joint slots; with `anchor` / `carry`, the anchored translation shift of open /
-    closed arms, with `height` their height too, with `receiver` the dual-arm side that never reaches
-    (`tether_expert.anchor`)."""
+    closed arms, with `height` their height too, with `receiver` the dual-arm side that never
+    reaches (`tether_expert.anchor`)."""
     mask = np.asarray(inp.mask, bool).reshape(-1)
     smask = mask if inp.state_mask is None else np.asarray(inp.state_mask, bool).reshape(-1)
     state = np.asarray(inp.state, np.float64).reshape(-1)
