@@ -71,7 +71,7 @@ def test_ee_samples_are_camera_frame_deltas_that_fk_and_ik_agree_with(datasets) 
 
 def test_ee_slots_get_their_own_normalisation_and_joints_stay_shared(datasets, tmp_path) -> None:
     from tether_expert.normalize import NormStats, StatsError, load_stats, save_stats
-    from tether_training.train import compute_stats
+    from tether_training.stats import compute_stats
 
     dj, de = datasets
     sj, se = compute_stats(dj, dj.platforms)["robot_ur5e"], compute_stats(de, de.platforms)[
