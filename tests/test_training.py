@@ -66,8 +66,10 @@ def test_dataset_shapes_and_masks(dataset) -> None:
         # smoother's start-up (slow on a loaded host), at 30 Hz.
         assert 100 < p.speed < 3000, p.speed
         # The first commanded action is near the observed joints (the arm tracks its setpoints).
+        # The arm lags its setpoints by the smoother's latency, which grows on a loaded host
+        # (0.185 rad measured once under load, so 0.15 was flaky there).
         err = np.abs(s.actions[0, :6] - s.state[:6]).max()
-        assert err < 0.15, f"first action {err:.3f} rad from the observed joints"
+        assert err < 0.3, f"first action {err:.3f} rad from the observed joints"
     assert first.step_valid.all()
     assert not last.step_valid.all() and last.step_valid[:4].all(), last.step_valid
     steps = [dataset[i].step for i in range(3)]
@@ -511,6 +513,10 @@ def test_offline_metrics_measure_the_chunk_against_the_recording(dataset) -> Non
     assert held["head_ee_err_m"] == pytest.approx(exact["hold_head_ee_err_m"], rel=1e-6)
     assert exact["head_ee_err_m"] < 1e-9
     assert exact["hold_head_ee_err_m"] > 0, exact
+    # Per arm: the UR5e has one, so its error is the overall one.
+    assert len(exact["arm_ee_err_m"]) == 1 and exact["arm_ee_err_m"][0] < 1e-9
+    assert held["arm_ee_err_m"][0] == pytest.approx(held["ee_err_m"], rel=1e-9)
+    assert exact["arm_hold_ee_err_m"][0] == pytest.approx(exact["hold_ee_err_m"], rel=1e-9)
     d = 0.02
     off = s.actions.copy()
     off[:, 0] += d                               # shoulder pan, about the base z axis
@@ -520,6 +526,28 @@ def test_offline_metrics_measure_the_chunk_against_the_recording(dataset) -> Non
     assert moved["ee_err_m"] == pytest.approx(np.mean(2 * r * np.sin(d / 2)), rel=1e-3)
     assert moved["joint_err"] == pytest.approx(d / s.action_mask.sum(), rel=1e-4)
     assert [phase_of(0, True), phase_of(3, True), phase_of(3, False)] == ["start", "reach", "rest"]
+
+
+def test_offline_summary_keeps_each_arm_apart() -> None:
+    """A dual-arm platform's rows carry the gripper error per arm (frame means, in cm) beside the
+    overall mean, and the table gets a per-arm column."""
+    from tether_training.offline import FrameResult, format_table, summarise
+
+    def frame(step, phase, arm, hold):
+        return FrameResult("transfer_cube", "robot_aloha", 0, step, phase, 0.1, 0.2,
+                           float(np.mean(arm)), float(np.mean(hold)), 0.01, 0.01, 0.1,
+                           arm_ee_err_m=arm, arm_hold_ee_err_m=hold)
+
+    rows = summarise([frame(0, "start", (0.01, 0.05), (0.02, 0.02)),
+                      frame(30, "reach", (0.03, 0.07), (0.0, 0.02))])
+    by_phase = {r["phase"]: r for r in rows}
+    assert by_phase["all"]["arm_ee_err_cm"] == pytest.approx([2.0, 6.0])
+    assert by_phase["all"]["arm_hold_ee_err_cm"] == pytest.approx([1.0, 2.0])
+    assert by_phase["reach"]["arm_ee_err_cm"] == pytest.approx([3.0, 7.0])
+    assert by_phase["all"]["ee_err_cm"] == pytest.approx(4.0)
+    table = format_table(rows).splitlines()
+    assert table[0].endswith("per arm (hold still)")
+    assert table[-1].endswith("2.0 / 6.0 (1.0 / 2.0) cm"), table[-1]
 
 
 def test_eval_offline_command_reports_the_fit_per_phase(recording, capsys) -> None:
@@ -550,6 +578,10 @@ def test_eval_offline_command_reports_the_fit_per_phase(recording, capsys) -> No
         # The first chunk may be the smoother's start-up hold: no motion, no ratio.
         assert (r["ratio_to_hold"] is None) == (r["hold_joint_err"] < MIN_HOLD_ERR), r
     assert by_phase["all"]["hold_joint_err"] > 0 and by_phase["all"]["ratio_to_hold"] > 0
+    for r in rows:   # one arm: the per-arm lists are the overall numbers, and no table column
+        assert r["arm_ee_err_cm"] == pytest.approx([r["ee_err_cm"]], abs=0.011), r
+        assert r["arm_hold_ee_err_cm"] == pytest.approx([r["hold_ee_err_cm"]], abs=0.011), r
+    assert not any("per arm" in line for line in out[:-1])
     assert main(["eval-offline", "--checkpoint", str(ck), "--episodes", str(recording),
                  "--every", "0"]) == 2
     assert main(["eval-offline", "--checkpoint", str(ck), "--episodes", "/nonexistent/*.mcap",

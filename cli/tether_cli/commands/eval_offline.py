@@ -1,7 +1,8 @@
 """Offline fit of a checkpoint on recorded episodes: every N-th observation goes through the
 serving path (VLM encoder, then the expert's flow sampling) and the chunk is compared with
 what the demonstrator commanded there, in joint units and in gripper centimetres (forward
-kinematics), next to the "hold still" baseline, per task and phase (start / reach / rest).
+kinematics), next to the "hold still" baseline, per task and phase (start / reach / rest),
+and on a dual-arm robot per arm too.
 Seconds per episode, where a closed-loop `tether eval` episode takes about 35 s.
 `tether eval-offline --checkpoint checkpoints/tiny --episodes 'runs/demos/*.mcap' --max-episodes 2`.
 Prints a table; the last line is one JSON object."""

@@ -14,7 +14,10 @@ nothing about motion scores, and the chunk in native units through forward kinem
 - gripper position error: mean distance between FK(served waypoint) and FK(recorded waypoint)
   per arm and valid step, in cm. A 5 cm cube in an 8 cm gripper needs about 1.5 cm. Also over
   the chunk's head only (`executed_steps`, the eval's execution horizon): the part that runs
-  before the next chunk takes over.
+  before the next chunk takes over. Also per arm (block order; ALOHA: left, right), where one
+  arm's miss is otherwise averaged with another that stands still (session 24, ALOHA before
+  the first close: the waiting left arm 0.2 cm against its hold-still 0.0, the reaching right
+  arm 5.0 against 5.0, a reach no better than standing still).
 
 Observations are grouped by phase, because the failure modes differ: `start` (the episode's
 first observation: the only cue for where to go is the image), `reach` (later observations
@@ -76,6 +79,8 @@ class FrameResult:
     head_ee_err_m: float      # the same over the chunk's first `executed_steps` steps
     hold_head_ee_err_m: float
     spread: float             # std over the noise draws, mean over steps and dims
+    arm_ee_err_m: tuple[float, ...] = ()        # ee_err_m per arm block
+    arm_hold_ee_err_m: tuple[float, ...] = ()   # hold_ee_err_m per arm block
 
 
 def phase_of(step_index: int, target_valid: bool) -> str:
@@ -105,7 +110,9 @@ def frame_metrics(s, preds: np.ndarray, codec, executed_steps: int = 10) -> dict
                 hold_joint_err=float(np.abs(s.state[m][None] - gt).mean()),
                 ee_err_m=float(dist.mean()), hold_ee_err_m=float(hold.mean()),
                 head_ee_err_m=float(dist[:, :n].mean()), hold_head_ee_err_m=float(hold[:n].mean()),
-                spread=float(served.std(0).mean()))
+                spread=float(served.std(0).mean()),
+                arm_ee_err_m=tuple(float(x) for x in dist.mean(axis=(0, 1))),
+                arm_hold_ee_err_m=tuple(float(x) for x in hold.mean(axis=0)))
 
 
 def offline_fit(cfg: OfflineConfig,
@@ -194,19 +201,36 @@ def summarise(results: list[FrameResult]) -> list[dict]:
                 head_ee_err_cm=round(100 * statistics.fmean(r.head_ee_err_m for r in rs), 2),
                 hold_head_ee_err_cm=round(100 * statistics.fmean(r.hold_head_ee_err_m
                                                                  for r in rs), 2),
-                spread=round(statistics.fmean(r.spread for r in rs), 5)))
+                spread=round(statistics.fmean(r.spread for r in rs), 5),
+                arm_ee_err_cm=_per_arm_cm([r.arm_ee_err_m for r in rs]),
+                arm_hold_ee_err_cm=_per_arm_cm([r.arm_hold_ee_err_m for r in rs])))
     return rows
 
 
+def _per_arm_cm(per_frame: list[tuple[float, ...]]) -> list[float]:
+    """The per-arm mean in cm over frames of one platform's arm count ([] if they differ)."""
+    if not per_frame or len({len(f) for f in per_frame}) != 1:
+        return []
+    return [round(100 * float(x), 2) for x in np.mean(np.asarray(per_frame), axis=0)]
+
+
 def format_table(rows: list[dict]) -> str:
+    """The rows as a table; with more than one arm, a column of the gripper error per arm."""
+    arms = any(len(r.get("arm_ee_err_cm", [])) > 1 for r in rows)
     head = ("task", "phase", "obs", "joint err", "hold still", "ratio", "gripper err",
-            "hold still", "head gripper err", "hold still", "draw spread")
+            "hold still", "head gripper err", "hold still", "draw spread",
+            *(("per arm (hold still)",) if arms else ()))
     lines = [" | ".join(head), " | ".join("---" for _ in head)]
     for r in rows:
         ratio = "-" if r["ratio_to_hold"] is None else f"{r['ratio_to_hold']:.2f}"
-        lines.append(" | ".join((
+        cells = [
             r["task"], r["phase"], str(r["observations"]), f"{r['joint_err']:.4f}",
             f"{r['hold_joint_err']:.4f}", ratio, f"{r['ee_err_cm']:.1f} cm",
             f"{r['hold_ee_err_cm']:.1f} cm", f"{r['head_ee_err_cm']:.2f} cm",
-            f"{r['hold_head_ee_err_cm']:.2f} cm", f"{r['spread']:.4f}")))
+            f"{r['hold_head_ee_err_cm']:.2f} cm", f"{r['spread']:.4f}"]
+        if arms:
+            a, h = r.get("arm_ee_err_cm", []), r.get("arm_hold_ee_err_cm", [])
+            cells.append(" / ".join(f"{x:.1f}" for x in a)
+                         + f" ({' / '.join(f'{x:.1f}' for x in h)}) cm" if a else "-")
+        lines.append(" | ".join(cells))
     return "\n".join(lines)
