@@ -101,6 +101,11 @@ def add_arguments(p) -> None:
     p.add_argument("--scene-val-every", type=int, default=250, metavar="N",
                    help="localisation error on held-out scene views every N steps "
                         "(default 250; also written to localisation.png)")
+    p.add_argument("--freeze-vlm", action="store_true",
+                   help="train only the action expert, on the --init checkpoint's VLM: each "
+                        "sample's VLM features are computed once and reused, so later passes "
+                        "over the data cost the expert's step only (no localisation heads or "
+                        "scene views; see docs/training.md)")
     p.add_argument("--no-progress", action="store_true",
                    help="no progress bar: a progress line in the log every minute instead")
 
@@ -132,7 +137,8 @@ def run(args) -> int:
                           word_noise=args.word_noise, successful_only=args.successful_only,
                           drop_retry_rise=args.drop_retry_rise,
                           scene_views=tuple(args.scene_views), scene_batch=args.scene_batch,
-                          scene_val_every=args.scene_val_every, progress=not args.no_progress)
+                          scene_val_every=args.scene_val_every, freeze_vlm=args.freeze_vlm,
+                          progress=not args.no_progress)
         tr = train(cfg)
     except (TrainError, DatasetError) as e:
         logging.getLogger("tether.training").error("%s", e)

@@ -321,16 +321,37 @@ def open_episodes(path: str | Path, *, decode_images: bool = True) -> list[Episo
     for m in rec.of("InferenceRequest"):
         requests.setdefault(m.message.step, m.publish_time_ns)
 
+    # Each kind of message is split into the segments once: filtering the whole recording per
+    # episode made opening a 77-episode file quadratic (minutes of `tether train` start-up).
+    seg_starts = np.array([s[0] for s in segments], np.int64)
+    seg_ends = np.array([s[1] for s in segments], np.int64)
+
+    def split(ms: list[RecordedMessage]) -> list[list[RecordedMessage]]:
+        out: list[list[RecordedMessage]] = [[] for _ in segments]
+        if np.any(np.diff(seg_starts) < 0):   # out-of-order statuses: each segment on its own
+            return [[m for m in ms if s <= m.publish_time_ns < e] for s, e, *_ in segments]
+        t = np.array([m.publish_time_ns for m in ms], np.int64)
+        seg = np.searchsorted(seg_starts, t, side="right") - 1
+        for m, k, tk in zip(ms, seg.tolist(), t.tolist()):
+            if k >= 0 and tk < seg_ends[k]:
+                out[k].append(m)
+        return out
+
+    by_kind = {"state": split(rec.of("JointState")), "cmd": split(rec.of("JointCommand")),
+               "image": split(rec.of("Image")), "chunk": split(rec.of("ActionChunk", "/chunk")),
+               "scripted": split(rec.of("ActionChunk", "/scripted_chunk")),
+               "status": split(rec.of("SmootherStatus"))}
+
     episodes = []
     for i, (start, end, st, objects) in enumerate(segments):
-        def within(ms: list[RecordedMessage]) -> list[RecordedMessage]:
-            return [m for m in ms if start <= m.publish_time_ns < end]
+        def within(kind: str) -> list[RecordedMessage]:
+            return by_kind[kind][i]
 
-        states = within(rec.of("JointState"))
+        states = within("state")
         n_joints = len(names) or (len(states[0].message.position) if states else 0)
-        cmds = within(rec.of("JointCommand"))
+        cmds = within("cmd")
         cams: dict[str, list[RecordedMessage]] = {}
-        for m in within(rec.of("Image")):
+        for m in within("image"):
             cams.setdefault(m.message.camera or m.topic.rsplit("/", 1)[-1], []).append(m)
         cameras = {}
         for cname, ms in cams.items():
@@ -339,9 +360,8 @@ def open_episodes(path: str | Path, *, decode_images: bool = True) -> list[Episo
             cameras[cname] = CameraStream(cname, np.array([m.publish_time_ns for m in ms],
                                                           np.int64), frames,
                                           tuple(m.message.data for m in ms))
-        chunk_msgs = (within(rec.of("ActionChunk", "/chunk"))
-                      or within(rec.of("ActionChunk", "/scripted_chunk")))
-        status = within(rec.of("SmootherStatus"))
+        chunk_msgs = within("chunk") or within("scripted")
+        status = within("status")
         episodes.append(Episode(
             index=i, episode=st.episode if st else 0, task=st.task if st else "",
             instruction=st.instruction if st else "", seed=st.seed if st else 0,

@@ -136,6 +136,7 @@ class Batch:
     # what the expert reads as the VLM's target (ExpertConfig.target_input; Trainer)
     target_in: torch.Tensor | None = None          # [B, 4] metres + yaw features
     target_in_present: torch.Tensor | None = None  # [B] bool
+    sample_index: tuple[int, ...] = ()  # dataset indices (Trainer.make_batch; feature_cache)
 
 
 def collate(samples, stats: dict[str, NormStats], token_dim: int, prompts: list[Prompt],

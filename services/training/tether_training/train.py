@@ -100,6 +100,9 @@ class TrainConfig:
     scene_batch: int = 8           # scene-view rows per step (0: validation only)
     scene_val: float = 0.1         # fraction of each file's scenes held out for validation
     scene_val_every: int = 250     # localisation error on the held-out scenes every N steps
+    # Train only the action expert on the `init` checkpoint's VLM, whose features per sample
+    # are computed once (feature_cache.py): no localisation heads, no scene views.
+    freeze_vlm: bool = False
 
     def __post_init__(self) -> None:
         if not self.episodes:
@@ -120,7 +123,12 @@ class TrainConfig:
                              f"{self.scene_val} in [0, 1) and scene_val_every >= 1")
         if self.scene_views and not self.aux_weight:
             raise TrainError("scene_views train the localisation heads: they need aux_weight > 0")
-        if self.target_token and not self.aux_weight:
+        if self.freeze_vlm and (self.scene_views or self.aux_point
+                                or not Path(self.init).is_dir()):
+            raise TrainError("freeze_vlm trains only the action expert on a trained VLM: init "
+                             "must be a checkpoint directory, and scene_views and aux_point "
+                             "(which train the VLM's heads) must be off")
+        if self.target_token and not self.aux_weight and not self.freeze_vlm:
             raise TrainError("target_token's prediction is trained by the localisation loss: "
                              "it needs aux_weight > 0")
         if self.target_input and not self.target_token:
@@ -371,7 +379,7 @@ class Trainer:
         self.policy.cfg = replace(pc, embodiments=tuple(sorted(stats)), seed=cfg.seed)
         self.vlm, self.expert = self.policy.vlm, self.policy.expert
         self.target_norm = target_norms(self.ds)
-        if self.vlm.target is not None:
+        if self.vlm.target is not None and not cfg.freeze_vlm:
             # the units the token's (x, y) are trained in: the encoder says them in metres
             vcfg = replace(self.vlm.cfg, target_norms=vlm_target_norms(self.target_norm))
             self.vlm.cfg = vcfg
@@ -379,15 +387,23 @@ class Trainer:
         self.aux = aux_heads(self.vlm.cfg.hidden, self.vlm.cfg.tokens_per_view,
                              self.ds.platforms, cfg.seed + 5, cfg.aux_point,
                              self.vlm.cfg.text_first) \
-            if cfg.aux_weight else None
+            if cfg.aux_weight and not cfg.freeze_vlm else None
+        self.features = None
+        if cfg.freeze_vlm:
+            from tether_training.feature_cache import FeatureCache
+
+            self.features = FeatureCache(self.vlm)
         if self.aux is not None and self.vlm.target is not None:
             # one pool and one named head: the encoder's, which the expert reads
             self.aux["named"] = self.vlm.target.named
             self.aux["named_pool"] = self.vlm.target.pool
         self.loc = Localisation(self.aux, self.target_norm, self.vlm.cfg.tokens_per_view,
                                 cfg.aux_point) if self.aux is not None else None
-        params = list({id(p): p for m in (self.vlm, self.expert, self.aux) if m is not None
+        trained = (self.expert,) if cfg.freeze_vlm else (self.vlm, self.expert, self.aux)
+        params = list({id(p): p for m in trained if m is not None
                        for p in m.parameters()}.values())   # the shared heads once
+        if cfg.freeze_vlm:
+            self.vlm.requires_grad_(False)
         for p in params:
             p.requires_grad_(True)
         decay = [p for p in params if p.ndim >= 2]
@@ -443,6 +459,7 @@ class Trainer:
         b = collate(samples, self.policy.stats, self.expert.cfg.token_dim, prompts, images,
                     relative_joints=self.expert.cfg.relative_joints,
                     state_noise=self.cfg.state_noise if train else 0.0, rng=self.state_rng)
+        b.sample_index = tuple(idx)
         if self.expert.cfg.target_input:
             b.target_in, b.target_in_present = self.target_inputs(samples, train)
         ecfg = self.expert.cfg
@@ -487,7 +504,8 @@ class Trainer:
         from tether_expert.loss import flow_matching_loss, loss_mask
         from tether_training.forward import expert_context, vlm_features
 
-        feats = vlm_features(self.vlm, batch.images, batch.prompts, batch.history)
+        feats = (self.features.features(batch) if self.features is not None
+                 else vlm_features(self.vlm, batch.images, batch.prompts, batch.history))
         ctx = expert_context(batch, feats)
         mask = loss_mask(batch.token_mask, batch.step_valid)
         flow = flow_matching_loss(self.expert, ctx, batch.actions, mask,
@@ -564,7 +582,7 @@ class Trainer:
         import torch
 
         t0 = time.perf_counter()
-        self.vlm.train()
+        self.vlm.train(not self.cfg.freeze_vlm)
         self.expert.train()
         batch = self.make_batch(self.plan.next())
         loss = self.loss(batch, generator=self.gen)
@@ -610,6 +628,8 @@ class Trainer:
                 "aux_loss_last": _last_finite(self.aux_losses),
                 "scene_loss_last": self.scene_losses[-1] if self.scene_losses else None,
                 "scene_validation": self.scene_val_log,
+                "frozen_vlm_samples_encoded": (self.features.computed
+                                               if self.features is not None else None),
                 "losses": self.losses,
                 "aux_losses": [None if math.isnan(a) else a for a in self.aux_losses]}
 

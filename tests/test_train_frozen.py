@@ -1,0 +1,89 @@
+"""`tether train --freeze-vlm`: only the action expert trains, on a trained checkpoint's VLM,
+whose features per sample are computed once (`tether_training.feature_cache`) and are the
+serving encoder's features. On the real recording of test_training."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from test_training import _small_cfg, recording  # noqa: F401 (fixture)
+
+
+def test_frozen_vlm_trains_the_expert_only_on_cached_features(recording, tmp_path) -> None:
+    from tether_expert.checkpoint import load_checkpoint
+    from tether_training.forward import vlm_features
+    from tether_training.train import Trainer
+
+    base = Trainer(_small_cfg(recording, tmp_path / "base", steps=1, text_first=True,
+                              target_token=True, target_input=True)).save()
+    before = load_checkpoint(base, expert=True, vlm=True)
+    cfg = _small_cfg(recording, tmp_path / "frozen", steps=8, init=str(base), text_first=True,
+                     target_token=True, target_input=True, freeze_vlm=True)
+    tr = Trainer(cfg)
+    assert tr.aux is None and tr.loc is None, "no localisation heads on a frozen VLM"
+    trained = {id(p) for g in tr.opt.param_groups for p in g["params"]}
+    assert trained == {id(p) for p in tr.expert.parameters()}
+    assert not any(p.requires_grad for p in tr.vlm.parameters())
+
+    # The cached features are the encoder's (float16 in memory), computed once per sample.
+    batch = tr.make_batch([0, len(tr.ds) // 2], train=False)
+    cached = tr.features.features(batch)
+    assert tr.features.computed == 2 and len(tr.features) == 2
+    with torch.no_grad():
+        fresh = vlm_features(tr.vlm, batch.images, batch.prompts)
+    assert torch.equal(cached.language_valid, fresh.language_valid)
+    for a, b in ((cached.visual, fresh.visual), (cached.language, fresh.language)):
+        assert a.shape == b.shape
+        assert torch.allclose(a, b, atol=2e-2, rtol=1e-2), float((a - b).abs().max())
+    assert torch.equal(cached.visual_coords, fresh.visual_coords)
+    assert torch.equal(cached.visual_camera, fresh.visual_camera)
+    again = tr.features.features(batch)
+    assert tr.features.computed == 2 and torch.equal(again.visual, cached.visual)
+
+    drawn = {0, len(tr.ds) // 2}
+    draw = tr.plan.next
+
+    def recorded_draw():
+        idx = draw()
+        drawn.update(idx)
+        return idx
+
+    tr.plan.next = recorded_draw
+    loss_before = tr.fixed_loss(batch)
+    for _ in range(cfg.steps):
+        tr.step()
+    loss_after = tr.fixed_loss(batch)
+    assert loss_after < 0.9 * loss_before, (loss_before, loss_after, tr.losses)
+    assert tr.features.computed == len(tr.features) == len(drawn), "each sample encoded once"
+    assert len(drawn) > 2
+
+    out = tr.save()
+    after = load_checkpoint(out, expert=True, vlm=True)
+    for k, v in before.vlm.state_dict().items():
+        assert torch.equal(v, after.vlm.state_dict()[k]), f"the VLM moved: {k}"
+    assert after.cfg.vlm == before.cfg.vlm, "the encoder's config (target units) is kept"
+    moved = [k for k, v in before.expert.state_dict().items()
+             if not torch.equal(v, after.expert.state_dict()[k])]
+    assert moved, "the expert must train"
+    assert tr.summary()["frozen_vlm_samples_encoded"] == tr.features.computed
+
+
+def test_frozen_vlm_needs_a_trained_checkpoint_and_no_vlm_heads(recording, tmp_path,
+                                                              caplog) -> None:
+    from tether_cli.main import main
+    from tether_training.train import TrainError
+
+    with pytest.raises(TrainError, match="checkpoint directory"):
+        _small_cfg(recording, tmp_path / "p", freeze_vlm=True)            # the preset
+    with pytest.raises(TrainError, match="aux_point"):
+        _small_cfg(recording, tmp_path / "a", init=str(tmp_path), freeze_vlm=True,
+                   aux_point=True)
+    with pytest.raises(TrainError, match="scene_views"):
+        _small_cfg(recording, tmp_path / "s", init=str(tmp_path), freeze_vlm=True,
+                   scene_views=(str(tmp_path / "v.npz"),))
+    rc = main(["train", "--episodes", str(recording), "--out", str(tmp_path / "c"),
+               "--freeze-vlm", "--steps", "1"])
+    assert rc == 2
+    assert "checkpoint directory" in caplog.text
+    assert not (tmp_path / "c").exists()
