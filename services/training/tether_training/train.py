@@ -728,6 +728,9 @@ def train(cfg: TrainConfig) -> Trainer:
             now = time.monotonic()
             msg = budget_warning(cfg, i + 1, now - t_start,
                                  (now - t_check) / (BUDGET_CHECK_STEPS[1] - BUDGET_CHECK_STEPS[0]))
+            if msg and tr.features is not None:
+                # measured on the first pass, which encodes every sample it draws
+                msg += "; with freeze_vlm the steps after the first pass over the data are faster"
             if msg:
                 log.warning("%s", msg)
         if not cfg.progress and (time.monotonic() - last_log >= PROGRESS_LOG_S
