@@ -237,6 +237,29 @@ impl Streamer {
         }
     }
 
+    /// Clamp the emitted state into the position limits. A plan that arrives at a limit can
+    /// end a rounding error past it (the checked extrema allow 1e-9), and from outside every
+    /// plan with position limits fails: the fallback brake then held the whole arm still,
+    /// one limit violation per tick, until the episode ended (session 25's ALOHA eval). At the
+    /// limit, motion further out is stopped (the brake, which has no position limits, is the
+    /// only plan that leaves the state moving outwards).
+    fn keep_inside(&mut self) {
+        let l = &self.limits;
+        for j in 0..self.pos.len() {
+            let (lo, hi) = (l.min_pos[j], l.max_pos[j]);
+            let out = if self.pos[j] < lo { -1.0 } else if self.pos[j] > hi { 1.0 } else { 0.0 };
+            if out != 0.0 {
+                self.pos[j] = self.pos[j].clamp(lo, hi);
+                if self.vel[j] * out > 0.0 {
+                    self.vel[j] = 0.0;
+                }
+                if self.acc[j] * out > 0.0 {
+                    self.acc[j] = 0.0;
+                }
+            }
+        }
+    }
+
     /// Advance one control period toward `goal`. Fallbacks when ruckig finds no plan (e.g.
     /// the goal is unreachable inside the position limits): come to rest at the clamped
     /// target, then brake, then keep following the last good plan, which respected the
@@ -286,6 +309,7 @@ impl Streamer {
                 self.acc[j] = self.output.new_acceleration[j];
             }
         }
+        self.keep_inside();
         for j in 0..n {
             self.input.current_position[j] = self.pos[j];
             self.input.current_velocity[j] = self.vel[j];
@@ -330,6 +354,37 @@ mod tests {
         assert!(s.is_at_rest(1e-6));
         assert_eq!(c.violations, 0, "{}", c.last_violation);
         assert!(s.pos[0] <= 2.0 + 1e-9);
+    }
+
+    /// A policy that keeps asking for a joint past its limit (ALOHA's right wrist_rotate,
+    /// limits +-3.14158, session 25's eval): the plan arriving at the limit could end a
+    /// rounding error outside it. From outside, every later plan with position limits failed
+    /// and the fallback brake held the whole arm there, counted as a violation per tick.
+    #[test]
+    fn tracking_past_a_limit_stays_inside_and_can_leave_again() {
+        for lim in [3.14158_f64, std::f64::consts::PI, 2.0, 1.2345678901] {
+            let mut l = limits(1);
+            l.min_pos = vec![-lim];
+            l.max_pos = vec![lim];
+            let mut s = Streamer::new(l.clone(), 0.002, &[0.0]);
+            let mut c = SetpointChecker::new(l.clone(), 0.002);
+            for _ in 0..3000 {
+                s.step(Goal::Track { pos: &[-lim - 0.3], vel: &[-1.0], arrive_in: 0.033 }).ok();
+                c.check(&s.pos);
+                assert!(s.pos[0] >= -lim, "limit {lim}: emitted {:.12} past {:.12}", s.pos[0], -lim);
+            }
+            // A rounding error outside the limit (as a plan's end could leave it) is clamped
+            // back inside, and the arm follows the policy out again.
+            s.input.current_position[0] = -lim - 2e-9;
+            s.pos[0] = -lim - 2e-9;
+            let errors = s.errors;
+            for _ in 0..500 {
+                s.step(Goal::Track { pos: &[0.0], vel: &[0.0], arrive_in: 0.033 }).ok();
+                assert!(s.pos[0] >= -lim, "limit {lim}: emitted {:.12}", s.pos[0]);
+            }
+            assert!(s.pos[0] > -lim + 0.3, "limit {lim}: stuck at {}", s.pos[0]);
+            assert!(s.errors - errors <= 1, "limit {lim}: {} fallback ticks", s.errors - errors);
+        }
     }
 
     /// The safe stop of `./tether demo` (ALOHA, SIGTERM while the untrained policy drove the
