@@ -237,12 +237,11 @@ impl Streamer {
         }
     }
 
-    /// Clamp the emitted state into the position limits. A plan that arrives at a limit can
-    /// end a rounding error past it (the checked extrema allow 1e-9), and from outside every
-    /// plan with position limits fails: the fallback brake then held the whole arm still,
-    /// one limit violation per tick, until the episode ended (session 25's ALOHA eval). At the
-    /// limit, motion further out is stopped (the brake, which has no position limits, is the
-    /// only plan that leaves the state moving outwards).
+    /// Clamp the emitted state into the position limits. A joint driven at a limit was seen a
+    /// rounding error past it (session 25's ALOHA eval; plan extrema are checked to 1e-9, and
+    /// the fallback brake plans without position limits). From outside every plan with
+    /// position limits fails, so the brake then held the whole arm still, one limit violation
+    /// per tick, until the episode ended. At the limit, motion further out is stopped.
     fn keep_inside(&mut self) {
         let l = &self.limits;
         for j in 0..self.pos.len() {
@@ -357,9 +356,9 @@ mod tests {
     }
 
     /// A policy that keeps asking for a joint past its limit (ALOHA's right wrist_rotate,
-    /// limits +-3.14158, session 25's eval): the plan arriving at the limit could end a
-    /// rounding error outside it. From outside, every later plan with position limits failed
-    /// and the fallback brake held the whole arm there, counted as a violation per tick.
+    /// limits +-3.14158, session 25's eval), which was seen standing a rounding error
+    /// outside it. From outside, every later plan with position limits failed and the
+    /// fallback brake held the whole arm there, counted as a violation per tick.
     #[test]
     fn tracking_past_a_limit_stays_inside_and_can_leave_again() {
         for lim in [3.14158_f64, std::f64::consts::PI, 2.0, 1.2345678901] {
@@ -373,6 +372,7 @@ mod tests {
                 c.check(&s.pos);
                 assert!(s.pos[0] >= -lim, "limit {lim}: emitted {:.12} past {:.12}", s.pos[0], -lim);
             }
+            assert_eq!(c.violations, 0, "limit {lim}: {}", c.last_violation);
             // A rounding error outside the limit (as a plan's end could leave it) is clamped
             // back inside, and the arm follows the policy out again.
             s.input.current_position[0] = -lim - 2e-9;
