@@ -4,6 +4,9 @@ serving encoder's features. On the real recording of test_training."""
 
 from __future__ import annotations
 
+import dataclasses
+
+import numpy as np
 import pytest
 import torch
 
@@ -12,6 +15,7 @@ from test_training import _small_cfg, recording  # noqa: F401 (fixture)
 
 def test_frozen_vlm_trains_the_expert_only_on_cached_features(recording, tmp_path) -> None:
     from tether_expert.checkpoint import load_checkpoint
+    from tether_training.feature_cache import FeatureCache
     from tether_training.forward import vlm_features
     from tether_training.train import Trainer
 
@@ -40,7 +44,19 @@ def test_frozen_vlm_trains_the_expert_only_on_cached_features(recording, tmp_pat
     assert torch.equal(cached.visual_camera, fresh.visual_camera)
     again = tr.features.features(batch)
     assert tr.features.computed == 2 and torch.equal(again.visual, cached.visual)
+    # Another camera layout (two views, as a second robot's batches have) keeps its own.
+    two = dataclasses.replace(batch, images=np.concatenate([batch.images] * 2, axis=1),
+                              sample_index=(10_000, 10_001))
+    cached2 = tr.features.features(two)
+    with torch.no_grad():
+        fresh2 = vlm_features(tr.vlm, two.images, two.prompts)
+    assert torch.equal(cached2.visual_camera, fresh2.visual_camera)
+    assert torch.equal(cached2.visual_coords, fresh2.visual_coords)
+    assert torch.allclose(cached2.visual, fresh2.visual, atol=2e-2, rtol=1e-2)
+    assert torch.equal(tr.features.features(batch).visual_camera, fresh.visual_camera)
+    tr.features = FeatureCache(tr.vlm)   # the steps below count their own encodings
 
+    tr.features.features(batch)
     drawn = {0, len(tr.ds) // 2}
     draw = tr.plan.next
 

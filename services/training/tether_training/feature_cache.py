@@ -3,8 +3,8 @@
 With the VLM frozen, a sample's features depend only on its images and prompt, so each
 sample's are computed on its first draw (no autograd, with that draw's augmented images and
 prompt) and reused on every later draw. On ALOHA at 224 px (batch 16, this 2-core VM) the
-VLM's forward and backward are about 60 % of a step, and the forward alone 0.55 s of it:
-after the first pass over the data a step is the expert's forward and backward only.
+VLM's forward and backward took 1.27 s of a 2.5 s step with scene views, its forward alone
+0.55 s: after the first pass over the data a step is the expert's forward and backward only.
 
 Kept in memory as float16: ALOHA's 147 visual and about 200 language tokens of width 128 are
 about 90 KB per sample (2.7 GB for 30,000 samples).
@@ -23,7 +23,9 @@ class FeatureCache:
     def __init__(self, vlm) -> None:
         self.vlm = vlm
         self._rows: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}  # visual, language
-        self._layout: tuple[torch.Tensor, torch.Tensor] | None = None   # camera ids, coords
+        # camera ids and token coordinates per visual length: batches of different cameras
+        # (UR5e's one, ALOHA's three) lay their visual tokens out differently
+        self._layout: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
         self.computed = 0   # samples encoded (each once)
 
     def __len__(self) -> int:
@@ -47,7 +49,7 @@ class FeatureCache:
         for j, x in enumerate(langs):
             lang[j, :x.shape[0]] = x.float()
             valid[j, :x.shape[0]] = True
-        cam, coords = self._layout
+        cam, coords = self._layout[vis.shape[1]]
         b = len(idx)
         return Features(vis, cam.expand(b, -1), coords.expand(b, -1, -1), lang, valid)
 
@@ -59,8 +61,8 @@ class FeatureCache:
         with torch.no_grad():
             f = vlm_features(self.vlm, batch.images[rows], [batch.prompts[j] for j in rows],
                              hist)
-        if self._layout is None:
-            self._layout = (f.visual_camera[:1].clone(), f.visual_coords[:1].clone())
+        self._layout.setdefault(f.visual.shape[1], (f.visual_camera[:1].clone(),
+                                                    f.visual_coords[:1].clone()))
         for k, j in enumerate(rows):
             # language_valid is a prefix: the real tokens, left-aligned (then the target token)
             n = int(f.language_valid[k].sum())
