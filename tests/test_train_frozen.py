@@ -85,6 +85,58 @@ def test_frozen_vlm_trains_the_expert_only_on_cached_features(recording, tmp_pat
     assert tr.summary()["frozen_vlm_samples_encoded"] == tr.features.computed
 
 
+def test_feature_cache_file_is_reused_only_for_the_same_vlm_and_data(recording, tmp_path,
+                                                                   caplog) -> None:
+    import logging
+
+    from tether_training.train import Trainer, train
+
+    def base(name, seed):
+        return Trainer(_small_cfg(recording, tmp_path / name, steps=1, seed=seed,
+                                  text_first=True, target_token=True,
+                                  target_input=True)).save()
+
+    cache = tmp_path / "cache" / "features.safetensors"
+
+    def cfg(name, init, **kw):
+        return _small_cfg(recording, tmp_path / name, init=str(init), text_first=True,
+                          target_token=True, target_input=True, freeze_vlm=True,
+                          feature_cache=str(cache), **kw)
+
+    a = base("a", 5)
+    first = train(cfg("f1", a, steps=4))
+    assert cache.exists() and first.features.loaded == 0 and first.features.computed > 0
+    assert first.summary()["frozen_vlm_samples_loaded"] == 0
+
+    # The same VLM and data, another seed: every cached sample is read, none re-encoded,
+    # and its features are the ones the first run computed.
+    second = Trainer(cfg("f2", a, steps=4, seed=9))
+    assert second.features.loaded == first.features.computed == len(second.features)
+    cached = sorted(second.features._rows)
+    batch = second.make_batch(cached, train=False)
+    got, want = second.features.features(batch), first.features.features(batch)
+    assert second.features.computed == 0
+    for x, y in ((got.visual, want.visual), (got.language, want.language),
+                 (got.visual_coords, want.visual_coords),
+                 (got.visual_camera, want.visual_camera),
+                 (got.language_valid, want.language_valid)):
+        assert torch.equal(x, y)
+
+    # Another VLM: the file is not used, and the run says why.
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="tether.training"):
+        other = Trainer(cfg("f3", base("b", 6), steps=2))
+    assert other.features.loaded == 0 and "another VLM" in caplog.text
+
+    # An unreadable file: the run encodes afresh and rewrites it, readable again.
+    cache.write_bytes(b"not a safetensors file")
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="tether.training"):
+        broken = train(cfg("f4", a, steps=2))
+    assert broken.features.loaded == 0 and "unreadable" in caplog.text
+    assert Trainer(cfg("f5", a)).features.loaded == broken.features.computed > 0
+
+
 def test_frozen_vlm_needs_a_trained_checkpoint_and_no_vlm_heads(recording, tmp_path,
                                                               caplog) -> None:
     from tether_cli.main import main
@@ -98,6 +150,8 @@ def test_frozen_vlm_needs_a_trained_checkpoint_and_no_vlm_heads(recording, tmp_p
     with pytest.raises(TrainError, match="scene_views"):
         _small_cfg(recording, tmp_path / "s", init=str(tmp_path), freeze_vlm=True,
                    scene_views=(str(tmp_path / "v.npz"),))
+    with pytest.raises(TrainError, match="needs freeze_vlm"):
+        _small_cfg(recording, tmp_path / "f", feature_cache=str(tmp_path / "f.st"))
     rc = main(["train", "--episodes", str(recording), "--out", str(tmp_path / "c"),
                "--freeze-vlm", "--steps", "1"])
     assert rc == 2

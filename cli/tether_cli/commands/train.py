@@ -106,6 +106,10 @@ def add_arguments(p) -> None:
                         "sample's VLM features are computed once and reused, so later passes "
                         "over the data cost the expert's step only (no localisation heads or "
                         "scene views; see docs/training.md)")
+    p.add_argument("--feature-cache", default="", metavar="FILE",
+                   help="with --freeze-vlm: read the features from FILE where it was written "
+                        "for the same VLM, recordings and settings, and write them there at "
+                        "the end, so the next frozen stage skips the slow first pass")
     p.add_argument("--no-progress", action="store_true",
                    help="no progress bar: a progress line in the log every minute instead")
 
@@ -138,6 +142,7 @@ def run(args) -> int:
                           drop_retry_rise=args.drop_retry_rise,
                           scene_views=tuple(args.scene_views), scene_batch=args.scene_batch,
                           scene_val_every=args.scene_val_every, freeze_vlm=args.freeze_vlm,
+                          feature_cache=args.feature_cache,
                           progress=not args.no_progress)
         tr = train(cfg)
     except (TrainError, DatasetError) as e:

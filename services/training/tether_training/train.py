@@ -103,6 +103,7 @@ class TrainConfig:
     # Train only the action expert on the `init` checkpoint's VLM, whose features per sample
     # are computed once (feature_cache.py): no localisation heads, no scene views.
     freeze_vlm: bool = False
+    feature_cache: str = ""        # freeze_vlm: a file of those features, read and rewritten
 
     def __post_init__(self) -> None:
         if not self.episodes:
@@ -128,6 +129,8 @@ class TrainConfig:
             raise TrainError("freeze_vlm trains only the action expert on a trained VLM: init "
                              "must be a checkpoint directory, and scene_views and aux_point "
                              "(which train the VLM's heads) must be off")
+        if self.feature_cache and not self.freeze_vlm:
+            raise TrainError("feature_cache keeps a frozen VLM's features: it needs freeze_vlm")
         if self.target_token and not self.aux_weight and not self.freeze_vlm:
             raise TrainError("target_token's prediction is trained by the localisation loss: "
                              "it needs aux_weight > 0")
@@ -390,9 +393,12 @@ class Trainer:
             if cfg.aux_weight and not cfg.freeze_vlm else None
         self.features = None
         if cfg.freeze_vlm:
-            from tether_training.feature_cache import FeatureCache
+            from tether_training.feature_cache import FeatureCache, fingerprint
 
             self.features = FeatureCache(self.vlm)
+            if cfg.feature_cache:
+                self.features_fp = fingerprint(self.vlm, self.ds, cfg)
+                self.features.load(cfg.feature_cache, self.features_fp)
         if self.aux is not None and self.vlm.target is not None:
             # one pool and one named head: the encoder's, which the expert reads
             self.aux["named"] = self.vlm.target.named
@@ -630,6 +636,8 @@ class Trainer:
                 "scene_validation": self.scene_val_log,
                 "frozen_vlm_samples_encoded": (self.features.computed
                                                if self.features is not None else None),
+                "frozen_vlm_samples_loaded": (self.features.loaded
+                                              if self.features is not None else None),
                 "losses": self.losses,
                 "aux_losses": [None if math.isnan(a) else a for a in self.aux_losses]}
 
@@ -753,6 +761,8 @@ def train(cfg: TrainConfig) -> Trainer:
                                   tr.scene_val_log[-1]["step"] != len(tr.losses)):
         _log_scene_validation(tr)
     tr.save()
+    if cfg.feature_cache and tr.features.computed:
+        tr.features.save(cfg.feature_cache, tr.features_fp)
     return tr
 
 
