@@ -133,6 +133,67 @@ def test_progress_records_where_the_gripper_first_closed() -> None:
     assert "served target error / along (median)" in table and "4.0 / -2.0 cm" in table
 
 
+def test_progress_records_which_arms_held_the_target_aloft() -> None:
+    """ALOHA's transfer: the reaching arm lifts the cube, the receiving arm lifts it after
+    the hand-off. An arm counts once its gripper is closed within HELD_M of the cube raised
+    LIFTED_M off its start; an open arm beside it, or a closed one far away, does not. Real
+    ALOHA kinematics."""
+    from tether_schemas import EpisodeStatus
+    from tether_sim.embodiment import describe_scene
+    from tether_sim.gateway import build_scene
+    from tether_sim.ik import Kinematics
+    from tether_training.evaluate import (HELD_M, LIFTED_M, Cell, EpisodeResult, Progress,
+                                          format_table)
+
+    scene = build_scene("aloha")
+    kin = Kinematics(describe_scene(scene, width=64, height=64, camera_rate_hz=10,
+                                    control_rate_hz=500))
+    assert len(kin.arms) == 2
+    home = scene.home.copy()
+    st = EpisodeStatus(instruction="transfer the red cube to the green square on the left "
+                                   "side of the table")
+    cube = st.objects.add(name="red_cube")
+    cube.pose.rotation.w = 1.0
+
+    def put(xyz) -> None:
+        cube.pose.translation.x, cube.pose.translation.y, cube.pose.translation.z = xyz
+
+    put((0.0, 0.5, 0.02))
+    p = Progress(kin, st)
+    p.update(st, home)
+    closed = {i: home.copy() for i in kin.arms}
+    for i, arm in kin.arms.items():
+        g = arm.gripper
+        closed[i][g] -= 0.5 * (kin.upper[g] - kin.lower[g])
+    tool = {i: kin.fk(i, home)[0] for i in kin.arms}
+    # Raised under arm 1's open hand: nobody holds it.
+    put(tool[1] + [0.0, 0.0, -0.01])
+    assert tool[1][2] - 0.01 - 0.02 >= LIFTED_M
+    p.update(st, home)
+    assert p.lifted_by == set()
+    # Arm 1 closed on it: held. Arm 0 closed, but far from it: not.
+    both = closed[1].copy()
+    both[kin.arms[0].gripper] = closed[0][kin.arms[0].gripper]
+    assert np.linalg.norm(tool[0] - tool[1]) > 3 * HELD_M
+    p.update(st, both)
+    assert p.lifted_by == {1}
+    # Set down on the table by arm 1: lifting nothing more. Then raised in arm 0's hand.
+    put((0.0, 0.5, 0.02))
+    p.update(st, both)
+    put(tool[0] + [0.0, 0.0, -HELD_M / 2])
+    p.update(st, both)
+    assert p.lifted_by == {0, 1}
+
+    c = Cell("transfer_cube", "original", [
+        EpisodeResult("transfer_cube", "original", "x", 1, True, 20.0, lifted_by=(0, 1)),
+        EpisodeResult("transfer_cube", "original", "x", 2, False, None, lifted_by=(1,)),
+        EpisodeResult("transfer_cube", "original", "x", 3, False, None)])
+    assert c.summary()["lifted_by_arm"] == {"0": 1, "1": 2}
+    assert "0: 1, 1: 2" in format_table([c])
+    assert Cell("t", "original", [EpisodeResult("t", "original", "x", 1, False, None)]
+                ).summary()["lifted_by_arm"] == {}
+
+
 def test_episode_trace_records_the_gripper_path_and_plots_it(tmp_path) -> None:
     """`tether eval --traces`: joint states thinned to the trace rate, the tool point from the
     sim's own FK, the objects at every poll, a JSON file and a PNG."""

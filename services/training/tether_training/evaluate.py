@@ -150,6 +150,9 @@ class EpisodeResult:
     first_close_along_m: float | None = None
     first_close_across_m: float | None = None
     closes: int = 0                               # gripper closes (a retry makes it 2+)
+    # the arms (kinematics' indices) that held the target aloft (Progress.lifted_by): on
+    # ALOHA's transfer both do, so a lift by the reaching arm alone is a failed hand-off
+    lifted_by: tuple[int, ...] = ()
     target: str | None = None                     # the named object (the reset's instruction)
     # with traces, for a policy with a target input: the VLM target the expert was served
     # before the first close, against the named object (`served_target`)
@@ -163,6 +166,8 @@ LIFTED_M = 0.03      # a target raised this much off its start has been grasped
 CLOSED_FRACTION = 0.1  # a gripper this fraction of its range below its start has closed
 REOPENED_FRACTION = 0.05  # ... and has opened again once back within this fraction of it
 ON_TARGET_M = 0.03   # a first close this near (horizontally) the named object is "on" it
+HELD_M = 0.05        # a closed tool this near a lifted target holds it (ALOHA's holding arm
+                     # measured 0.5-4.1 cm from the cube's centre, the other 10-29 cm)
 
 
 def target_object(status):
@@ -192,6 +197,7 @@ class Progress:
         self.first_close_t: float | None = None    # the poll's time (update's clock)
         self.closes = 0
         self._closed: dict[int, bool] = {}
+        self.lifted_by: set[int] = set()         # arms that held the target aloft
         self._last: tuple[float, dict[int, np.ndarray]] | None = None  # previous poll's tools
         self.tool0: dict[int, np.ndarray] = {}   # each tool where the episode started
 
@@ -213,6 +219,9 @@ class Progress:
         if self.first_close_nearest is None:
             self._first_close(status, q, tools, p, now)
         self._count_closes(q)
+        if p[2] - self.z0 >= LIFTED_M:
+            self.lifted_by.update(i for i, xyz in tools.items()
+                                  if self._closed.get(i) and np.linalg.norm(xyz - p) <= HELD_M)
         self._last = (now, tools)
 
     def _count_closes(self, q) -> None:
@@ -312,7 +321,11 @@ class Cell:
                 "served_target_along_m_median": _median(
                     [r.served_target_along_m for r in self.results]),
                 "regrasped": sum(r.closes >= 2 for r in self.results),
-                "regrasped_successes": sum(r.closes >= 2 and r.success for r in self.results)}
+                "regrasped_successes": sum(r.closes >= 2 and r.success for r in self.results),
+                # per arm, the episodes in which it held the target aloft
+                "lifted_by_arm": {str(a): sum(a in r.lifted_by for r in self.results)
+                                  for a in sorted({a for r in self.results
+                                                   for a in r.lifted_by})}}
 
 
 def _median(vals: list[float | None]) -> float | None:
@@ -574,7 +587,8 @@ class EvalStack:
                           first_close_speed_m_s=_round(progress.first_close_speed_m_s),
                           first_close_along_m=_round(progress.first_close_along_m),
                           first_close_across_m=_round(progress.first_close_across_m),
-                          closes=progress.closes, target=progress.name)
+                          closes=progress.closes, target=progress.name,
+                          lifted_by=tuple(sorted(progress.lifted_by)))
         if self.target_log is not None and trace is not None:
             fc = progress.first_close_t
             self._served_targets(r, st, progress, None if fc is None else w0 + (fc - t0), w0, w1)
@@ -676,7 +690,7 @@ def format_table(cells: list[Cell]) -> str:
     rows = [("task", "wording", "n", "success", "rate", "95% CI", "t_success (median)",
              "lifted", "closest (median)", "1st close: on / nearest named / closed",
              "1st close miss: along / |across| (median)", "speed at 1st close (median)",
-             "regrasped (succeeded)")]
+             "regrasped (succeeded)", "lifted by arm")]
     sums = [c.summary() for c in cells]
     for s in sums:
         t = s["time_to_success_s_median"]
@@ -691,7 +705,8 @@ def format_table(cells: list[Cell]) -> str:
                      f"{s['closed']}",
                      "-" if al is None else f"{100 * al:+.1f} / {100 * ac:.1f} cm",
                      "-" if v is None else f"{100 * v:.1f} cm/s",
-                     f"{s['regrasped']} ({s['regrasped_successes']})"))
+                     f"{s['regrasped']} ({s['regrasped_successes']})",
+                     ", ".join(f"{a}: {k}" for a, k in s["lifted_by_arm"].items()) or "-"))
     if any(s["served_target_error_m_median"] is not None for s in sums):
         rows[0] += ("served target error / along (median)",)
         for i, s in enumerate(sums, 1):
