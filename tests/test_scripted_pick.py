@@ -171,7 +171,8 @@ def test_miss_fraction_is_refused_where_no_retry_exists(launch) -> None:
                              ("--correct-fraction", "0.5", "no correcting demonstrator"),
                              ("--correct-fraction", "-1", "expected 0..1"),
                              ("--recentre-fraction", "0.5", "no re-centring demonstrator"),
-                             ("--recentre-fraction", "2", "expected 0..1")):
+                             ("--recentre-fraction", "2", "expected 0..1"),
+                             ("--handoff-recentre-fraction", "2", "expected 0..1")):
         src = launch.python_module(
             f"demo{flag}{frac}", "tether_sim.scripted", "--robot-id", ROBOT, "--pattern",
             "pick", flag, frac, "--connect", sim_ep)
@@ -188,3 +189,17 @@ def test_aloha_transfer_succeeds_within_limits(launch) -> None:
     r = run_demo(launch, "aloha", "transfer_cube", seed, episodes=2, timeout_s=60.0)
     assert_demo_ok(r, seed, episodes=2)
     assert "grasp failed" not in r["log"], r["log"][-3000:]
+
+
+def test_aloha_handoff_recentre_demonstration_succeeds(launch) -> None:
+    """`--handoff-recentre-fraction 1`: the right arm lowers the cube beside the hand-off
+    point and moves it over before the release (the geometry:
+    test_demonstrator_handoff.py); the transfer still succeeds within the limits, and the
+    chunks up to the move over are marked as the perturbation, none after."""
+    seed = 2
+    r = run_demo(launch, "aloha", "transfer_cube", seed, timeout_s=45.0,
+                 extra=("--handoff-recentre-fraction", "1"))
+    assert_demo_ok(r, seed)
+    line = r["lines"][0]
+    assert line["handoff_recentred"] and line["first_grasp"] == "done", line
+    assert_leading_perturbation(r["chunk_ids"])

@@ -208,7 +208,8 @@ def pick_place_segments(cube: Obj, target: Obj, rng: np.random.Generator, *, arm
                         close_s: float = 1.6, open_s: float = 1.6, release_grip: float | None = None,
                         go_home: bool = True, home_arms: tuple[int, ...] = (),
                         settle_s: float = 0.0, off: np.ndarray | None = None,
-                        low: np.ndarray | None = None) -> list[Segment]:
+                        low: np.ndarray | None = None,
+                        place_off: np.ndarray | None = None) -> list[Segment]:
     """Approach above the cube, descend, close, lift, carry above the target, lower, open,
     retreat, return home. Seeded variety: approach height, speed, grasp offsets, drop point.
     `clearance`: carry height above the drop point, and the retreat. `release_grip`: the
@@ -218,7 +219,10 @@ def pick_place_segments(cube: Obj, target: Obj, rng: np.random.Generator, *, arm
     offset [2] of the approach point; the arm then corrects, at the approach height, to above
     the grasp before it descends (`correction_offset`). `low`: [3] offset (x, y, z) of the
     descent's end from the grasp point; the hand then re-centres there, low over the table,
-    and descends the rest before it closes (`recentre_offset`)."""
+    and descends the rest before it closes (`recentre_offset`). `place_off`: a horizontal
+    offset [2] of where the carry and the lowering end from the drop point; the hand then
+    moves over, at the release height, to the drop point before it opens
+    (`handoff_offset`)."""
     speed = rng.uniform(0.15, 0.3)                 # m/s, free Cartesian moves
     slow = 0.5 * speed                             # near the cube and the target
     approach = rng.uniform(0.06, 0.12)             # m above the grasp point
@@ -232,6 +236,7 @@ def pick_place_segments(cube: Obj, target: Obj, rng: np.random.Generator, *, arm
     drop = np.array([*drop_xy, floor + cube.half[2] + rng.uniform(0.01, 0.025)])
     carry_z = max(lift, drop[2] + clearance)
     lifted = np.array([*grasp[:2], carry_z])
+    placed = drop if place_off is None else drop + (*place_off, 0.0)
     # where the descent starts: above the grasp point, or above the re-centring's start
     above = grasp + (0, 0, approach) + ((0, 0, 0) if low is None else (*low[:2], 0.0))
     first = above if off is None else above + (*off, 0.0)
@@ -252,8 +257,12 @@ def pick_place_segments(cube: Obj, target: Obj, rng: np.random.Generator, *, arm
         *([Segment("settle", settle_s, ee={arm: (grasp, yaw)})] if settle_s > 0 else []),
         Segment("close", close_s, grip={arm: closed_grip}, gate=(arm,)),
         Segment("lift", 0.8, slow, ee={arm: (lifted, yaw)}),
-        Segment("carry", 1.0, speed, ee={arm: (np.array([*drop[:2], carry_z]), 0.0)}),
-        Segment("lower", 0.8, slow, ee={arm: (drop, 0.0)}),
+        Segment("carry", 1.0, speed, ee={arm: (np.array([*placed[:2], carry_z]), 0.0)}),
+        Segment("lower", 0.8, slow, ee={arm: (placed, 0.0)}),
+        # Learned right arms lowered the cube 2-8 cm from the hand-off point and held it
+        # there without a release (session 26): these show moving over before the release.
+        *([Segment("recentre_place", 0.6, 0.5 * slow, ee={arm: (drop, 0.0)})]
+          if place_off is not None else []),
         Segment("open", open_s, grip={arm: open_grip if release_grip is None
                                       else release_grip}),
         Segment("retreat", 0.8, slow, ee={arm: (drop + (0, 0, clearance), 0.0)}),
@@ -398,12 +407,25 @@ ALOHA_HANDOFF = (0.0, 0.5)    # m, table midline: both arms reach it top-down
 ALOHA_RELEASE = 0.05          # m, gripper target of a release (0.021 closed .. 0.057 open)
 
 
+# m, a hand-off re-centring demonstration lowers the cube this far (any direction) from the
+# hand-off point: learned right arms held it 2-8 cm off (session 26 traces).
+HANDOFF_OFF_M = (0.015, 0.04)
+
+
+def handoff_offset(rng: np.random.Generator) -> np.ndarray:
+    """The horizontal offset [2] of a hand-off re-centring's lowering from the drop point."""
+    a = rng.uniform(-math.pi, math.pi)
+    return rng.uniform(*HANDOFF_OFF_M) * np.array([math.cos(a), math.sin(a)])
+
+
 def plan_aloha_transfer(desc: EmbodimentDescription, kin: Kinematics, status: EpisodeStatus,
-                        q_start: np.ndarray, rng: np.random.Generator, settle_s: float = 0.0
-                        ) -> Plan:
+                        q_start: np.ndarray, rng: np.random.Generator, settle_s: float = 0.0,
+                        handoff_recentre: np.random.Generator | None = None) -> Plan:
     """ALOHA `transfer_cube` as a hand-off on the table: the right arm picks the cube and sets
     it down on the midline (the target zone is beyond its top-down reach), the left arm picks
-    it there and places it in the target zone. Both grasp top-down (gripper x axis down)."""
+    it there and places it in the target zone. Both grasp top-down (gripper x axis down).
+    `handoff_recentre`: a generator that lowers the cube beside the hand-off point
+    (`handoff_offset`); the right arm then moves it over, low, before the release."""
     objs = objects(status)
     if "red_cube" not in objs or "target_zone" not in objs:
         raise DemoError(f"transfer_cube needs red_cube and target_zone, got {sorted(objs)}")
@@ -421,14 +443,21 @@ def plan_aloha_transfer(desc: EmbodimentDescription, kin: Kinematics, status: Ep
     # the right arm goes home while the left arm approaches the hand-off.
     kw = dict(home=kin.scene.home, grasp_dz=0.008, lift=0.08, clearance=0.06, close_s=1.1,
               open_s=1.0, release_grip=ALOHA_RELEASE, settle_s=settle_s)
+    place_off = None if handoff_recentre is None else handoff_offset(handoff_recentre)
     segs = []
-    for arm, obj, target, extra in ((right, cube, handoff, dict(go_home=False)),
+    for arm, obj, target, extra in ((right, cube, handoff,
+                                     dict(go_home=False, place_off=place_off)),
                                     (left, placed, objs["target_zone"],
                                      dict(home_arms=(right,)))):
         g = desc.joints[kin.arms[arm].gripper]
         segs += pick_place_segments(obj, target, rng, arm=arm, open_grip=g.max_position,
                                     closed_grip=g.min_position, **kw, **extra)
-    return Planner(desc, kin, speed_fraction=0.7, rot0=rot0).build(q_start, segs)
+    plan = Planner(desc, kin, speed_fraction=0.7, rot0=rot0).build(q_start, segs)
+    if place_off is not None:
+        # the pick and the lowering beside the point are the perturbation; the move over and
+        # the rest of the hand-off the lesson
+        plan.perturbed_until = plan.names.index("recentre_place")
+    return plan
 
 
 PLANNERS = {("robot_ur5e", "pick"): plan_ur5e_pick,
@@ -439,6 +468,8 @@ RETRY_PLANNERS = {("robot_ur5e", "pick"): plan_ur5e_retry}
 # These planners also take `correct=` (approaches that end off the grasp point, corrected)
 # and `recentre=` (descents that end beside it, re-centred low).
 CORRECTING = frozenset({("robot_ur5e", "pick")})
+# These take `handoff_recentre=` (a hand-off's cube lowered beside the point, moved over).
+HANDOFF_RECENTRING = frozenset({("robot_aloha", "pick")})
 
 
 # -- execution -----------------------------------------------------------------------------

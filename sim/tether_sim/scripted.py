@@ -68,6 +68,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                         "miss) end the descent 1.5-3 cm beside the grasp point, 0.5-2 cm "
                         "above it, then move over low before the close (demonstrations of "
                         "re-centring)")
+    p.add_argument("--handoff-recentre-fraction", type=float, default=0.0, metavar="F",
+                   help="pick, ALOHA: in this fraction of episodes the right arm lowers the "
+                        "cube 1.5-4 cm beside the hand-off point, then moves it over, low, "
+                        "before the release (demonstrations of arriving before releasing)")
     p.add_argument("--settle", type=float, default=0.0, metavar="S",
                    help="pick: hold still at the grasp point S seconds before each close "
                         "(0..%g; default 0)" % MAX_SETTLE_S)
@@ -248,6 +252,15 @@ def run_demonstrations(args: argparse.Namespace, src: Source, desc: EmbodimentDe
     if args.recentre_fraction > 0 and (desc.platform, args.pattern) not in demo.CORRECTING:
         log.error("--recentre-fraction: no re-centring demonstrator for %s", desc.platform)
         return 2
+    if not 0.0 <= args.handoff_recentre_fraction <= 1.0:
+        log.error("--handoff-recentre-fraction %s: expected 0..1",
+                  args.handoff_recentre_fraction)
+        return 2
+    if args.handoff_recentre_fraction > 0 and \
+            (desc.platform, args.pattern) not in demo.HANDOFF_RECENTRING:
+        log.error("--handoff-recentre-fraction: no hand-off demonstrator for %s",
+                  desc.platform)
+        return 2
     kin = Kinematics(desc)
     home = kin.scene.home
     for i in range(args.episodes):
@@ -269,9 +282,13 @@ def run_demonstrations(args: argparse.Namespace, src: Source, desc: EmbodimentDe
         recentre_rng = np.random.default_rng([seed, 3])
         recentre = (recentre_rng if miss is None
                     and recentre_rng.random() < args.recentre_fraction else None)
+        handoff_rng = np.random.default_rng([seed, 4])
+        handoff = (handoff_rng if handoff_rng.random() < args.handoff_recentre_fraction
+                   else None)
         extra = {**({} if miss is None else {"miss": miss}),
                  **({} if correct is None else {"correct": correct}),
-                 **({} if recentre is None else {"recentre": recentre})}
+                 **({} if recentre is None else {"recentre": recentre}),
+                 **({} if handoff is None else {"handoff_recentre": handoff})}
         try:
             plan = planner(desc, kin, status, q0, rng, settle_s=args.settle, **extra)
         except (demo.DemoError, IkError) as e:
@@ -310,6 +327,7 @@ def run_demonstrations(args: argparse.Namespace, src: Source, desc: EmbodimentDe
                           "result": result, "first_grasp": first,
                           "missed": miss is not None, "corrected": correct is not None,
                           "recentred": recentre is not None,
+                          "handoff_recentred": handoff is not None,
                           "duration_s": round(time.monotonic() - t0, 2)}),
               flush=True)
         log.info("episode %d (seed %d): %s, success %s", i, seed, result, final.success)

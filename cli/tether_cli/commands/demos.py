@@ -31,6 +31,10 @@ def add_arguments(p) -> None:
                         "with a deliberate miss) 1.5-3 cm beside the grasp point and 0.5-2 cm "
                         "above it, then move over low before the close (teaches re-centring; "
                         "default 0)")
+    p.add_argument("--handoff-recentre-fraction", type=float, default=0.0, metavar="F",
+                   help="pick (ALOHA): in this fraction of episodes the right arm lowers the "
+                        "cube 1.5-4 cm beside the hand-off point, then moves it over, low, "
+                        "before the release (teaches arriving before releasing; default 0)")
 
 
 def run(args) -> int:
@@ -49,7 +53,8 @@ def run(args) -> int:
                              episode_s=args.episode_timeout, cameras=not args.no_cameras,
                              miss_fraction=args.miss_fraction, settle_s=args.settle,
                              correct_fraction=args.correct_fraction,
-                             recentre_fraction=args.recentre_fraction)
+                             recentre_fraction=args.recentre_fraction,
+                             handoff_recentre_fraction=args.handoff_recentre_fraction)
             path, eps = record_demos(cfg)
         except (ValueError, FileNotFoundError, RuntimeError) as e:
             log.error("%s: %s", task, e)

@@ -46,6 +46,8 @@ class DemoConfig:
     settle_s: float = 0.0        # pick: hold still at the grasp point this long before a close
     correct_fraction: float = 0.0  # pick: episodes whose approach ends off, then corrects
     recentre_fraction: float = 0.0  # pick: episodes whose descent ends beside, then re-centres
+    # pick, ALOHA: episodes whose hand-off lowers the cube beside the point, then moves it over
+    handoff_recentre_fraction: float = 0.0
 
     def __post_init__(self) -> None:
         embodiment_for(self.task)
@@ -65,6 +67,13 @@ class DemoConfig:
             raise ValueError(f"recentre_fraction {self.recentre_fraction}: expected 0..1")
         if self.recentre_fraction > 0 and self.pattern != "pick":
             raise ValueError("recentre_fraction needs the pick demonstrator")
+        if not 0.0 <= self.handoff_recentre_fraction <= 1.0:
+            raise ValueError(f"handoff_recentre_fraction {self.handoff_recentre_fraction}: "
+                             f"expected 0..1")
+        if self.handoff_recentre_fraction > 0 and (self.pattern != "pick"
+                                                   or embodiment_for(self.task) != "aloha"):
+            raise ValueError("handoff_recentre_fraction needs the pick demonstrator on an "
+                             "ALOHA task (a hand-off)")
         from tether_sim.scripted import MAX_SETTLE_S   # the demonstrator's own bound
         if not 0.0 <= self.settle_s <= MAX_SETTLE_S:
             raise ValueError(f"settle_s {self.settle_s}: expected 0..{MAX_SETTLE_S:g} s")
@@ -140,6 +149,7 @@ def _run_pick(cfg: DemoConfig, stack: Stack, bus, sm_bin: Path, sim_ep: str, sm_
                        "--miss-fraction", str(cfg.miss_fraction), "--settle", str(cfg.settle_s),
                        "--correct-fraction", str(cfg.correct_fraction),
                        "--recentre-fraction", str(cfg.recentre_fraction),
+                       "--handoff-recentre-fraction", str(cfg.handoff_recentre_fraction),
                        "--connect", sim_ep,
                        "--connect", sm_ep)
     deadline = time.monotonic() + cfg.episodes * cfg.episode_s + 30
