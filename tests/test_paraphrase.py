@@ -13,6 +13,7 @@ from tether_training.paraphrase import (
 )
 
 INSTRUCTIONS = [f"pick up the {c} cube and place it in the grey bin" for c in ("red", "green", "blue")]
+TRANSFER = "transfer the red cube to the green square on the left side of the table"  # ALOHA
 
 
 def _words(text: str) -> set[str]:
@@ -22,8 +23,9 @@ def _words(text: str) -> set[str]:
 def test_held_out_wordings_never_appear_in_training() -> None:
     held = held_out_words()
     assert {"lift", "get", "brick", "box", "kindly"} <= held
+    assert {"hand", "shift", "patch", "across"} <= held     # ALOHA's transfer
     assert not held & {"scarlet", "emerald", "azure"}   # colour words are all trained
-    for ins in INSTRUCTIONS:
+    for ins in INSTRUCTIONS + [TRANSFER]:
         train, test = training_wordings(ins), held_out_wordings(ins)
         assert len(train) > 50 and len(test) > 50
         assert not set(train) & set(test)
@@ -34,8 +36,14 @@ def test_held_out_wordings_never_appear_in_training() -> None:
         para = Paraphraser(seed=3)
         drawn = {para(ins) for _ in range(3000)}
         assert drawn <= set(train) and len(drawn) > 0.8 * len(train)
-    assert training_wordings("transfer the red cube to the green square") == \
-        ["transfer the red cube to the green square"]
+    # The transfer's wordings keep the task's parts: the cube's colour and the green square.
+    for w in training_wordings(TRANSFER) + held_out_wordings(TRANSFER):
+        assert _words(w) & {"red", "crimson", "scarlet"} and "green" in _words(w), w
+        assert not _words(w) & {"bin", "container", "box"}, w
+    assert training_wordings(TRANSFER)[0] == TRANSFER
+    # What parses as no task passes through.
+    assert training_wordings("wave at the camera") == ["wave at the camera"]
+    assert held_out_wordings("wave at the camera") == []
 
 
 def test_word_noise_edits_one_word_keeps_the_colour_and_never_writes_a_held_out_word() -> None:

@@ -471,8 +471,9 @@ def test_paraphrase_cells_only_for_tasks_with_paraphrases() -> None:
 
     assert _kinds_for("pick_cube", INSTRUCTIONS[0], KINDS) == KINDS
     assert _kinds_for("transfer_cube", "transfer the red cube to the green square", KINDS) == \
-        ("original",)
-    assert _kinds_for("transfer_cube", "transfer the red cube", ("held_out",)) == ()
+        KINDS
+    assert _kinds_for("wave", "wave at the camera", KINDS) == ("original",)
+    assert _kinds_for("wave", "wave at the camera", ("held_out",)) == ()
 
 
 def test_colour_jitter_is_brightness_then_contrast_then_saturation() -> None:

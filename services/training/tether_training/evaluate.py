@@ -657,8 +657,9 @@ class EvalStack:
 
 
 def _kinds_for(task: str, instruction: str, kinds: tuple[str, ...]) -> tuple[str, ...]:
-    """Paraphrase kinds only where the task's instruction has paraphrases (the pick tasks);
-    for the others a `seen` or `held_out` cell would repeat the original wording."""
+    """Paraphrase kinds only where the task's instruction has paraphrases (`paraphrase.parse`:
+    UR5e's pick, ALOHA's transfer); for others a `seen` or `held_out` cell would repeat the
+    original wording."""
     if held_out_wordings(instruction):
         return kinds
     out = tuple(k for k in kinds if k == "original")

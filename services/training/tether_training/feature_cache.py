@@ -29,6 +29,7 @@ import numpy as np
 import torch
 
 from tether_training.forward import Batch, Features, vlm_features
+from tether_training.paraphrase import training_wordings
 
 log = logging.getLogger("tether.training")
 
@@ -38,7 +39,8 @@ FORMAT = "tether-feature-cache/1"
 def fingerprint(vlm, ds, cfg) -> str:
     """sha256 over what cached features depend on: the VLM's weights and config, the
     recordings (path, size, modification time), the dataset's config and sample order, and
-    the augmentation settings (`TrainConfig`) a sample's first draw used."""
+    the augmentation a sample's first draw used (`TrainConfig`'s settings, and the training
+    wordings of each recorded instruction)."""
     h = hashlib.sha256(FORMAT.encode())
     for k, v in sorted(vlm.state_dict().items()):
         h.update(k.encode())
@@ -51,6 +53,8 @@ def fingerprint(vlm, ds, cfg) -> str:
     h.update(np.asarray(ds.index, dtype=np.int64).tobytes())
     h.update(repr((cfg.jitter, cfg.prompt_dropout, cfg.paraphrase_keep,
                    cfg.word_noise)).encode())
+    for ins in sorted({e.instruction for e in ds.episodes}):   # the paraphrases drawn from
+        h.update(repr(training_wordings(ins)).encode())
     return h.hexdigest()
 
 

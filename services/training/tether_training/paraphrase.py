@@ -1,11 +1,12 @@
 """Instruction paraphrases composed from parts, with a held-out vocabulary for evaluation.
 
-A pick-and-place instruction is parsed into (colour, destination) and re-rendered from a verb,
+An instruction is parsed into (task template, colour) and re-rendered from a verb,
 a colour synonym, an object noun, a destination phrase, a clause order and a polite prefix.
 Every part list is split into TRAIN and HELD_OUT words: training only ever composes TRAIN
 parts, so an evaluation wording that contains a HELD_OUT part is one the policy has never
-read (tests check that no held-out word can appear in a training wording). Instructions that
-do not parse (e.g. ALOHA's transfer task) are passed through unchanged.
+read (tests check that no held-out word can appear in a training wording). There is one
+`Template` of parts per task: UR5e's pick-and-place and ALOHA's transfer. Instructions that
+parse as neither are passed through unchanged.
 """
 
 from __future__ import annotations
@@ -25,67 +26,106 @@ COLOURS_TRAIN: dict[str, tuple[str, ...]] = {
     "blue": ("blue", "navy", "azure"),
 }
 COLOURS_HELD_OUT: dict[str, tuple[str, ...]] = {"red": (), "green": (), "blue": ()}
-VERBS_TRAIN = ("pick up", "grab", "take")
-VERBS_HELD_OUT = ("lift", "get")
 OBJECTS_TRAIN = ("cube", "block")
 OBJECTS_HELD_OUT = ("brick",)
-# Destination clauses (after the object) and fronted destinations (clause reordering).
-DEST_TRAIN = ("put it in the bin", "place it into the container", "place it in the grey bin")
-DEST_HELD_OUT = ("drop it in the box",)
-FRONT_TRAIN = ("into the bin, put", "in the container, place")   # "<fronted destination>, <verb>"
-FRONT_HELD_OUT = ("into the box, drop",)
 POLITE_TRAIN = ("", "please ", "could you ")
 POLITE_HELD_OUT = ("kindly ",)
 
-_PICK = re.compile(r"\b(?:pick up|grab|take|lift|get)\s+the\s+(\w+)\s+(?:cube|block|brick)\b", re.I)
+
+@dataclass(frozen=True)
+class Template:
+    """One task's instruction parts. A wording is "<polite><verb> the <colour> <object>
+    <join><destination>", or with the destination fronted, "<fronted destination>,
+    <polite><fronted verb> the <colour> <object>"."""
+
+    name: str
+    pattern: re.Pattern       # group 1: the colour word of the object
+    verbs: tuple[str, ...]
+    verbs_held_out: tuple[str, ...]
+    dests: tuple[str, ...]
+    dests_held_out: tuple[str, ...]
+    fronts: tuple[str, ...]   # "<fronted destination>, <verb>"
+    fronts_held_out: tuple[str, ...]
+    join: str                 # between the object and the destination
+
+    def train_parts(self) -> tuple[str, ...]:
+        return self.verbs + self.dests + self.fronts
+
+    def held_out_parts(self) -> tuple[str, ...]:
+        return self.verbs_held_out + self.dests_held_out + self.fronts_held_out
+
+
+_OBJ = r"\s+the\s+(\w+)\s+(?:cube|block|brick)\b"
+# UR5e pick_cube: the named cube into the bin, among distractors.
+PICK = Template(
+    "pick", re.compile(r"\b(?:pick up|grab|take|lift|get)" + _OBJ, re.I),
+    verbs=("pick up", "grab", "take"), verbs_held_out=("lift", "get"),
+    dests=("put it in the bin", "place it into the container", "place it in the grey bin"),
+    dests_held_out=("drop it in the box",),
+    fronts=("into the bin, put", "in the container, place"),
+    fronts_held_out=("into the box, drop",), join="and ")
+# ALOHA transfer_cube: the cube from the right arm to the left, onto the green square. The
+# square's colour word stays: it names the place, not the object.
+TRANSFER = Template(
+    "transfer", re.compile(r"\b(?:transfer|move|pass|hand over|shift)" + _OBJ, re.I),
+    verbs=("transfer", "move", "pass"), verbs_held_out=("hand over", "shift"),
+    dests=("to the green square on the left side of the table", "to the green square on the "
+           "left", "onto the green square", "to the green target on the left"),
+    dests_held_out=("across to the green patch on the left",),
+    fronts=("to the green square on the left, move", "onto the green square, transfer"),
+    fronts_held_out=("across to the green patch, shift",), join="")
+TEMPLATES = (PICK, TRANSFER)
 
 
 @dataclass(frozen=True)
-class PickPhrase:
-    colour: str   # canonical colour key (red, green, blue)
+class Phrase:
+    colour: str          # canonical colour key (red, green, blue)
+    template: Template
 
 
-def parse(instruction: str) -> PickPhrase | None:
-    m = _PICK.search(instruction)
-    if not m:
-        return None
-    word = m.group(1).lower()
-    for key, words in {**COLOURS_TRAIN}.items():
-        if word in words or word in COLOURS_HELD_OUT[key]:
-            return PickPhrase(key)
+def parse(instruction: str) -> Phrase | None:
+    for t in TEMPLATES:
+        m = t.pattern.search(instruction)
+        if not m:
+            continue
+        word = m.group(1).lower()
+        for key, words in COLOURS_TRAIN.items():
+            if word in words or word in COLOURS_HELD_OUT[key]:
+                return Phrase(key, t)
     return None
 
 
 def _render(polite: str, verb: str, colour: str, obj: str, dest: str | None,
-            front: str | None) -> str:
+            front: str | None, join: str) -> str:
     if front is not None:
         # "into the bin, please put the red cube": the destination is fronted, its verb follows.
         where, fverb = front.split(", ")
         return f"{where}, {polite}{fverb} the {colour} {obj}"
-    return f"{polite}{verb} the {colour} {obj} and {dest}"
+    return f"{polite}{verb} the {colour} {obj} {join}{dest}"
 
 
-def _wordings(p: PickPhrase, held_out: bool) -> list[str]:
+def _wordings(p: Phrase, held_out: bool) -> list[str]:
     """All wordings from TRAIN parts (held_out=False) or the ones that use at least one
     HELD_OUT part (held_out=True), deduplicated, in a fixed order."""
     def parts(train, extra):
         return tuple(train) + (tuple(extra) if held_out else ())
 
+    t = p.template
     colours = parts(COLOURS_TRAIN[p.colour], COLOURS_HELD_OUT[p.colour])
     out: list[str] = []
-    held = set(VERBS_HELD_OUT) | set(OBJECTS_HELD_OUT) | set(DEST_HELD_OUT) | \
-        set(FRONT_HELD_OUT) | set(POLITE_HELD_OUT) | set(COLOURS_HELD_OUT[p.colour])
+    held = set(t.held_out_parts()) | set(OBJECTS_HELD_OUT) | set(POLITE_HELD_OUT) | \
+        set(COLOURS_HELD_OUT[p.colour])
     for polite, colour, obj in itertools.product(parts(POLITE_TRAIN, POLITE_HELD_OUT), colours,
                                                  parts(OBJECTS_TRAIN, OBJECTS_HELD_OUT)):
-        for verb, dest in itertools.product(parts(VERBS_TRAIN, VERBS_HELD_OUT),
-                                            parts(DEST_TRAIN, DEST_HELD_OUT)):
+        for verb, dest in itertools.product(parts(t.verbs, t.verbs_held_out),
+                                            parts(t.dests, t.dests_held_out)):
             used = {polite, colour, obj, verb, dest}
             if held_out == bool(used & held):
-                out.append(_render(polite, verb, colour, obj, dest, None))
-        for front in parts(FRONT_TRAIN, FRONT_HELD_OUT):
+                out.append(_render(polite, verb, colour, obj, dest, None, t.join))
+        for front in parts(t.fronts, t.fronts_held_out):
             used = {polite, colour, obj, front}
             if held_out == bool(used & held):
-                out.append(_render(polite, "", colour, obj, None, front))
+                out.append(_render(polite, "", colour, obj, None, front, t.join))
     return list(dict.fromkeys(out))
 
 
@@ -109,11 +149,14 @@ def _tokens(phrases) -> set[str]:
 
 
 def held_out_words() -> set[str]:
-    """Words of the held-out parts that no training part contains (for the leakage test)."""
-    train = _tokens(VERBS_TRAIN + OBJECTS_TRAIN + DEST_TRAIN + FRONT_TRAIN + POLITE_TRAIN +
+    """Words of the held-out parts (of every template) that no training part of any template
+    contains (for the leakage test)."""
+    train = _tokens(OBJECTS_TRAIN + POLITE_TRAIN +
+                    tuple(w for t in TEMPLATES for w in t.train_parts()) +
                     tuple(w for ws in COLOURS_TRAIN.values() for w in ws))
-    held = _tokens(VERBS_HELD_OUT + OBJECTS_HELD_OUT + DEST_HELD_OUT + FRONT_HELD_OUT +
-                   POLITE_HELD_OUT + tuple(w for ws in COLOURS_HELD_OUT.values() for w in ws))
+    held = _tokens(OBJECTS_HELD_OUT + POLITE_HELD_OUT +
+                   tuple(w for t in TEMPLATES for w in t.held_out_parts()) +
+                   tuple(w for ws in COLOURS_HELD_OUT.values() for w in ws))
     return held - train
 
 
