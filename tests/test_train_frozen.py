@@ -122,6 +122,21 @@ def test_feature_cache_file_is_reused_only_for_the_same_vlm_and_data(recording, 
                  (got.language_valid, want.language_valid)):
         assert torch.equal(x, y)
 
+    # Another stride: rows are per recorded sample (recording, episode, policy step), so a
+    # stride-8 run reads the stride-4 rows of its own samples, and writes back the others.
+    from tether_training.feature_cache import sample_keys
+
+    keys4 = sample_keys(first.ds)
+    cached4 = {keys4[i] for i in first.features._rows}
+    coarse = Trainer(cfg("f8", a, steps=2, stride=8))
+    keys8 = sample_keys(coarse.ds)
+    assert set(keys8) < set(keys4)
+    shared = set(keys8) & cached4
+    assert shared and coarse.features.loaded == len(shared)
+    assert coarse.features.save(cache, *coarse.features_key) == \
+        len(cached4 | {keys8[i] for i in coarse.features._rows})
+    assert Trainer(cfg("f4b", a, steps=2)).features.loaded == len(cached4)
+
     # Another VLM: the file is not used, and the run says why.
     caplog.clear()
     with caplog.at_level(logging.WARNING, logger="tether.training"):

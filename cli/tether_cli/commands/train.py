@@ -107,9 +107,11 @@ def add_arguments(p) -> None:
                         "over the data cost the expert's step only (no localisation heads or "
                         "scene views; see docs/training.md)")
     p.add_argument("--feature-cache", default="", metavar="FILE",
-                   help="with --freeze-vlm: read the features from FILE where it was written "
-                        "for the same VLM, recordings and settings, and write them there at "
-                        "the end, so the next frozen stage skips the slow first pass")
+                   help="with --freeze-vlm: read the samples' features from FILE where it "
+                        "was written for the same VLM and settings (per recorded sample, so "
+                        "another stride or more recordings reuse what they share), and write "
+                        "them there at the end, so the next frozen stage skips the slow "
+                        "first pass")
     p.add_argument("--no-progress", action="store_true",
                    help="no progress bar: a progress line in the log every minute instead")
 

@@ -324,6 +324,7 @@ class _Episode:
     named_cube: int = -1                     # CUBE_COLOURS index of the named cube, -1: none
     joints: np.ndarray | None = None         # [K, n_joints] native q(t_k)
     codec: object = None                     # the EmbodimentCodec of the description
+    file_index: int = 0                      # the episode's position in its recording
 
 
 def expand_episodes(pattern: str | list[str]) -> list[str]:
@@ -448,7 +449,7 @@ def _episode_samples(ep, path: str, index: int, cfg: DatasetConfig, codec) -> _E
         hist["cube_uv_mask"] = np.stack([p[1] for p in pix])
         hist["named_cube"] = cube_index(named.name)
     return _Episode(
-        path=path, index=index, task=ep.task, instruction=ep.instruction,
+        path=path, index=index, file_index=ep.index, task=ep.task, instruction=ep.instruction,
         platform=desc.platform, cameras=cams, steps=steps,
         states=np.stack(states).astype(np.float32),
         actions=(np.stack(actions) * amask).astype(np.float32), step_valid=valid,

@@ -393,12 +393,12 @@ class Trainer:
             if cfg.aux_weight and not cfg.freeze_vlm else None
         self.features = None
         if cfg.freeze_vlm:
-            from tether_training.feature_cache import FeatureCache, fingerprint
+            from tether_training.feature_cache import FeatureCache, fingerprint, sample_keys
 
             self.features = FeatureCache(self.vlm)
             if cfg.feature_cache:
-                self.features_fp = fingerprint(self.vlm, self.ds, cfg)
-                self.features.load(cfg.feature_cache, self.features_fp)
+                self.features_key = (fingerprint(self.vlm, self.ds, cfg), sample_keys(self.ds))
+                self.features.load(cfg.feature_cache, *self.features_key)
         if self.aux is not None and self.vlm.target is not None:
             # one pool and one named head: the encoder's, which the expert reads
             self.aux["named"] = self.vlm.target.named
@@ -762,7 +762,7 @@ def train(cfg: TrainConfig) -> Trainer:
         _log_scene_validation(tr)
     tr.save()
     if cfg.feature_cache and tr.features.computed:
-        tr.features.save(cfg.feature_cache, tr.features_fp)
+        tr.features.save(cfg.feature_cache, *tr.features_key)
     return tr
 
 
