@@ -80,3 +80,11 @@ def test_word_noise_edits_one_word_keeps_the_colour_and_never_writes_a_held_out_
     assert on.prompt(pf, train=False).instruction == ins
     with pytest.raises(TrainError, match="word_noise"):
         TrainConfig(episodes=("x",), out="y", word_noise=1.5)
+    # paraphrase_keep 1 keeps the recorded wording (ALOHA's transfer has paraphrases too)
+    aloha = PromptFields("robot_aloha", TRANSFER, 100, 50, "front")
+    keep = Augmenter(TrainConfig(episodes=("x",), out="y", paraphrase_keep=1.0), seed=0)
+    mixed = Augmenter(TrainConfig(episodes=("x",), out="y"), seed=0)
+    assert {keep.prompt(aloha).instruction for _ in range(50)} == {TRANSFER}
+    assert len({mixed.prompt(aloha).instruction for _ in range(50)}) > 10
+    with pytest.raises(TrainError, match="paraphrase_keep"):
+        TrainConfig(episodes=("x",), out="y", paraphrase_keep=1.5)

@@ -86,6 +86,10 @@ def add_arguments(p) -> None:
                    help="probability of one made-up-word edit of a training instruction "
                         "(insert, replace or drop a non-colour word; never a held-out word), "
                         "so that unseen wordings do not move the binding (0: off)")
+    p.add_argument("--paraphrase-keep", type=float, default=0.25, metavar="P",
+                   help="probability of keeping a sample's recorded instruction; otherwise a "
+                        "training paraphrase (default 0.25; 1: the recorded wording only, "
+                        "e.g. for a frozen stage on a VLM that read only that)")
     p.add_argument("--successful-only", action="store_true",
                    help="skip recorded episodes whose success predicate ended false (e.g. "
                         "demonstrations whose deliberate miss pinched the cube)")
@@ -141,6 +145,7 @@ def run(args) -> int:
                           target_noise=args.target_noise,
                           action_mode=args.action_mode,
                           word_noise=args.word_noise, successful_only=args.successful_only,
+                          paraphrase_keep=args.paraphrase_keep,
                           drop_retry_rise=args.drop_retry_rise,
                           scene_views=tuple(args.scene_views), scene_batch=args.scene_batch,
                           scene_val_every=args.scene_val_every, freeze_vlm=args.freeze_vlm,

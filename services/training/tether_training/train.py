@@ -112,8 +112,10 @@ class TrainConfig:
             raise TrainError(f"max_minutes {self.max_minutes}: must be >= 0 (0 = no limit)")
         if self.steps < 1 or self.batch < 1 or self.k_repeat < 1:
             raise TrainError("steps, batch and k_repeat must be >= 1")
-        if not (0 <= self.prompt_dropout <= 1 and 0 <= self.jitter < 1 and self.lr > 0):
-            raise TrainError("prompt_dropout in [0, 1], jitter in [0, 1), lr > 0 required")
+        if not (0 <= self.prompt_dropout <= 1 and 0 <= self.jitter < 1 and self.lr > 0
+                and 0 <= self.paraphrase_keep <= 1):
+            raise TrainError("prompt_dropout and paraphrase_keep in [0, 1], jitter in [0, 1), "
+                             "lr > 0 required")
         if self.image_size < 0 or self.image_size % 32:
             raise TrainError(f"image_size {self.image_size}: a multiple of 32 (patch 16 x "
                              f"merge 2), or 0 for the preset's")
