@@ -79,3 +79,32 @@ def test_handoff_recentre_is_aloha_only() -> None:
         DemoConfig(task="transfer_cube", episodes=1, out="x", handoff_recentre_fraction=1.5)
     assert DemoConfig(task="transfer_cube", episodes=1, out="x",
                       handoff_recentre_fraction=0.5).handoff_recentre_fraction == 0.5
+
+
+def test_every_scene_with_a_plain_plan_has_a_handoff_recentre_plan(rig) -> None:  # noqa: F811
+    """Over 30 scenes drawn as the sim's reset draws them (cube position and yaw): where the
+    plain transfer plans, the hand-off re-centring one does too. Warm-started IK after the
+    move over can miss the top-down retreat by a few mrad (3 of 28 episodes in session 26's
+    recording); the planner then draws another offset (HANDOFF_TRIES)."""
+    import math
+
+    from tether_sim import demonstrator as demo
+    from tether_sim.ik import IkError
+
+    r = np.random.default_rng(0)
+    planned = 0
+    for seed in range(30):
+        st = _status((r.uniform(0.05, 0.2), r.uniform(0.4, 0.6)))
+        yaw = r.uniform(-math.pi, math.pi)
+        st.objects[0].pose.rotation.w, st.objects[0].pose.rotation.z = \
+            math.cos(yaw / 2), math.sin(yaw / 2)
+        home = rig.scene.home.copy()
+        try:
+            demo.plan_aloha_transfer(rig.desc, rig.kin, st, home, np.random.default_rng(seed))
+        except IkError:
+            continue          # the plain plan's own misses (about 1 in 20) are not this one's
+        planned += 1
+        plan = demo.plan_aloha_transfer(rig.desc, rig.kin, st, home, np.random.default_rng(seed),
+                                        handoff_recentre=np.random.default_rng([seed, 4]))
+        assert "recentre_place" in plan.names
+    assert planned >= 25

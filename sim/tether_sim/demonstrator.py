@@ -24,7 +24,7 @@ import mujoco
 import numpy as np
 from tether_schemas import EmbodimentDescription, EpisodeStatus
 
-from tether_sim.ik import Kinematics
+from tether_sim.ik import IkError, Kinematics
 
 log = logging.getLogger("tether.demonstrator")
 
@@ -410,6 +410,7 @@ ALOHA_RELEASE = 0.05          # m, gripper target of a release (0.021 closed .. 
 # m, a hand-off re-centring demonstration lowers the cube this far (any direction) from the
 # hand-off point: learned right arms held it 2-8 cm off (session 26 traces).
 HANDOFF_OFF_M = (0.015, 0.04)
+HANDOFF_TRIES = 5      # offsets drawn before a hand-off re-centring plan gives up
 
 
 def handoff_offset(rng: np.random.Generator) -> np.ndarray:
@@ -443,21 +444,33 @@ def plan_aloha_transfer(desc: EmbodimentDescription, kin: Kinematics, status: Ep
     # the right arm goes home while the left arm approaches the hand-off.
     kw = dict(home=kin.scene.home, grasp_dz=0.008, lift=0.08, clearance=0.06, close_s=1.1,
               open_s=1.0, release_grip=ALOHA_RELEASE, settle_s=settle_s)
-    place_off = None if handoff_recentre is None else handoff_offset(handoff_recentre)
-    segs = []
-    for arm, obj, target, extra in ((right, cube, handoff,
-                                     dict(go_home=False, place_off=place_off)),
-                                    (left, placed, objs["target_zone"],
-                                     dict(home_arms=(right,)))):
-        g = desc.joints[kin.arms[arm].gripper]
-        segs += pick_place_segments(obj, target, rng, arm=arm, open_grip=g.max_position,
-                                    closed_grip=g.min_position, **kw, **extra)
-    plan = Planner(desc, kin, speed_fraction=0.7, rot0=rot0).build(q_start, segs)
-    if place_off is not None:
-        # the pick and the lowering beside the point are the perturbation; the move over and
-        # the rest of the hand-off the lesson
-        plan.perturbed_until = plan.names.index("recentre_place")
-    return plan
+    variety = rng.bit_generator.state
+    for attempt in range(HANDOFF_TRIES if handoff_recentre is not None else 1):
+        place_off = None if handoff_recentre is None else handoff_offset(handoff_recentre)
+        rng.bit_generator.state = variety     # every attempt: the same seeded variety
+        segs = []
+        for arm, obj, target, extra in ((right, cube, handoff,
+                                         dict(go_home=False, place_off=place_off)),
+                                        (left, placed, objs["target_zone"],
+                                         dict(home_arms=(right,)))):
+            g = desc.joints[kin.arms[arm].gripper]
+            segs += pick_place_segments(obj, target, rng, arm=arm, open_grip=g.max_position,
+                                        closed_grip=g.min_position, **kw, **extra)
+        try:
+            plan = Planner(desc, kin, speed_fraction=0.7, rot0=rot0).build(q_start, segs)
+        except IkError as e:
+            # Warm-started IK after the move over missed the top-down retreat by 5-10 mrad
+            # in 3 of 28 episodes (session 26); another offset avoids it.
+            if place_off is None or attempt == HANDOFF_TRIES - 1:
+                raise
+            log.info("hand-off offset %s: %s; drawing another", np.round(place_off, 3), e)
+            continue
+        if place_off is not None:
+            # the pick and the lowering beside the point are the perturbation; the move
+            # over and the rest of the hand-off the lesson
+            plan.perturbed_until = plan.names.index("recentre_place")
+        return plan
+    raise AssertionError("unreachable")
 
 
 PLANNERS = {("robot_ur5e", "pick"): plan_ur5e_pick,

@@ -105,6 +105,14 @@ def add_arguments(p) -> None:
     p.add_argument("--scene-val-every", type=int, default=250, metavar="N",
                    help="localisation error on held-out scene views every N steps "
                         "(default 250; also written to localisation.png)")
+    p.add_argument("--val-episodes", action="append", default=[], metavar="PATTERN",
+                   help="held-out recordings (repeatable; not training ones): their "
+                        "flow-matching loss, and the same on training samples, every "
+                        "--val-every steps, in the log, train.json and loss.png")
+    p.add_argument("--val-every", type=int, default=250, metavar="N",
+                   help="steps between validations (default 250; also the first and last)")
+    p.add_argument("--val-samples", type=int, default=256, metavar="N",
+                   help="held-out samples scored, spread over the recordings (default 256)")
     p.add_argument("--freeze-vlm", action="store_true",
                    help="train only the action expert, on the --init checkpoint's VLM: each "
                         "sample's VLM features are computed once and reused, so later passes "
@@ -150,6 +158,8 @@ def run(args) -> int:
                           scene_views=tuple(args.scene_views), scene_batch=args.scene_batch,
                           scene_val_every=args.scene_val_every, freeze_vlm=args.freeze_vlm,
                           feature_cache=args.feature_cache,
+                          val_episodes=tuple(args.val_episodes), val_every=args.val_every,
+                          val_samples=args.val_samples,
                           progress=not args.no_progress)
         tr = train(cfg)
     except (TrainError, DatasetError) as e:
@@ -172,5 +182,13 @@ def run(args) -> int:
               + (f"; in held-out wordings {val[-1]['named_cm_median_held_out']} cm"
                  if "named_cm_median_held_out" in val[-1] else ""))
         s["scene_validation_last"] = val[-1]
+    ev = s.pop("episode_validation")
+    if ev:
+        best = min(ev, key=lambda r: r["val_loss"])
+        print(f"held-out recordings: flow-matching loss {ev[0]['val_loss']:.4f} -> "
+              f"{ev[-1]['val_loss']:.4f} (lowest {best['val_loss']:.4f} at step "
+              f"{best['step']}); training samples {ev[0]['train_loss']:.4f} -> "
+              f"{ev[-1]['train_loss']:.4f}")
+        s["episode_validation_last"] = ev[-1]
     print(json.dumps({"out": args.out, **s}), file=sys.stdout)
     return 0

@@ -37,6 +37,7 @@ import numpy as np
 
 from tether_training.grow import with_target_input, with_target_token
 from tether_training.paraphrase import held_out_wordings
+from tether_training.plots import write_loss_plot
 from tether_training.stats import compute_stats, finetune_stats, is_identity, target_norms
 
 log = logging.getLogger("tether.training")
@@ -104,6 +105,10 @@ class TrainConfig:
     # are computed once (feature_cache.py): no localisation heads, no scene views.
     freeze_vlm: bool = False
     feature_cache: str = ""        # freeze_vlm: a file of those features, read and rewritten
+    # held-out recordings: their flow-matching loss every val_every steps (validation.py)
+    val_episodes: tuple[str, ...] = ()
+    val_every: int = 250
+    val_samples: int = 256
 
     def __post_init__(self) -> None:
         if not self.episodes:
@@ -131,6 +136,9 @@ class TrainConfig:
             raise TrainError("freeze_vlm trains only the action expert on a trained VLM: init "
                              "must be a checkpoint directory, and scene_views and aux_point "
                              "(which train the VLM's heads) must be off")
+        if self.val_every < 1 or self.val_samples < 1:
+            raise TrainError(f"val_every {self.val_every} and val_samples {self.val_samples}: "
+                             f"must be >= 1")
         if self.feature_cache and not self.freeze_vlm:
             raise TrainError("feature_cache keeps a frozen VLM's features: it needs freeze_vlm")
         if self.target_token and not self.aux_weight and not self.freeze_vlm:
@@ -433,6 +441,12 @@ class Trainer:
         self.scenes = self._scene_views(pc.vlm.image_size) if cfg.scene_views else None
         self.scene_losses: list[float] = []
         self.scene_val_log: list[dict] = []
+        self.val_log: list[dict] = []
+        self.validation = None
+        if cfg.val_episodes:
+            from tether_training.validation import EpisodeValidation
+
+            self.validation = EpisodeValidation(self, cfg.val_episodes, cfg.val_samples)
 
     def _scene_views(self, image_size: int):
         """The scene-view files, checked against the recordings: a platform the recordings
@@ -458,10 +472,11 @@ class Trainer:
             for p, v, t, va in zip(src.paths, src.views, src.train_rows, src.val_rows)))
         return src
 
-    def make_batch(self, idx: list[int], train: bool = True):
+    def make_batch(self, idx: list[int], train: bool = True, ds=None):
+        """Samples `idx` of `ds` (default: the training set) as a batch; `train` augments."""
         from tether_training.forward import anchor_actions, collate
 
-        samples = [self.ds[i] for i in idx]
+        samples = [(ds or self.ds)[i] for i in idx]
         prompts = [self.aug.prompt(s.prompt, train) for s in samples]
         images = np.stack([s.images for s in samples])
         b = collate(samples, self.policy.stats, self.expert.cfg.token_dim, prompts, images,
@@ -508,17 +523,22 @@ class Trainer:
                 present[i] = self.target_rng.random() >= self.cfg.target_dropout
         return torch.as_tensor(target), torch.as_tensor(present)
 
-    def loss(self, batch, *, generator=None, t=None, noise=None):
+    def flow_loss(self, batch, feats, *, generator=None, t=None, noise=None):
+        """The masked flow-matching loss of `batch` on VLM features `feats`."""
         from tether_expert.loss import flow_matching_loss, loss_mask
-        from tether_training.forward import expert_context, vlm_features
+        from tether_training.forward import expert_context
+
+        mask = loss_mask(batch.token_mask, batch.step_valid)
+        return flow_matching_loss(self.expert, expert_context(batch, feats), batch.actions,
+                                  mask, k_repeat=self.cfg.k_repeat, generator=generator, t=t,
+                                  noise=noise)
+
+    def loss(self, batch, *, generator=None, t=None, noise=None):
+        from tether_training.forward import vlm_features
 
         feats = (self.features.features(batch) if self.features is not None
                  else vlm_features(self.vlm, batch.images, batch.prompts, batch.history))
-        ctx = expert_context(batch, feats)
-        mask = loss_mask(batch.token_mask, batch.step_valid)
-        flow = flow_matching_loss(self.expert, ctx, batch.actions, mask,
-                                  k_repeat=self.cfg.k_repeat, generator=generator, t=t,
-                                  noise=noise)
+        flow = self.flow_loss(batch, feats, generator=generator, t=t, noise=noise)
         aux = self.aux_loss(batch, feats)
         self._aux_last = float(aux.detach()) if aux is not None else float("nan")
         return flow if aux is None else flow + self.cfg.aux_weight * aux
@@ -618,7 +638,8 @@ class Trainer:
         self.expert.eval()
         save_checkpoint(d, self.policy)
         (d / "train.json").write_text(json.dumps(self.summary(), indent=1))
-        write_loss_plot(self.losses, d / "loss.png", self.aux_losses, self.cfg.aux_weight)
+        write_loss_plot(self.losses, d / "loss.png", self.aux_losses, self.cfg.aux_weight,
+                        self.val_log)
         if self.scene_val_log:
             from tether_training.scene_views import write_validation_plot
 
@@ -636,6 +657,7 @@ class Trainer:
                 "aux_loss_last": _last_finite(self.aux_losses),
                 "scene_loss_last": self.scene_losses[-1] if self.scene_losses else None,
                 "scene_validation": self.scene_val_log,
+                "episode_validation": self.val_log,
                 "frozen_vlm_samples_encoded": (self.features.computed
                                                if self.features is not None else None),
                 "frozen_vlm_samples_loaded": (self.features.loaded
@@ -646,46 +668,6 @@ class Trainer:
 
 def _last_finite(xs: list[float]) -> float | None:
     return next((x for x in reversed(xs) if math.isfinite(x)), None)
-
-
-def _running_mean(v: np.ndarray, w: int) -> np.ndarray:
-    """Mean of the finite values in each window of w (NaN marks a step without a value)."""
-    ok = np.isfinite(v)
-    return np.convolve(np.where(ok, v, 0), np.ones(w), "valid") / np.maximum(
-        np.convolve(ok, np.ones(w), "valid"), 1)
-
-
-def write_loss_plot(losses: list[float], path: Path, aux: list[float] | None = None,
-                    aux_weight: float = 0.0) -> None:
-    """Total loss per step and its running mean; with auxiliary losses, also the running means
-    of the flow-matching part (total - aux_weight * aux) and of the auxiliary loss."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6, 3.5), dpi=100)
-    total = np.asarray(losses, float)
-    x = np.arange(1, len(total) + 1)
-    w = max(5, len(total) // 50)
-    a = np.asarray(aux if aux is not None else [], float)
-    has_aux = len(a) == len(total) and np.isfinite(a).sum() >= 10
-    ax.plot(x, total, lw=0.6, alpha=0.4, label="total, per step")
-    if len(total) >= 10:
-        ax.plot(x[w - 1:], _running_mean(total, w), lw=1.5, label=f"total (mean of {w})")
-    if has_aux:
-        flow = total - aux_weight * np.where(np.isfinite(a), a, 0.0)
-        ax.plot(x[w - 1:], _running_mean(flow, w), lw=1.2, label="flow matching")
-        ax.plot(x[w - 1:], _running_mean(a, w), lw=1.2, label="auxiliary localisation")
-    ax.set_xlabel("step")
-    ax.set_ylabel(f"loss (flow + {aux_weight:g} x auxiliary)" if has_aux
-                  else "masked flow-matching loss")
-    ax.set_yscale("log")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
 
 
 PROGRESS_LOG_S = 60.0   # s between progress lines when the bar is off
@@ -756,12 +738,16 @@ def train(cfg: TrainConfig) -> Trainer:
                      per * (cfg.steps - i - 1) / 60)
         if tr.scenes is not None and ((i + 1) % cfg.scene_val_every == 0 or i == 0):
             _log_scene_validation(tr)
+        if tr.validation is not None and ((i + 1) % cfg.val_every == 0 or i == 0):
+            _log_episode_validation(tr)
         if cfg.checkpoint_every and (i + 1) % cfg.checkpoint_every == 0 and i + 1 < cfg.steps:
             tr.save(Path(cfg.out) / f"step-{i + 1:06d}")
     bar.close()
     if tr.scenes is not None and (not tr.scene_val_log or
                                   tr.scene_val_log[-1]["step"] != len(tr.losses)):
         _log_scene_validation(tr)
+    if tr.validation is not None and tr.val_log[-1]["step"] != len(tr.losses):
+        _log_episode_validation(tr)
     tr.save()
     if cfg.feature_cache and tr.features.computed:
         tr.features.save(cfg.feature_cache, *tr.features_key)
@@ -782,3 +768,10 @@ def _log_scene_validation(tr: Trainer) -> None:
                      "%.1f cm%s", r["step"], r["rows_held_out"], r["named_cm_median_held_out"],
                      f", points at it {r['named_point_acc_held_out']:.0%}"
                      if "named_point_acc_held_out" in r else "")
+
+
+def _log_episode_validation(tr: Trainer) -> None:
+    r = tr.validation(tr)
+    tr.val_log.append(r)
+    log.info("step %d: flow-matching loss %.4f on held-out recordings (%d samples), %.4f on "
+             "training samples", r["step"], r["val_loss"], r["samples"], r["train_loss"])
