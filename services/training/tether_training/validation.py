@@ -1,10 +1,11 @@
 """Flow-matching loss on held-out recordings during training (`tether train --val-episodes`).
 
-The training loss only says how well the model fits the scenes it trains on. Session 26's
-third frozen ALOHA stage lowered it from 0.026 to 0.017 while its closed-loop success fell
-from 5/16 to 0/16: the expert had begun to fit those 154 scenes rather than the task. A
-closed-loop evaluation takes 5-11 minutes; this check takes seconds, so it can run every few
-hundred steps and show where to stop.
+The training loss only says how well the model fits the scenes it trains on; held-out
+recordings say whether that fit carries over to new scenes, and it takes seconds where a
+closed-loop evaluation takes 5-11 minutes, so it can run every few hundred steps. It rules
+overfitting in or out; it does not predict the closed loop. Session 26's third frozen ALOHA
+stage fit held-out recordings better than the checkpoint it started from (`tether
+eval-offline`) while its closed-loop success fell from 5/16 to 0/16.
 
 Every `val_every` steps it computes the masked flow-matching loss (the training loss without
 the auxiliary heads), with fixed times and noise, on up to `val_samples` samples spread evenly
