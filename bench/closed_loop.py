@@ -4,7 +4,8 @@ full distributed stack, for sync / naive / RTC execution at injected round-trip 
     ./tether bench closed-loop [--checkpoint checkpoints/tiny] [--task pick_cube]
                                [--episodes 10] [--delays 0,200] [--methods sync,naive,rtc]
                                [--rtc-method rtc_identity|rtc_vjp] [--seed 1000]
-                               [--timeout 30] [--quick] [--out runs/bench-closed-loop]
+                               [--timeout 30] [--noise-scale S] [--quick]
+                               [--out runs/bench-closed-loop]
 
 The stack is `tether_training.evaluate.EvalStack`: the MuJoCo gateway (one per task), the VLM
 encoder and action expert on the checkpoint (started once for the whole run), and per
@@ -83,6 +84,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="seed of the first episode's scene (then +1); the same for every cell")
     ap.add_argument("--timeout", type=float, default=None, metavar="S",
                     help=f"episode timeout (default 30; --quick: {QUICK_TIMEOUT_S:g})")
+    ap.add_argument("--noise-scale", type=float, default=None, metavar="S",
+                    help="the action expert's initial flow noise x S, as in `tether eval` "
+                         "(0: deterministic; default: the checkpoint's noise_scale)")
     ap.add_argument("--quick", action="store_true",
                     help=f"smoke run: 1 episode per cell, {QUICK_TIMEOUT_S:g} s timeout")
     ap.add_argument("--execution-horizon", type=int, default=10, help="smoother s (policy steps)")
@@ -112,6 +116,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         ap.error(f"--episodes {a.episodes}: at least 1")
     if not a.timeout > 0:
         ap.error(f"--timeout {a.timeout}: must be > 0")
+    if a.noise_scale is not None and not (math.isfinite(a.noise_scale) and a.noise_scale >= 0):
+        ap.error(f"--noise-scale {a.noise_scale}: must be finite and >= 0")
     try:
         a.delay_list = [float(x) for x in _csv(a.delays)]
     except ValueError:
@@ -291,7 +297,8 @@ def run(a: argparse.Namespace) -> tuple[list[EpisodeResult], int]:
                      seed=a.seed, timeout_s=a.timeout, kinds=("original",),
                      method=smoother_method(a.method_list[0], a.rtc_method),
                      log_dir=a.out / "logs", execution_horizon=a.execution_horizon,
-                     d_init=a.d_init, camera_rate_hz=a.camera_rate)
+                     d_init=a.d_init, camera_rate_hz=a.camera_rate,
+                     noise_scale=a.noise_scale)
     episodes: list[EpisodeResult] = []
     retries = 0
     t0 = time.monotonic()
@@ -350,7 +357,8 @@ def main(argv: list[str] | None = None) -> int:
               "seeds": [a.seed, a.seed + a.episodes - 1], "timeout_s": a.timeout,
               "delays_ms": a.delay_list, "methods": a.method_list, "rtc_method": a.rtc_method,
               "execution_horizon": a.execution_horizon, "d_init": a.d_init,
-              "camera_rate_hz": a.camera_rate, "retried_episodes": retries,
+              "camera_rate_hz": a.camera_rate, "noise_scale": a.noise_scale,
+              "retried_episodes": retries,
               "wall_s": round(time.monotonic() - t0, 1),
               "delay": f"round trip, injected by the link emulator between smoother and "
                        f"policy; each direction delay/2 +- {JITTER_FRAC:.0%} of that"}

@@ -165,6 +165,8 @@ def _ck(tmp_path) -> Path:
     (["--methods", "rtc,rtc"], "must not repeat"),
     (["--task", "pick_cube", "--task", "stack_cubes"], "unknown task 'stack_cubes'"),
     (["--rtc-method", "hard"], "invalid choice: 'hard'"),
+    (["--noise-scale", "-1"], "--noise-scale -1.0: must be finite and >= 0"),
+    (["--noise-scale", "nan"], "--noise-scale nan: must be finite and >= 0"),
 ])
 def test_argument_errors(argv, message, tmp_path, capsys) -> None:
     with pytest.raises(SystemExit) as e:
@@ -195,6 +197,8 @@ def test_defaults_and_quick(tmp_path) -> None:
                                                                     ["rtc"], [200.0])
     q = cl.parse_args(["--checkpoint", str(ck), "--quick", "--episodes", "2", "--timeout", "5"])
     assert (q.episodes, q.timeout) == (2, 5.0)
+    assert a.noise_scale is None                    # the checkpoint's own
+    assert cl.parse_args(["--checkpoint", str(ck), "--noise-scale", "0"]).noise_scale == 0.0
 
 
 def test_listed_by_tether_bench() -> None:
@@ -220,7 +224,7 @@ def test_quick_run_through_the_link(tmp_path) -> None:
     t0 = time.monotonic()
     p = subprocess.run([str(REPO / "tether"), "bench", "closed-loop", "--quick", "--methods",
                         "rtc", "--delays", "200", "--timeout", "5", "--camera-rate", "10",
-                        "--checkpoint", str(ck),
+                        "--noise-scale", "0", "--checkpoint", str(ck),
                         "--out", str(out_dir)], cwd=REPO, capture_output=True, text=True,
                        timeout=140)
     wall = time.monotonic() - t0
@@ -248,6 +252,9 @@ def test_quick_run_through_the_link(tmp_path) -> None:
     text = sm_log.read_text(errors="replace")
     assert "chunk available, running" in text or "stale chunk dropped" in text, text[-3000:]
     assert json.loads((out_dir / "results.json").read_text()) == out
+    # --noise-scale reached the action expert (deterministic sampling)
+    assert out["config"]["noise_scale"] == 0.0
+    assert "noise scale 0," in (out_dir / "logs" / "action_expert.log").read_text(errors="replace")
     assert (out_dir / "closed_loop.png").read_bytes()[:4] == b"\x89PNG"
     assert "[1/1]" in p.stderr                        # progress
     print(f"smoke run: {wall:.0f} s wall\n" + "\n".join(lines))
