@@ -157,17 +157,15 @@ def test_ur5e_recentre_demonstration_succeeds(launch) -> None:
     assert_leading_perturbation(r["chunk_ids"])
 
 
-def test_miss_fraction_is_refused_where_no_retry_exists(launch) -> None:
-    """ALOHA has no retry, correcting or re-centring demonstrator: --miss-fraction,
-    --correct-fraction and --recentre-fraction exit 2 with a message, as does a fraction
-    outside 0..1."""
+def test_unsupported_fractions_are_refused_on_aloha(launch) -> None:
+    """ALOHA has no correcting or re-centring demonstrator: --correct-fraction and
+    --recentre-fraction exit 2 with a message, as does any fraction outside 0..1."""
     sim_ep = loopback_endpoint()
     sim = launch.python_module(
         "sim", "tether_sim", "--robot-id", ROBOT, "--embodiment", "aloha", "--task",
         "transfer_cube", "--no-cameras", "--listen", sim_ep)
     assert sim.wait_for_log("ready", 60), sim.log_text()
-    for flag, frac, want in (("--miss-fraction", "0.5", "no retry demonstrator"),
-                             ("--miss-fraction", "1.5", "expected 0..1"),
+    for flag, frac, want in (("--miss-fraction", "1.5", "expected 0..1"),
                              ("--correct-fraction", "0.5", "no correcting demonstrator"),
                              ("--correct-fraction", "-1", "expected 0..1"),
                              ("--recentre-fraction", "0.5", "no re-centring demonstrator"),
@@ -189,6 +187,32 @@ def test_aloha_transfer_succeeds_within_limits(launch) -> None:
     r = run_demo(launch, "aloha", "transfer_cube", seed, episodes=2, timeout_s=60.0)
     assert_demo_ok(r, seed, episodes=2)
     assert "grasp failed" not in r["log"], r["log"][-3000:]
+
+
+def _closes(r, arm: int) -> int:
+    """How many times an arm's commanded gripper closes (by a quarter of its range)."""
+    desc = r["desc"]
+    j = [j.name for j in desc.joints].index(desc.arms[arm].gripper_joint)
+    lim = desc.joints[j]
+    grip = np.array([c[1][j] for c in r["commands"]])
+    closed = grip < grip[0] - 0.25 * (lim.max_position - lim.min_position)
+    return int(closed[0]) + len(np.flatnonzero(closed[1:] & ~closed[:-1]))
+
+
+def test_aloha_deliberate_miss_is_retried(launch) -> None:
+    """`--miss-fraction 1` on ALOHA: the right arm's first grasp, aimed beside the cube,
+    closes on nothing at the gate; the retry reopens, rises, picks the cube and hands it off,
+    and the transfer succeeds within the limits. The right gripper command closes twice (the
+    dataset's missed-grasp rule sees it), the left one once."""
+    seed = 1
+    r = run_demo(launch, "aloha", "transfer_cube", seed, timeout_s=60.0,
+                 extra=("--miss-fraction", "1"))
+    assert_demo_ok(r, seed)
+    line = r["lines"][0]
+    assert line["missed"] and line["first_grasp"] == "empty", line
+    assert not line["handoff_recentred"], line
+    assert "grasp closed on nothing; retrying" in r["log"], r["log"][-3000:]
+    assert (_closes(r, 1), _closes(r, 0)) == (2, 1)
 
 
 def test_aloha_handoff_recentre_demonstration_succeeds(launch) -> None:

@@ -285,12 +285,15 @@ def plan_recovery(desc: EmbodimentDescription, kin: Kinematics, q: np.ndarray) -
 MISS_M = (0.032, 0.045)
 
 
-def miss_offset(rng: np.random.Generator, cube_yaw: float) -> np.ndarray:
-    """A grasp offset of MISS_M to either side of the closing axis (the fingers close along
-    the TCP's x axis, turned by the grasp yaw), with a little slack along it."""
-    across = rng.choice([-1.0, 1.0]) * rng.uniform(*MISS_M)
+def miss_offset(rng: np.random.Generator, cube_yaw: float, closing_yaw: float = 0.0,
+                miss_m: tuple[float, float] = MISS_M) -> np.ndarray:
+    """A grasp offset of `miss_m` to either side of the closing axis, with a little slack
+    along it. The fingers close along the base x axis turned by the grasp yaw plus
+    `closing_yaw`: 0 for UR5e (the TCP's x axis), pi/2 for ALOHA's top-down grasps (they
+    close along base y at grasp yaw 0)."""
+    across = rng.choice([-1.0, 1.0]) * rng.uniform(*miss_m)
     along = rng.uniform(-0.005, 0.005)
-    return rot_z(grasp_yaw(cube_yaw)) @ np.array([along, across, 0.0])
+    return rot_z(grasp_yaw(cube_yaw) + closing_yaw) @ np.array([along, across, 0.0])
 
 
 # m, a correction demonstration's approach ends this far short of above the grasp point along
@@ -419,45 +422,89 @@ def handoff_offset(rng: np.random.Generator) -> np.ndarray:
     return rng.uniform(*HANDOFF_OFF_M) * np.array([math.cos(a), math.sin(a)])
 
 
-def plan_aloha_transfer(desc: EmbodimentDescription, kin: Kinematics, status: EpisodeStatus,
-                        q_start: np.ndarray, rng: np.random.Generator, settle_s: float = 0.0,
-                        handoff_recentre: np.random.Generator | None = None) -> Plan:
-    """ALOHA `transfer_cube` as a hand-off on the table: the right arm picks the cube and sets
-    it down on the midline (the target zone is beyond its top-down reach), the left arm picks
-    it there and places it in the target zone. Both grasp top-down (gripper x axis down).
-    `handoff_recentre`: a generator that lowers the cube beside the hand-off point
-    (`handoff_offset`); the right arm then moves it over, low, before the release."""
+# m, a deliberate miss of ALOHA's right arm: across its closing axis, beyond the cube's half
+# width (2 cm) plus the finger pads' (measured in `tests/test_scripted_pick.py`).
+ALOHA_MISS_M = (0.045, 0.055)
+
+# gripper_link x points along the arm; the right arm faces -x (its base is turned by pi).
+ALOHA_LEFT, ALOHA_RIGHT = 0, 1
+ALOHA_ROT0 = {ALOHA_LEFT: rot_y(math.pi / 2),
+              ALOHA_RIGHT: rot_z(math.pi) @ rot_y(math.pi / 2)}
+
+
+def _aloha_objects(status: EpisodeStatus) -> tuple[Obj, Obj]:
     objs = objects(status)
     if "red_cube" not in objs or "target_zone" not in objs:
         raise DemoError(f"transfer_cube needs red_cube and target_zone, got {sorted(objs)}")
-    left, right = 0, 1
-    # gripper_link x points along the arm; the right arm faces -x (its base is turned by pi).
-    rot0 = {left: rot_y(math.pi / 2), right: rot_z(math.pi) @ rot_y(math.pi / 2)}
-    cube = objs["red_cube"]
+    return objs["red_cube"], objs["target_zone"]
+
+
+def _aloha_kw(kin: Kinematics, settle_s: float) -> dict:
+    # Shorter than UR5e's defaults so that an episode fits `tether demos`' 20 s timeout: 6 cm
+    # clearance over the drop point, a release that opens to 0.05 (the fingers, stopped on the
+    # cube at ~0.0425, clear it by 7 mm a side), joint speeds up to 0.7 of the limits (the
+    # Planner's speed_fraction), and the right arm goes home while the left arm approaches.
+    return dict(home=kin.scene.home, grasp_dz=0.008, lift=0.08, clearance=0.06, close_s=1.1,
+                open_s=1.0, release_grip=ALOHA_RELEASE, settle_s=settle_s)
+
+
+def _aloha_planner(desc: EmbodimentDescription, kin: Kinematics) -> Planner:
+    return Planner(desc, kin, speed_fraction=0.7, rot0=ALOHA_ROT0)
+
+
+def _aloha_left_part(desc: EmbodimentDescription, kin: Kinematics, cube: Obj, zone: Obj,
+                     rng: np.random.Generator, kw: dict, home_arms=(ALOHA_RIGHT,)
+                     ) -> list[Segment]:
+    """The left arm picks `cube` (on the table near the hand-off point) into the zone."""
+    g = desc.joints[kin.arms[ALOHA_LEFT].gripper]
+    return pick_place_segments(cube, zone, rng, arm=ALOHA_LEFT, open_grip=g.max_position,
+                               closed_grip=g.min_position, home_arms=home_arms, **kw)
+
+
+def _aloha_hand_off(desc: EmbodimentDescription, kin: Kinematics, cube: Obj, zone: Obj,
+                    rng: np.random.Generator, kw: dict, place_off: np.ndarray | None = None,
+                    aim: Obj | None = None) -> list[Segment]:
+    """The right arm picks `cube` (aimed at `aim` if given) and sets it on the hand-off
+    point; the left arm picks it there into the zone."""
     handoff = Obj("handoff", np.array([*ALOHA_HANDOFF, 0.0]), 0.0,
                   np.array([cube.half[0] + 0.02, cube.half[1] + 0.02, 0.0]))
     # Set down on the midline the cube's faces are square to the base (its grasp yaw -> 0).
     placed = Obj("red_cube", np.array([*ALOHA_HANDOFF, cube.pos[2]]), 0.0, cube.half)
-    # Shorter than UR5e's defaults so that an episode fits `tether demos`' 20 s timeout: 6 cm
-    # clearance over the drop point, a release that opens to 0.05 (the fingers, stopped on the
-    # cube at ~0.0425, clear it by 7 mm a side), joint speeds up to 0.7 of the limits, and
-    # the right arm goes home while the left arm approaches the hand-off.
-    kw = dict(home=kin.scene.home, grasp_dz=0.008, lift=0.08, clearance=0.06, close_s=1.1,
-              open_s=1.0, release_grip=ALOHA_RELEASE, settle_s=settle_s)
+    g = desc.joints[kin.arms[ALOHA_RIGHT].gripper]
+    return [*pick_place_segments(cube if aim is None else aim, handoff, rng, arm=ALOHA_RIGHT,
+                                 open_grip=g.max_position, closed_grip=g.min_position,
+                                 go_home=False, place_off=place_off, **kw),
+            *_aloha_left_part(desc, kin, placed, zone, rng, kw)]
+
+
+def plan_aloha_transfer(desc: EmbodimentDescription, kin: Kinematics, status: EpisodeStatus,
+                        q_start: np.ndarray, rng: np.random.Generator, settle_s: float = 0.0,
+                        handoff_recentre: np.random.Generator | None = None,
+                        miss: np.random.Generator | None = None) -> Plan:
+    """ALOHA `transfer_cube` as a hand-off on the table: the right arm picks the cube and sets
+    it down on the midline (the target zone is beyond its top-down reach), the left arm picks
+    it there and places it in the target zone. Both grasp top-down (gripper x axis down).
+    `handoff_recentre`: a generator that lowers the cube beside the hand-off point
+    (`handoff_offset`); the right arm then moves it over, low, before the release. `miss`: a
+    generator that aims the right arm's grasp off the cube (`miss_offset`) and ends the plan
+    at that close (`plan_aloha_retry` follows); not with `handoff_recentre`."""
+    if miss is not None and handoff_recentre is not None:
+        raise DemoError("a deliberate miss cannot also re-centre the hand-off")
+    cube, zone = _aloha_objects(status)
+    kw = _aloha_kw(kin, settle_s)
+    if miss is not None:
+        off = miss_offset(miss, cube.yaw, closing_yaw=math.pi / 2, miss_m=ALOHA_MISS_M)
+        aim = dataclasses.replace(cube, pos=cube.pos + off)
+        segs = _aloha_hand_off(desc, kin, cube, zone, rng, kw, aim=aim)
+        return _aloha_planner(desc, kin).build(
+            q_start, segs[:[s.name for s in segs].index("close") + 1])
     variety = rng.bit_generator.state
     for attempt in range(HANDOFF_TRIES if handoff_recentre is not None else 1):
         place_off = None if handoff_recentre is None else handoff_offset(handoff_recentre)
         rng.bit_generator.state = variety     # every attempt: the same seeded variety
-        segs = []
-        for arm, obj, target, extra in ((right, cube, handoff,
-                                         dict(go_home=False, place_off=place_off)),
-                                        (left, placed, objs["target_zone"],
-                                         dict(home_arms=(right,)))):
-            g = desc.joints[kin.arms[arm].gripper]
-            segs += pick_place_segments(obj, target, rng, arm=arm, open_grip=g.max_position,
-                                        closed_grip=g.min_position, **kw, **extra)
+        segs = _aloha_hand_off(desc, kin, cube, zone, rng, kw, place_off=place_off)
         try:
-            plan = Planner(desc, kin, speed_fraction=0.7, rot0=rot0).build(q_start, segs)
+            plan = _aloha_planner(desc, kin).build(q_start, segs)
         except IkError as e:
             # Warm-started IK after the move over missed the top-down retreat by 5-10 mrad
             # in 3 of 28 episodes (session 26); another offset avoids it.
@@ -473,11 +520,41 @@ def plan_aloha_transfer(desc: EmbodimentDescription, kin: Kinematics, status: Ep
     raise AssertionError("unreachable")
 
 
+def plan_aloha_retry(desc: EmbodimentDescription, kin: Kinematics, status: EpisodeStatus,
+                     q_start: np.ndarray, rng: np.random.Generator, settle_s: float = 0.0
+                     ) -> Plan:
+    """After a close on nothing, from where the hands are (`q_start`, the commanded pose at
+    that close): the arm that closed reopens and rises, then picks the cube where it lies now
+    (the miss may have pushed it). The right arm then hands it off as in
+    `plan_aloha_transfer`; the left arm places it in the zone."""
+    cube, zone = _aloha_objects(status)
+    kw = _aloha_kw(kin, settle_s)
+    planner = _aloha_planner(desc, kin)
+    # the arm whose gripper is commanded (nearly) shut closed on nothing
+    shut = [arm for arm in (ALOHA_RIGHT, ALOHA_LEFT)
+            if q_start[kin.arms[arm].gripper] <= desc.joints[kin.arms[arm].gripper].min_position
+            + 0.001]
+    if not shut:
+        raise DemoError("no ALOHA gripper is closed: nothing to retry")
+    arm = shut[0]
+    g = desc.joints[kin.arms[arm].gripper]
+    p, yaw = planner.tcp(arm, q_start)
+    rise = p + (0.0, 0.0, rng.uniform(0.05, 0.09))
+    segs = [Segment("reopen", 1.2, grip={arm: g.max_position}),
+            Segment("rise", 0.6, rng.uniform(0.07, 0.15), ee={arm: (rise, yaw)})]
+    if arm == ALOHA_RIGHT:
+        segs += _aloha_hand_off(desc, kin, cube, zone, rng, kw)
+    else:
+        segs += _aloha_left_part(desc, kin, cube, zone, rng, kw, home_arms=())
+    return planner.build(q_start, segs)
+
+
 PLANNERS = {("robot_ur5e", "pick"): plan_ur5e_pick,
             ("robot_aloha", "pick"): plan_aloha_transfer}
 # Where a grasp closed on nothing, these re-plan from the hand's pose; their planners also
 # take `miss=` (deliberate misses: demonstrations of the recovery).
-RETRY_PLANNERS = {("robot_ur5e", "pick"): plan_ur5e_retry}
+RETRY_PLANNERS = {("robot_ur5e", "pick"): plan_ur5e_retry,
+                  ("robot_aloha", "pick"): plan_aloha_retry}
 # These planners also take `correct=` (approaches that end off the grasp point, corrected)
 # and `recentre=` (descents that end beside it, re-centred low).
 CORRECTING = frozenset({("robot_ur5e", "pick")})

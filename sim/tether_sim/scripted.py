@@ -57,8 +57,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help="pick: seed of the first episode (scene and demonstration variety)")
     p.add_argument("--task", default="", help="pick: task to reset with (default: the sim's)")
     p.add_argument("--miss-fraction", type=float, default=0.0, metavar="F",
-                   help="pick: in this fraction of episodes aim the first grasp 3.2-4.5 cm "
-                        "off the cube, then reopen and retry (demonstrations of the recovery)")
+                   help="pick: in this fraction of episodes aim the first grasp off the "
+                        "cube (UR5e 3.2-4.5 cm, ALOHA's right arm 4.5-5.5 cm), then reopen and "
+                        "retry (demonstrations of the recovery)")
     p.add_argument("--correct-fraction", type=float, default=0.0, metavar="F",
                    help="pick: in this fraction of episodes end the approach 2-9 cm short of "
                         "the grasp point and up to 4 cm to a side, then correct above it "
@@ -69,9 +70,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                         "above it, then move over low before the close (demonstrations of "
                         "re-centring)")
     p.add_argument("--handoff-recentre-fraction", type=float, default=0.0, metavar="F",
-                   help="pick, ALOHA: in this fraction of episodes the right arm lowers the "
-                        "cube 1.5-4 cm beside the hand-off point, then moves it over, low, "
-                        "before the release (demonstrations of arriving before releasing)")
+                   help="pick, ALOHA: in this fraction of episodes (not those with a "
+                        "deliberate miss) the right arm lowers the cube 1.5-4 cm beside the "
+                        "hand-off point, then moves it over, low, before the release "
+                        "(demonstrations of arriving before releasing)")
     p.add_argument("--settle", type=float, default=0.0, metavar="S",
                    help="pick: hold still at the grasp point S seconds before each close "
                         "(0..%g; default 0)" % MAX_SETTLE_S)
@@ -283,8 +285,8 @@ def run_demonstrations(args: argparse.Namespace, src: Source, desc: EmbodimentDe
         recentre = (recentre_rng if miss is None
                     and recentre_rng.random() < args.recentre_fraction else None)
         handoff_rng = np.random.default_rng([seed, 4])
-        handoff = (handoff_rng if handoff_rng.random() < args.handoff_recentre_fraction
-                   else None)
+        handoff = (handoff_rng if miss is None
+                   and handoff_rng.random() < args.handoff_recentre_fraction else None)
         extra = {**({} if miss is None else {"miss": miss}),
                  **({} if correct is None else {"correct": correct}),
                  **({} if recentre is None else {"recentre": recentre}),

@@ -17,8 +17,9 @@ def add_arguments(p) -> None:
                    help="give an episode up after S seconds (sinusoid: its length)")
     p.add_argument("--no-cameras", action="store_true", help="no frames (not trainable)")
     p.add_argument("--miss-fraction", type=float, default=0.0, metavar="F",
-                   help="pick: aim the first grasp of this fraction of episodes 3.2-4.5 cm off "
-                        "the cube, then reopen and retry (teaches the recovery; default 0)")
+                   help="pick: aim the first grasp of this fraction of episodes off the cube "
+                        "(UR5e 3.2-4.5 cm, ALOHA's right arm 4.5-5.5 cm), then reopen and retry "
+                        "(teaches the recovery; default 0)")
     p.add_argument("--settle", type=float, default=0.0, metavar="S",
                    help="pick: hold still at the grasp point S seconds (0..3) before each close, "
                         "so the close follows arrival (default 0: plans as before)")
@@ -32,8 +33,9 @@ def add_arguments(p) -> None:
                         "above it, then move over low before the close (teaches re-centring; "
                         "default 0)")
     p.add_argument("--handoff-recentre-fraction", type=float, default=0.0, metavar="F",
-                   help="pick (ALOHA): in this fraction of episodes the right arm lowers the "
-                        "cube 1.5-4 cm beside the hand-off point, then moves it over, low, "
+                   help="pick (ALOHA): in this fraction of episodes (not those with a "
+                        "deliberate miss) the right arm lowers the cube 1.5-4 cm beside the "
+                        "hand-off point, then moves it over, low, "
                         "before the release (teaches arriving before releasing; default 0)")
 
 

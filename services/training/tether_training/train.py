@@ -476,7 +476,7 @@ class Trainer:
         """Samples `idx` of `ds` (default: the training set) as a batch; `train` augments."""
         from tether_training.forward import anchor_actions, collate
 
-        samples = [(ds or self.ds)[i] for i in idx]
+        samples = [(self.ds if ds is None else ds)[i] for i in idx]
         prompts = [self.aug.prompt(s.prompt, train) for s in samples]
         images = np.stack([s.images for s in samples])
         b = collate(samples, self.policy.stats, self.expert.cfg.token_dim, prompts, images,
