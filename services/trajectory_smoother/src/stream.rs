@@ -30,6 +30,72 @@ pub enum Goal<'a> {
     Brake,
 }
 
+/// A DoF's profile as phases (duration, start velocity, start acceleration, jerk): the
+/// pre-trajectories (brake, accel), then the profile's seven; empty phases left out.
+fn phases(pr: &Profile) -> Phases {
+    let mut out = Phases { ph: [(0.0, 0.0, 0.0, 0.0); 11], n: 0 };
+    let mut push = |x| {
+        out.ph[out.n] = x;
+        out.n += 1;
+    };
+    for b in [&pr.brake, &pr.accel] {
+        for i in 0..2 {
+            if b.duration > 0.0 && b.t[i] > 0.0 {
+                push((b.t[i], b.v[i], b.a[i], b.j[i]));
+            }
+        }
+    }
+    for i in 0..7 {
+        if pr.t[i] > 0.0 {
+            push((pr.t[i], pr.v[i], pr.a[i], pr.j[i]));
+        }
+    }
+    out
+}
+
+/// Up to 11 phases without allocating (the control thread calls this every tick).
+struct Phases {
+    ph: [(f64, f64, f64, f64); 11],
+    n: usize,
+}
+
+impl std::ops::Deref for Phases {
+    type Target = [(f64, f64, f64, f64)];
+    fn deref(&self) -> &Self::Target {
+        &self.ph[..self.n]
+    }
+}
+
+/// The position range [min, max] that `phases` sweep from `p0`, integrated here: rsruckig's
+/// velocity-interface profiles do not carry positions (their `p` reads 0 for some DoFs, so
+/// `get_position_extrema` reported a stop at 0 m for a gripper at rest near 0.057).
+fn travel(p0: f64, phases: &[(f64, f64, f64, f64)]) -> (f64, f64) {
+    let (mut lo, mut hi, mut p) = (p0, p0, p0);
+    let at = |p: f64, v: f64, a: f64, j: f64, t: f64| p + v * t + 0.5 * a * t * t + j * t * t * t / 6.0;
+    for &(t, v, a, j) in phases {
+        // interior extrema where v + a tau + j tau^2 / 2 = 0
+        let mut roots = [f64::NAN; 2];
+        if j.abs() > 1e-12 {
+            let disc = a * a - 2.0 * j * v;
+            if disc >= 0.0 {
+                let r = disc.sqrt();
+                roots = [(-a + r) / j, (-a - r) / j];
+            }
+        } else if a.abs() > 1e-12 {
+            roots[0] = -v / a;
+        }
+        for tau in roots {
+            if tau > 0.0 && tau < t {
+                let x = at(p, v, a, j, tau);
+                (lo, hi) = (lo.min(x), hi.max(x));
+            }
+        }
+        p = at(p, v, a, j, t);
+        (lo, hi) = (lo.min(p), hi.max(p));
+    }
+    (lo, hi)
+}
+
 /// Fraction of the velocity limit a tracked target may ask for, so that the plan keeps
 /// headroom to correct position error without touching the limit.
 const TARGET_VEL_FRACTION: f64 = 0.9;
@@ -44,6 +110,10 @@ pub struct Streamer {
     /// the one that failed), so planning straight into `output` destroyed the last good plan.
     trial: OutputParameter<0>,
     limits: Limits,
+    /// A brake planned from a candidate next state, to check that every joint can still stop
+    /// inside its position limits from there (`stoppable`).
+    probe_input: InputParameter<0>,
+    probe: OutputParameter<0>,
     tpos: Vec<f64>,
     tvel: Vec<f64>,
     /// Time along the last good plan, for following it when a new plan fails.
@@ -54,6 +124,10 @@ pub struct Streamer {
     pub acc: Vec<f64>,
     /// Ticks on which the requested goal had no plan and a fallback was used.
     pub errors: u64,
+    /// Ticks on which the next state would have left a joint unable to stop before its
+    /// position limit, so the streamer braked from the last state instead (counted in
+    /// `errors` too).
+    pub guard_brakes: u64,
     pub last_update_us: f64,
 }
 
@@ -63,17 +137,25 @@ impl Streamer {
         let mut input = InputParameter::new(Some(n));
         let mut pos = q0.to_vec();
         limits.clamp_position(&mut pos);
+        let mut probe_input = InputParameter::new(Some(n));
         for j in 0..n {
             input.max_velocity[j] = limits.max_vel[j];
             input.max_acceleration[j] = limits.max_acc[j];
             input.max_jerk[j] = limits.max_jerk[j];
             input.current_position[j] = pos[j];
+            probe_input.max_velocity[j] = limits.max_vel[j];
+            probe_input.max_acceleration[j] = limits.max_acc[j];
+            probe_input.max_jerk[j] = limits.max_jerk[j];
         }
+        probe_input.control_interface = ControlInterface::Velocity;
+        probe_input.synchronization = Synchronization::None;
         Streamer {
             otg: Ruckig::new(Some(n), dt),
             input,
             output: OutputParameter::new(Some(n)),
             trial: OutputParameter::new(Some(n)),
+            probe_input,
+            probe: OutputParameter::new(Some(n)),
             tpos: vec![0.0; n],
             tvel: vec![0.0; n],
             along: 0.0,
@@ -83,7 +165,19 @@ impl Streamer {
             acc: vec![0.0; n],
             limits,
             errors: 0,
+            guard_brakes: 0,
             last_update_us: 0.0,
+        }
+    }
+
+    /// Continue from this state (position, velocity, acceleration per DoF), e.g. one logged
+    /// with a ruckig error, as the next tick's planning start.
+    pub fn set_state(&mut self, pos: &[f64], vel: &[f64], acc: &[f64]) {
+        for j in 0..self.pos.len() {
+            (self.pos[j], self.vel[j], self.acc[j]) = (pos[j], vel[j], acc[j]);
+            self.input.current_position[j] = pos[j];
+            self.input.current_velocity[j] = vel[j];
+            self.input.current_acceleration[j] = acc[j];
         }
     }
 
@@ -142,24 +236,7 @@ impl Streamer {
         let with_pos = self.input.max_position.is_some();
         for (j, pr) in self.trial.trajectory.profiles[0].iter().enumerate().take(self.pos.len()) {
             let (jl, al, vl) = (l.max_jerk[j] * (1.0 + 1e-6), l.max_acc[j] * (1.0 + 1e-6) + 1e-9, l.max_vel[j] * (1.0 + 1e-6) + 1e-9);
-            // Phases as (duration, start v, start a, jerk): the pre-trajectories, then the profile.
-            let mut phases = [(0.0, 0.0, 0.0, 0.0); 11];
-            let mut k = 0;
-            for b in [&pr.brake, &pr.accel] {
-                for i in 0..2 {
-                    if b.duration > 0.0 && b.t[i] > 0.0 {
-                        phases[k] = (b.t[i], b.v[i], b.a[i], b.j[i]);
-                        k += 1;
-                    }
-                }
-            }
-            for i in 0..7 {
-                if pr.t[i] > 0.0 {
-                    phases[k] = (pr.t[i], pr.v[i], pr.a[i], pr.j[i]);
-                    k += 1;
-                }
-            }
-            for &(t, v, a, jk) in &phases[..k] {
+            for &(t, v, a, jk) in phases(pr).iter() {
                 let a_end = a + jk * t;
                 let v_end = v + a * t + 0.5 * jk * t * t;
                 // Velocity extremum inside the phase where the acceleration crosses zero.
@@ -259,6 +336,57 @@ impl Streamer {
         }
     }
 
+    /// Whether every joint can still stop inside its position limits from the state in
+    /// `pos`, `vel`, `acc`:
+    /// a cheap upper bound on the stopping distance first, and where that does not clear the
+    /// limit, the time-optimal brake itself (ruckig, velocity interface, each joint on its
+    /// own) and its position extrema.
+    fn stoppable(&mut self) -> Result<(), String> {
+        let (l, pos, vel, acc) = (&self.limits, &self.pos, &self.vel, &self.acc);
+        let mut near = false;
+        for j in 0..pos.len() {
+            let (am, jm) = (l.max_acc[j], l.max_jerk[j]);
+            for (dir, room) in [(1.0, l.max_pos[j] - pos[j]), (-1.0, pos[j] - l.min_pos[j])] {
+                // speed and acceleration toward this limit; the speed can still grow by a^2/2j
+                // while the jerk turns the acceleration round, which takes (a + A)/j
+                let (u, a) = ((vel[j] * dir).max(0.0), (acc[j] * dir).max(0.0));
+                let peak = u + a * a / (2.0 * jm);
+                let bound = peak * ((a + am) / jm + am / (2.0 * jm)) + peak * peak / (2.0 * am);
+                if bound >= room - 1e-6 {
+                    near = true;
+                }
+            }
+        }
+        if !near {
+            return Ok(());
+        }
+        for j in 0..self.pos.len() {
+            self.probe_input.current_position[j] = self.pos[j];
+            self.probe_input.current_velocity[j] = self.vel[j];
+            self.probe_input.current_acceleration[j] = self.acc[j];
+            self.probe_input.target_velocity[j] = 0.0;
+            self.probe_input.target_acceleration[j] = 0.0;
+        }
+        self.otg.reset();
+        let t0 = Instant::now();
+        let r = self.otg.update(&self.probe_input, &mut self.probe);
+        self.last_update_us += t0.elapsed().as_secs_f64() * 1e6;
+        if !matches!(r, Ok(RuckigResult::Working) | Ok(RuckigResult::Finished)) {
+            return Err(format!("no brake from the next state: {r:?}"));
+        }
+        let (l, pos, vel, acc) = (&self.limits, &self.pos, &self.vel, &self.acc);
+        for (j, pr) in self.probe.trajectory.profiles[0].iter().enumerate().take(pos.len()) {
+            let (lo, hi) = travel(pos[j], &phases(pr));
+            if lo < l.min_pos[j] - 1e-9 || hi > l.max_pos[j] + 1e-9 {
+                return Err(format!(
+                    "joint {j} ({}) at {:.6} rad, {:.4} rad/s, {:.3} rad/s^2 would stop at {:.6}..{:.6}, \
+                     outside its position limits [{}, {}]; braking from the last state",
+                    l.names[j], pos[j], vel[j], acc[j], lo, hi, l.min_pos[j], l.max_pos[j]));
+            }
+        }
+        Ok(())
+    }
+
     /// Advance one control period toward `goal`. Fallbacks when ruckig finds no plan (e.g.
     /// the goal is unreachable inside the position limits): come to rest at the clamped
     /// target, then brake, then keep following the last good plan, which respected the
@@ -308,13 +436,38 @@ impl Streamer {
                 self.acc[j] = self.output.new_acceleration[j];
             }
         }
+        // Every plan accepted above stays inside the position limits until it ends, but the
+        // fallbacks need not (the brake plans without them, the last good plan is followed
+        // past its end), and neither has to leave a state from which the next tick can
+        // still stop. Session 27's ALOHA bench: tracking a target by the right forearm_roll's
+        // limit failed tick after tick while the joint sped up towards it, until braking
+        // at the full 10 rad/s^2 could no longer stop it; the clamp then stopped it dead
+        // (jerk 2e5 rad/s^3). So a next state from which some joint cannot stop inside its
+        // limits is replaced by the brake from the last state, which could (by induction
+        // from rest).
+        let mut guard = Ok(());
+        if let Err(why) = self.stoppable() {
+            if self.brake().is_ok() {
+                self.guard_brakes += 1;
+                if first.is_ok() {
+                    self.errors += 1;
+                }
+                self.along = 0.0;
+                for j in 0..n {
+                    self.pos[j] = self.output.new_position[j];
+                    self.vel[j] = self.output.new_velocity[j];
+                    self.acc[j] = self.output.new_acceleration[j];
+                }
+                guard = Err(StreamError::Ruckig { goal: "stop guard", message: why });
+            }
+        }
         self.keep_inside();
         for j in 0..n {
             self.input.current_position[j] = self.pos[j];
             self.input.current_velocity[j] = self.vel[j];
             self.input.current_acceleration[j] = self.acc[j];
         }
-        first
+        first.and(guard)
     }
 }
 

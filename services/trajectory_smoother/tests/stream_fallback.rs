@@ -133,3 +133,61 @@ fn fallbacks_keep_every_setpoint_within_limits() {
     assert!(worst <= 1e-9, "position limit exceeded by {worst}");
 }
 
+
+/// Session 27's closed-loop bench (ALOHA, `rtc_identity`, 0 ms, seed 1006), replayed from the
+/// smoother's log (`fixtures/aloha_forearm_roll_limit.json`): the 14 joints' state on a tick
+/// whose tracking plan failed, and the targets tracked after it. The right forearm_roll (joint
+/// 10) is at 2.11 rad moving at 2.63 rad/s towards targets near its 3.14158 limit. Tracking
+/// failed on most ticks ("no profile within position limits", dof 10) while the fallbacks let
+/// it speed up to 3 rad/s, 0.6 rad from the limit: too fast to stop there at 10 rad/s^2. The
+/// clamp into the limits then stopped it dead: 8 jerk violations here (10 in the bench, up
+/// to 2.3e5 rad/s^3 against a limit of 100).
+#[test]
+fn tracking_towards_a_limit_too_fast_to_stop_brakes_in_time() {
+    let f: serde_json::Value = serde_json::from_str(include_str!("fixtures/aloha_forearm_roll_limit.json")).unwrap();
+    let vec = |v: &serde_json::Value| -> Vec<f64> { v.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect() };
+    let (p, v, a) = (vec(&f["position"]), vec(&f["velocity"]), vec(&f["acceleration"]));
+    let n = p.len();
+    let l = Limits {
+        names: (0..n).map(|j| format!("joint{j}")).collect(),
+        min_pos: vec(&f["min_position"]),
+        max_pos: vec(&f["max_position"]),
+        max_vel: vec(&f["max_velocity"]),
+        max_acc: vec(&f["max_acceleration"]),
+        max_jerk: vec(&f["max_jerk"]),
+    };
+    let targets: Vec<(Vec<f64>, Vec<f64>)> = f["targets"].as_array().unwrap().iter()
+        .map(|t| (vec(&t["position"]), vec(&t["velocity"]))).collect();
+    let times = vec(&f["log_times_s"]);
+    let arrive_in = f["arrive_in"].as_f64().unwrap();
+    let mut s = Streamer::new(l.clone(), DT, &p);
+    s.set_state(&p, &v, &a);
+    let mut c = SetpointChecker::new(l.clone(), DT);
+    // the checker's history: the two setpoints before, as the arm emitted them
+    let back = |k: f64| -> Vec<f64> { (0..n).map(|j| p[j] - v[j] * k * DT + 0.5 * a[j] * (k * DT).powi(2)).collect() };
+    c.check(&back(2.0));
+    c.check(&back(1.0));
+    c.check(&p);
+    let (mut worst, mut peak) = (0.0f64, f64::NEG_INFINITY);
+    let mut logged = 0;
+    for k in 0..400 {
+        // the target logged last by this tick's time, kept for 5 logs (every 5th is stored)
+        while logged + 1 < times.len() && times[logged + 1] <= k as f64 * DT + 1e-4 {
+            logged += 1;
+        }
+        let (tp, tv) = &targets[logged / 5];
+        let _ = s.step(Goal::Track { pos: tp, vel: tv, arrive_in });
+        c.check(&s.pos);
+        peak = peak.max(s.pos[10]);
+        for j in 0..n {
+            worst = worst.max(l.min_pos[j] - s.pos[j]).max(s.pos[j] - l.max_pos[j]);
+        }
+    }
+    assert_eq!(c.violations, 0, "{} ({} fallback ticks)", c.last_violation, s.errors);
+    assert!(worst <= 1e-9, "position limit exceeded by {worst}");
+    assert!(s.guard_brakes > 0, "the stop guard braked");
+    // it braked in time: the forearm_roll turned back short of its limit, towards the target
+    assert!(peak < l.max_pos[10] - 1e-3, "forearm_roll peaked at {peak}");
+    let last = &targets[targets.len() - 1].0;
+    assert!((s.pos[10] - last[10]).abs() < 0.1, "forearm_roll at {} (target {})", s.pos[10], last[10]);
+}
