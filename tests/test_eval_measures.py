@@ -131,6 +131,21 @@ def test_progress_records_where_the_gripper_first_closed() -> None:
     assert s["served_target_along_m_median"] == pytest.approx(-0.02)
     table = format_table([c])
     assert "served target error / along (median)" in table and "4.0 / -2.0 cm" in table
+    # how the stack ran: chunks per episode, the policy delay, stale chunks, limit violations
+    for r, (chunks, delay, stale, viol) in zip(c.results, ((105, 4.0, 0, 0), (48, 9.0, 2, 0),
+                                                          (90, None, 1, 3))):
+        r.chunks_received, r.measured_delay_steps_p50 = chunks, delay
+        r.stale_chunks, r.limit_violations = stale, viol
+    s = c.summary()
+    assert s["chunks_received_mean"] == pytest.approx(81.0)
+    assert s["measured_delay_steps_median"] == pytest.approx(6.5)
+    assert (s["stale_chunks"], s["limit_violations"]) == (3, 3)
+    header, row = format_table([c]).splitlines()[:2]
+    cols = [h.strip() for h in header.split("  ") if h.strip()]
+    vals = [v.strip() for v in row.split("  ") if v.strip()]
+    at = cols.index("chunks/ep")
+    assert cols[at:at + 4] == ["chunks/ep", "delay p50 (steps)", "stale", "viol"]
+    assert vals[at:at + 4] == ["81.0", "6.5", "3", "3"]
 
 
 def test_progress_records_which_arms_held_the_target_aloft() -> None:

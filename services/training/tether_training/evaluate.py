@@ -325,7 +325,16 @@ class Cell:
                 # per arm, the episodes in which it held the target aloft
                 "lifted_by_arm": {str(a): sum(a in r.lifted_by for r in self.results)
                                   for a in sorted({a for r in self.results
-                                                   for a in r.lifted_by})}}
+                                                   for a in r.lifted_by})},
+                # how the stack ran: the same weights scored 3/8 with chunks arriving ~17
+                # steps late (a build beside the evaluation) and 0/8 at 4 steps (session 27),
+                # so every result carries its policy delay
+                "chunks_received_mean": round(statistics.mean(
+                    r.chunks_received for r in self.results), 1) if n else None,
+                "measured_delay_steps_median": _median(
+                    [r.measured_delay_steps_p50 for r in self.results]),
+                "stale_chunks": sum(r.stale_chunks for r in self.results),
+                "limit_violations": sum(r.limit_violations for r in self.results)}
 
 
 def _median(vals: list[float | None]) -> float | None:
@@ -691,7 +700,8 @@ def format_table(cells: list[Cell]) -> str:
     rows = [("task", "wording", "n", "success", "rate", "95% CI", "t_success (median)",
              "lifted", "closest (median)", "1st close: on / nearest named / closed",
              "1st close miss: along / |across| (median)", "speed at 1st close (median)",
-             "regrasped (succeeded)", "lifted by arm")]
+             "regrasped (succeeded)", "lifted by arm", "chunks/ep", "delay p50 (steps)",
+             "stale", "viol")]
     sums = [c.summary() for c in cells]
     for s in sums:
         t = s["time_to_success_s_median"]
@@ -707,7 +717,11 @@ def format_table(cells: list[Cell]) -> str:
                      "-" if al is None else f"{100 * al:+.1f} / {100 * ac:.1f} cm",
                      "-" if v is None else f"{100 * v:.1f} cm/s",
                      f"{s['regrasped']} ({s['regrasped_successes']})",
-                     ", ".join(f"{a}: {k}" for a, k in s["lifted_by_arm"].items()) or "-"))
+                     ", ".join(f"{a}: {k}" for a, k in s["lifted_by_arm"].items()) or "-",
+                     "-" if s["chunks_received_mean"] is None else f"{s['chunks_received_mean']:.1f}",
+                     "-" if s["measured_delay_steps_median"] is None
+                     else f"{s['measured_delay_steps_median']:g}",
+                     str(s["stale_chunks"]), str(s["limit_violations"])))
     if any(s["served_target_error_m_median"] is not None for s in sums):
         rows[0] += ("served target error / along (median)",)
         for i, s in enumerate(sums, 1):
