@@ -326,9 +326,9 @@ class Cell:
                 "lifted_by_arm": {str(a): sum(a in r.lifted_by for r in self.results)
                                   for a in sorted({a for r in self.results
                                                    for a in r.lifted_by})},
-                # how the stack ran: the same weights scored 3/8 with chunks arriving ~17
-                # steps late (a build beside the evaluation) and 0/8 at 4 steps (session 27),
-                # so every result carries its policy delay
+                # how the stack ran: the same weights scored 3/8 with slow inference (a
+                # build beside the evaluation; the arm ran out of chunk and held) and 0/8 on
+                # an idle host (session 27), so every result says how fast chunks came
                 "chunks_received_mean": round(statistics.mean(
                     r.chunks_received for r in self.results), 1) if n else None,
                 "measured_delay_steps_median": _median(
