@@ -119,3 +119,21 @@ def test_retry_needs_a_closed_gripper(rig) -> None:  # noqa: F811
     with pytest.raises(demo.DemoError, match="nothing to retry"):
         demo.plan_aloha_retry(rig.desc, rig.kin, _status((0.1, 0.5)), rig.scene.home.copy(),
                               np.random.default_rng(0))
+
+
+def test_demos_budget_per_episode_fits_each_platform() -> None:
+    """Without --episode-timeout, `tether demos` budgets what the demonstrations take
+    (ALOHA 19-23 s, 24-26 s with a retry; UR5e 11-16 s), and an explicit value wins."""
+    from tether_training.demos import DemoConfig
+
+    def t(**kw) -> float:
+        return DemoConfig(episodes=1, out="x", **kw).timeout_s
+
+    assert t(task="pick_red_cube") == 20.0
+    assert t(task="transfer_cube") == 30.0
+    assert t(task="transfer_cube", miss_fraction=0.3) == 40.0
+    assert t(task="pick_red_cube", miss_fraction=0.3) == 30.0
+    assert t(task="transfer_cube", pattern="sinusoid") == 20.0
+    assert t(task="transfer_cube", episode_s=12.5, miss_fraction=0.3) == 12.5
+    with pytest.raises(ValueError, match="episode_s > 0"):
+        t(task="transfer_cube", episode_s=0.0)

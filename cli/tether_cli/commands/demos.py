@@ -13,8 +13,10 @@ def add_arguments(p) -> None:
     p.add_argument("--pattern", default="pick", choices=["pick", "sinusoid"],
                    help="scripted source: the pick demonstrator, or the sinusoid (smoke data)")
     p.add_argument("--seed", type=int, default=0, help="seed of the first episode (then +1)")
-    p.add_argument("--episode-timeout", type=float, default=20.0, metavar="S",
-                   help="give an episode up after S seconds (sinusoid: its length)")
+    p.add_argument("--episode-timeout", type=float, default=None, metavar="S",
+                   help="give an episode up after S seconds (sinusoid: its length; default "
+                        "20 s for UR5e and the sinusoid, 30 s for ALOHA, 10 s more with "
+                        "--miss-fraction)")
     p.add_argument("--no-cameras", action="store_true", help="no frames (not trainable)")
     p.add_argument("--miss-fraction", type=float, default=0.0, metavar="F",
                    help="pick: aim the first grasp of this fraction of episodes off the cube "

@@ -32,6 +32,21 @@ def embodiment_for(task: str) -> str:
     raise ValueError(f"unknown task {task!r}; known: {', '.join(UR5E_TASKS + ALOHA_TASKS)}")
 
 
+# s per episode by default: the sinusoid's length, and the pick demonstrator's budget. Measured
+# (docs/demonstrator.md): UR5e picks take 11-16 s, ALOHA transfers 18.7-23.4 s, a deliberate
+# miss and its retry 5-6 s more.
+SINUSOID_S = 20.0
+PICK_S = {"ur5e": 20.0, "aloha": 30.0}
+RETRY_EXTRA_S = 10.0
+
+
+def default_episode_s(task: str, pattern: str, miss_fraction: float = 0.0) -> float:
+    """The per-episode timeout `tether demos` uses without --episode-timeout."""
+    if pattern != "pick":
+        return SINUSOID_S
+    return PICK_S[embodiment_for(task)] + (RETRY_EXTRA_S if miss_fraction > 0 else 0.0)
+
+
 @dataclass(frozen=True)
 class DemoConfig:
     task: str
@@ -39,7 +54,8 @@ class DemoConfig:
     out: Path
     pattern: str = "pick"
     seed: int = 0
-    episode_s: float = 20.0      # timeout per episode (sinusoid: its fixed length)
+    # timeout per episode (sinusoid: its fixed length); None: `default_episode_s`
+    episode_s: float | None = None
     robot_id: str = "demo0"
     cameras: bool = True
     miss_fraction: float = 0.0   # pick: episodes whose first grasp is aimed off, then retried
@@ -49,11 +65,16 @@ class DemoConfig:
     # pick, ALOHA: episodes whose hand-off lowers the cube beside the point, then moves it over
     handoff_recentre_fraction: float = 0.0
 
+    @property
+    def timeout_s(self) -> float:
+        return (default_episode_s(self.task, self.pattern, self.miss_fraction)
+                if self.episode_s is None else self.episode_s)
+
     def __post_init__(self) -> None:
         embodiment_for(self.task)
         if self.pattern not in PATTERNS:
             raise ValueError(f"pattern {self.pattern!r}: expected one of {PATTERNS}")
-        if self.episodes < 1 or self.episode_s <= 0:
+        if self.episodes < 1 or self.timeout_s <= 0:
             raise ValueError("episodes >= 1 and episode_s > 0 required")
         if not 0.0 <= self.miss_fraction <= 1.0:
             raise ValueError(f"miss_fraction {self.miss_fraction}: expected 0..1")
@@ -152,12 +173,12 @@ def _run_pick(cfg: DemoConfig, stack: Stack, bus, sm_bin: Path, sim_ep: str, sm_
                        "--handoff-recentre-fraction", str(cfg.handoff_recentre_fraction),
                        "--connect", sim_ep,
                        "--connect", sm_ep)
-    deadline = time.monotonic() + cfg.episodes * cfg.episode_s + 30
+    deadline = time.monotonic() + cfg.episodes * cfg.timeout_s + 30
     while src.alive and time.monotonic() < deadline:
         time.sleep(0.5)
     if src.alive:
         log.warning("demonstrator still running after %.0f s: stopped", cfg.episodes *
-                    cfg.episode_s + 30)
+                    cfg.timeout_s + 30)
     stack.stop(src)
     out = []
     for line in src.text().splitlines():
@@ -189,10 +210,10 @@ def _run_sinusoid(cfg: DemoConfig, stack: Stack, bus, sm_bin: Path, sim_ep: str,
             _start_recorder(stack, rid, mcap, sim_ep, sm_ep)
         sm = _start_smoother(stack, sm_bin, rid, sim_ep, sm_ep)
         src = stack.python("scripted", "tether_sim.scripted", "--robot-id", rid, "--pattern",
-                           "sinusoid", "--duration", str(cfg.episode_s), "--connect", sim_ep,
+                           "sinusoid", "--duration", str(cfg.timeout_s), "--connect", sim_ep,
                            "--connect", sm_ep)
         t0 = time.monotonic()
-        while src.alive and time.monotonic() - t0 < cfg.episode_s + 10:
+        while src.alive and time.monotonic() - t0 < cfg.timeout_s + 10:
             time.sleep(0.25)
         stack.stop(src)
         stack.stop(sm)
