@@ -96,6 +96,17 @@ fn travel(p0: f64, phases: &[(f64, f64, f64, f64)]) -> (f64, f64) {
     (lo, hi)
 }
 
+/// An upper bound on how far a joint moving at `v` with acceleration `a` toward a limit (both
+/// signed toward it) travels before a time-optimal brake (limits `am`, `jm`) stops it.
+/// Braking turns the acceleration round to -A in (a + A)/J while the speed still grows, to at
+/// most u + a^2/2J; then at most peak^2/2A at -A, and A/J to bring the acceleration back to
+/// 0. So the stop is at most peak (a + 2A)/J + peak^2/2A away.
+fn stop_bound(v: f64, a: f64, am: f64, jm: f64) -> f64 {
+    let (u, a) = (v.max(0.0), a.max(0.0));
+    let peak = u + a * a / (2.0 * jm);
+    peak * (a + 2.0 * am) / jm + peak * peak / (2.0 * am)
+}
+
 /// Fraction of the velocity limit a tracked target may ask for, so that the plan keeps
 /// headroom to correct position error without touching the limit.
 const TARGET_VEL_FRACTION: f64 = 0.9;
@@ -336,30 +347,8 @@ impl Streamer {
         }
     }
 
-    /// Whether every joint can still stop inside its position limits from the state in
-    /// `pos`, `vel`, `acc`:
-    /// a cheap upper bound on the stopping distance first, and where that does not clear the
-    /// limit, the time-optimal brake itself (ruckig, velocity interface, each joint on its
-    /// own) and its position extrema.
-    fn stoppable(&mut self) -> Result<(), String> {
-        let (l, pos, vel, acc) = (&self.limits, &self.pos, &self.vel, &self.acc);
-        let mut near = false;
-        for j in 0..pos.len() {
-            let (am, jm) = (l.max_acc[j], l.max_jerk[j]);
-            for (dir, room) in [(1.0, l.max_pos[j] - pos[j]), (-1.0, pos[j] - l.min_pos[j])] {
-                // speed and acceleration toward this limit; the speed can still grow by a^2/2j
-                // while the jerk turns the acceleration round, which takes (a + A)/j
-                let (u, a) = ((vel[j] * dir).max(0.0), (acc[j] * dir).max(0.0));
-                let peak = u + a * a / (2.0 * jm);
-                let bound = peak * ((a + am) / jm + am / (2.0 * jm)) + peak * peak / (2.0 * am);
-                if bound >= room - 1e-6 {
-                    near = true;
-                }
-            }
-        }
-        if !near {
-            return Ok(());
-        }
+    /// The time-optimal brake from the state in `pos`, `vel`, `acc`, into `probe`.
+    fn plan_stop(&mut self) -> Result<(), String> {
         for j in 0..self.pos.len() {
             self.probe_input.current_position[j] = self.pos[j];
             self.probe_input.current_velocity[j] = self.vel[j];
@@ -371,9 +360,32 @@ impl Streamer {
         let t0 = Instant::now();
         let r = self.otg.update(&self.probe_input, &mut self.probe);
         self.last_update_us += t0.elapsed().as_secs_f64() * 1e6;
-        if !matches!(r, Ok(RuckigResult::Working) | Ok(RuckigResult::Finished)) {
-            return Err(format!("no brake from the next state: {r:?}"));
+        match r {
+            Ok(RuckigResult::Working) | Ok(RuckigResult::Finished) => Ok(()),
+            other => Err(format!("no brake from the next state: {other:?}")),
         }
+    }
+
+    /// Whether every joint can still stop inside its position limits from the state in
+    /// `pos`, `vel`, `acc`:
+    /// a cheap upper bound on the stopping distance first, and where that does not clear the
+    /// limit, the time-optimal brake itself (ruckig, velocity interface, each joint on its
+    /// own) and its position extrema.
+    fn stoppable(&mut self) -> Result<(), String> {
+        let (l, pos, vel, acc) = (&self.limits, &self.pos, &self.vel, &self.acc);
+        let mut near = false;
+        for j in 0..pos.len() {
+            let (am, jm) = (l.max_acc[j], l.max_jerk[j]);
+            for (dir, room) in [(1.0, l.max_pos[j] - pos[j]), (-1.0, pos[j] - l.min_pos[j])] {
+                if stop_bound(vel[j] * dir, acc[j] * dir, am, jm) >= room - 1e-6 {
+                    near = true;
+                }
+            }
+        }
+        if !near {
+            return Ok(());
+        }
+        self.plan_stop()?;
         let (l, pos, vel, acc) = (&self.limits, &self.pos, &self.vel, &self.acc);
         for (j, pr) in self.probe.trajectory.profiles[0].iter().enumerate().take(pos.len()) {
             let (lo, hi) = travel(pos[j], &phases(pr));
@@ -476,6 +488,51 @@ mod tests {
     use super::*;
     use crate::limits::tests::limits;
     use crate::limits::SetpointChecker;
+
+    /// The stop guard's two measures of a brake, on 2000 random one-joint states: `travel`
+    /// (positions integrated from the brake's phases) matches the brake ruckig actually
+    /// follows, sampled every 0.1 ms, and the cheap bound in `stoppable` is never below it.
+    #[test]
+    fn stop_travel_matches_the_brake_and_the_bound_covers_it() {
+        let mut rng = 0x2545_F491_4F6C_DD1Du64;
+        let mut next = || {
+            rng ^= rng << 13;
+            rng ^= rng >> 7;
+            rng ^= rng << 17;
+            (rng >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let mut l = limits(1);
+        (l.min_pos[0], l.max_pos[0]) = (-100.0, 100.0);
+        let (am, jm) = (l.max_acc[0], l.max_jerk[0]);
+        for case in 0..2000 {
+            let v = (2.0 * next() - 1.0) * l.max_vel[0];
+            let a = (2.0 * next() - 1.0) * am;
+            let p0 = 0.7;
+            let mut s = Streamer::new(l.clone(), 0.002, &[p0]);
+            s.set_state(&[p0], &[v], &[a]);
+            s.plan_stop().unwrap();
+            let (lo, hi) = travel(p0, &phases(&s.probe.trajectory.profiles[0][0]));
+            // the brake itself, sampled
+            let (mut slo, mut shi) = (p0, p0);
+            let dur = s.probe.trajectory.get_duration();
+            let z = || DataArrayOrVec::<f64, 0>::Heap(vec![0.0]);
+            let (mut p, mut vv, mut aa, mut jj) = (z(), z(), z(), z());
+            let mut section = None;
+            let mut t = 0.0;
+            while t <= dur + 1e-4 {
+                s.probe.trajectory.at_time(t, &mut Some(&mut p), &mut Some(&mut vv),
+                                           &mut Some(&mut aa), &mut Some(&mut jj), &mut section);
+                (slo, shi) = (slo.min(p[0]), shi.max(p[0]));
+                t += 1e-4;
+            }
+            assert!((lo - slo).abs() < 1e-6 && (hi - shi).abs() < 1e-6,
+                    "case {case} v {v} a {a}: travel {lo}..{hi}, sampled {slo}..{shi}");
+            for (dir, reach) in [(1.0, hi - p0), (-1.0, p0 - lo)] {
+                let bound = stop_bound(v * dir, a * dir, am, jm);
+                assert!(bound >= reach - 1e-9, "case {case} v {v} a {a}: bound {bound} < {reach}");
+            }
+        }
+    }
 
     #[test]
     fn hold_reaches_target_within_limits() {
