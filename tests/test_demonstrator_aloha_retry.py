@@ -135,5 +135,6 @@ def test_demos_budget_per_episode_fits_each_platform() -> None:
     assert t(task="pick_red_cube", miss_fraction=0.3) == 30.0
     assert t(task="transfer_cube", pattern="sinusoid") == 20.0
     assert t(task="transfer_cube", episode_s=12.5, miss_fraction=0.3) == 12.5
-    with pytest.raises(ValueError, match="episode_s > 0"):
-        t(task="transfer_cube", episode_s=0.0)
+    for bad in (0.0, -5.0, float("nan")):
+        with pytest.raises(ValueError, match="episode_s > 0"):
+            t(task="transfer_cube", episode_s=bad)

@@ -422,8 +422,9 @@ def handoff_offset(rng: np.random.Generator) -> np.ndarray:
     return rng.uniform(*HANDOFF_OFF_M) * np.array([math.cos(a), math.sin(a)])
 
 
-# m, a deliberate miss of ALOHA's right arm: across its closing axis, beyond the cube's half
-# width (2 cm) plus the finger pads' (measured in `tests/test_scripted_pick.py`).
+# m, a deliberate miss of ALOHA's right arm, across its closing axis: wider than UR5e's, since
+# the cube is 4 cm wide and the fingers' pads are wide. All 6 aimed off in session 27's
+# recording closed on nothing (`tests/test_scripted_pick.py` checks one through the stack).
 ALOHA_MISS_M = (0.045, 0.055)
 
 # gripper_link x points along the arm; the right arm faces -x (its base is turned by pi).
@@ -440,7 +441,7 @@ def _aloha_objects(status: EpisodeStatus) -> tuple[Obj, Obj]:
 
 
 def _aloha_kw(kin: Kinematics, settle_s: float) -> dict:
-    # Shorter than UR5e's defaults so that an episode fits `tether demos`' 20 s timeout: 6 cm
+    # Shorter than UR5e's defaults so that an episode (19-23 s) fits `tether demos`' 30 s: 6 cm
     # clearance over the drop point, a release that opens to 0.05 (the fingers, stopped on the
     # cube at ~0.0425, clear it by 7 mm a side), joint speeds up to 0.7 of the limits (the
     # Planner's speed_fraction), and the right arm goes home while the left arm approaches.

@@ -74,7 +74,7 @@ class DemoConfig:
         embodiment_for(self.task)
         if self.pattern not in PATTERNS:
             raise ValueError(f"pattern {self.pattern!r}: expected one of {PATTERNS}")
-        if self.episodes < 1 or self.timeout_s <= 0:
+        if self.episodes < 1 or not self.timeout_s > 0:   # NaN too
             raise ValueError("episodes >= 1 and episode_s > 0 required")
         if not 0.0 <= self.miss_fraction <= 1.0:
             raise ValueError(f"miss_fraction {self.miss_fraction}: expected 0..1")
