@@ -2,7 +2,8 @@
 full distributed stack, for sync / naive / RTC execution at injected round-trip delays.
 
     ./tether bench closed-loop [--checkpoint checkpoints/tiny] [--task pick_cube]
-                               [--episodes 10] [--delays 0,200] [--methods sync,naive,rtc]
+                               [--episodes 10] [--delays [direct,]0,200]
+                               [--methods sync,naive,rtc]
                                [--rtc-method rtc_identity|rtc_vjp] [--seed 1000]
                                [--timeout 30] [--noise-scale S] [--quick]
                                [--out runs/bench-closed-loop]
@@ -11,7 +12,9 @@ The stack is `tether_training.evaluate.EvalStack`: the MuJoCo gateway (one per t
 encoder and action expert on the checkpoint (started once for the whole run), and per
 episode a fresh link emulator and Rust smoother (`--source policy --method M`). Every
 episode goes through the link, 0 ms included, so that only the delay differs between
-cells. The injected delay is the ROUND TRIP: the link delays each direction by half of it,
+cells; `direct` in --delays adds cells without the link (the smoother connects to the
+expert itself, as `tether eval` does by default), to measure what the hop itself changes.
+The injected delay is the ROUND TRIP: the link delays each direction by half of it,
 with uniform jitter of +-10 % of that half. Every method and delay sees the same scenes
 (seeds --seed .. --seed + N - 1), so the comparison is paired; the configurations are run
 interleaved per seed, in an order rotated by one per seed, so host-load drift and the
@@ -42,6 +45,7 @@ DEFAULT_CHECKPOINT = ROOT / "checkpoints" / "tiny"
 METHODS = ("sync", "naive", "rtc")           # bench names
 RTC_METHODS = ("rtc_identity", "rtc_vjp")     # what `rtc` runs as in the smoother
 JITTER_FRAC = 0.1
+DIRECT = "direct"   # --delays entry: no link emulator (a cell's delay is then None)
 QUICK_TIMEOUT_S = 10.0
 
 log = logging.getLogger("tether.bench.closed_loop")
@@ -75,7 +79,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="sim task, repeatable (default pick_cube)")
     ap.add_argument("--episodes", type=int, default=None,
                     help="episodes per task x method x delay (default 10; --quick: 1)")
-    ap.add_argument("--delays", default="0,200", help="round-trip delays in ms, comma-separated")
+    ap.add_argument("--delays", default="0,200",
+                    help="round-trip delays in ms through the link emulator, comma-separated; "
+                         f"'{DIRECT}' adds cells without the link (default 0,200)")
     ap.add_argument("--methods", default=",".join(METHODS),
                     help=f"comma-separated, of {', '.join(METHODS)}")
     ap.add_argument("--rtc-method", default=RTC_METHODS[0], choices=RTC_METHODS,
@@ -119,11 +125,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     if a.noise_scale is not None and not (math.isfinite(a.noise_scale) and a.noise_scale >= 0):
         ap.error(f"--noise-scale {a.noise_scale}: must be finite and >= 0")
     try:
-        a.delay_list = [float(x) for x in _csv(a.delays)]
+        a.delay_list = [None if x == DIRECT else float(x) for x in _csv(a.delays)]
     except ValueError:
-        ap.error(f"--delays {a.delays!r}: comma-separated numbers (round-trip ms)")
-    if not a.delay_list or any(not (math.isfinite(d) and d >= 0) for d in a.delay_list):
-        ap.error(f"--delays {a.delays!r}: one or more round-trip delays >= 0 ms")
+        ap.error(f"--delays {a.delays!r}: comma-separated round-trip ms, or '{DIRECT}'")
+    if not a.delay_list or any(d is not None and not (math.isfinite(d) and d >= 0)
+                               for d in a.delay_list):
+        ap.error(f"--delays {a.delays!r}: one or more round-trip delays >= 0 ms (or "
+                 f"'{DIRECT}')")
     a.method_list = _csv(a.methods)
     bad = [m for m in a.method_list if m not in METHODS]
     if bad or not a.method_list:
@@ -146,10 +154,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 # ----------------------------------------------------------------------------- plan + summary
 
 
-def plan(tasks: list[str], seeds: list[int], delays: list[float], methods: list[str]
-         ) -> list[tuple[str, int, float, str]]:
+def plan(tasks: list[str], seeds: list[int], delays: list[float | None], methods: list[str]
+         ) -> list[tuple[str, int, float | None, str]]:
     """(task, seed, delay, method) in run order: all configurations for one seed before the
-    next seed, their order rotated by one per seed."""
+    next seed, their order rotated by one per seed. A delay of None is a direct cell."""
     configs = [(d, m) for d in delays for m in methods]
     out = []
     for task in tasks:
@@ -167,16 +175,30 @@ def _r(x: float | None, nd: int = 3) -> float | None:
     return None if x is None else round(x, nd)
 
 
+def delay_label(delay: float | None) -> str:
+    """A cell's delay as the table and the plot show it."""
+    return DIRECT if delay is None else f"{delay:g}"
+
+
+def row_label(r: dict) -> str:
+    """A summary row's delay label (rows without `link` come from before direct cells)."""
+    return delay_label(r["delay_ms"] if r.get("link", True) else None)
+
+
 def summarize(episodes: list[EpisodeResult], methods: tuple[str, ...] | list[str] = METHODS
               ) -> list[dict]:
     """One row per task x method x delay: success rate, Wilson 95 % CI, median time to success
-    over the successes (None without any), and what the smoother and the link reported."""
-    cells: dict[tuple[str, str, float], list[EpisodeResult]] = {}
+    over the successes (None without any), and what the smoother and the link reported.
+    Episodes without a link (rtt_ms None) form their own `direct` rows: delay_ms 0 and
+    `link` false."""
+    cells: dict[tuple[str, str, float | None], list[EpisodeResult]] = {}
     for e in episodes:
-        cells.setdefault((e.task, bench_method(e.method), float(e.rtt_ms or 0.0)), []).append(e)
+        d = None if e.rtt_ms is None else float(e.rtt_ms)
+        cells.setdefault((e.task, bench_method(e.method), d), []).append(e)
     tasks = list(dict.fromkeys(e.task for e in episodes))
     order = {m: i for i, m in enumerate(methods)}
-    keys = sorted(cells, key=lambda k: (tasks.index(k[0]), k[2], order.get(k[1], len(order))))
+    keys = sorted(cells, key=lambda k: (tasks.index(k[0]), -1.0 if k[2] is None else k[2],
+                                        order.get(k[1], len(order))))
     rows = []
     for task, method, delay in keys:
         es = cells[(task, method, delay)]
@@ -187,7 +209,8 @@ def summarize(episodes: list[EpisodeResult], methods: tuple[str, ...] | list[str
         ow = [e.link_one_way_ms_p50 for e in es if e.link_one_way_ms_p50 is not None]
         rows.append({
             "task": task, "method": method, "smoother_method": es[0].method,
-            "delay_ms": delay, "episodes": n, "successes": k,
+            "delay_ms": 0.0 if delay is None else delay, "link": delay is not None,
+            "episodes": n, "successes": k,
             "success_rate": round(k / n, 4), "ci95": [round(lo, 4), round(hi, 4)],
             "time_to_success_s": _r(_median(times)),
             "times_to_success_s": [round(t, 3) for t in times],
@@ -197,25 +220,30 @@ def summarize(episodes: list[EpisodeResult], methods: tuple[str, ...] | list[str
             "link_one_way_ms_p50": _r(_median(ow), 1),
             "stale_chunks": sum(e.stale_chunks for e in es),
             "limit_violations": sum(e.limit_violations for e in es),
+            "other_cpu_cores_max": _r(max((e.other_cpu_cores for e in es
+                                           if e.other_cpu_cores is not None), default=None), 2),
         })
     return rows
 
 
 def table(rows: list[dict]) -> str:
     head = ("task", "method", "delay ms", "n", "succ", "rate", "95% CI", "t_success med",
-            "chunks/ep", "d p50", "link ms", "stale", "viol")
+            "chunks/ep", "d p50", "link ms", "stale", "viol", "other cpu")
     out = [head]
     for r in rows:
         t = r["time_to_success_s"]
         out.append((r["task"], f"{r['method']} ({r['smoother_method']})"
                     if r["method"] != r["smoother_method"] else r["method"],
-                    f"{r['delay_ms']:g}", str(r["episodes"]), str(r["successes"]),
+                    row_label(r),
+                    str(r["episodes"]), str(r["successes"]),
                     f"{r['success_rate']:.2f}", f"[{r['ci95'][0]:.2f}, {r['ci95'][1]:.2f}]",
                     "-" if t is None else f"{t:.1f} s", f"{r['chunks_received_mean']:.1f}",
                     "-" if r["measured_delay_steps_p50"] is None
                     else f"{r['measured_delay_steps_p50']:.1f}",
                     "-" if r["link_one_way_ms_p50"] is None else f"{r['link_one_way_ms_p50']:.0f}",
-                    str(r["stale_chunks"]), str(r["limit_violations"])))
+                    str(r["stale_chunks"]), str(r["limit_violations"]),
+                    "-" if r.get("other_cpu_cores_max") is None
+                    else f"{r['other_cpu_cores_max']:.2f}"))
     w = [max(len(row[i]) for row in out) for i in range(len(head))]
     return "\n".join("  ".join(c.ljust(w[i]) for i, c in enumerate(row)) for row in out)
 
@@ -233,7 +261,7 @@ def plot(rows: list[dict], path: Path, timeout_s: float | None = None) -> str:
     fig, axes = plt.subplots(len(tasks), 2, figsize=(10, 3.6 * len(tasks)), squeeze=False)
     for ti, task in enumerate(tasks):
         rs = [r for r in rows if r["task"] == task]
-        delays = sorted({r["delay_ms"] for r in rs})
+        delays = list(dict.fromkeys(row_label(r) for r in rs))   # rows come sorted, direct 1st
         methods = [m for m in METHODS if any(r["method"] == m for r in rs)]   # fixed order
         width = 0.8 / len(methods)
         top = max([t for r in rs for t in r["times_to_success_s"]] + [timeout_s or 1.0]) * 1.05
@@ -241,8 +269,8 @@ def plot(rows: list[dict], path: Path, timeout_s: float | None = None) -> str:
         handles = []
         for mi, m in enumerate(methods):
             colour = palette[METHODS.index(m) % len(palette)]   # one colour per method
-            cr = [r for d in delays for r in rs if r["method"] == m and r["delay_ms"] == d]
-            xs = [delays.index(r["delay_ms"]) + (mi - (len(methods) - 1) / 2) * width
+            cr = [r for d in delays for r in rs if r["method"] == m and row_label(r) == d]
+            xs = [delays.index(row_label(r)) + (mi - (len(methods) - 1) / 2) * width
                   for r in cr]
             label = f"{m} ({cr[0]['smoother_method']})" if m == "rtc" else m
             handles.append(Patch(color=colour, alpha=0.8, label=label))
@@ -260,7 +288,7 @@ def plot(rows: list[dict], path: Path, timeout_s: float | None = None) -> str:
                     ax_t.plot([x] * len(r["times_to_success_s"]), r["times_to_success_s"], "k.",
                               ms=4)
         for ax in (ax_s, ax_t):
-            ax.set_xticks(range(len(delays)), [f"{d:g}" for d in delays])
+            ax.set_xticks(range(len(delays)), delays)
             ax.set_xlim(-0.5, len(delays) - 0.5)
             ax.set_xlabel("injected round-trip delay (ms)")
             ax.grid(axis="y", alpha=0.3)
@@ -281,7 +309,7 @@ def plot(rows: list[dict], path: Path, timeout_s: float | None = None) -> str:
 def result_json(rows: list[dict], episodes: list[EpisodeResult], config: dict,
                 plots: list[str]) -> dict:
     eps = [{**vars(e), "bench_method": bench_method(e.method),
-            "delay_ms": float(e.rtt_ms or 0.0)} for e in episodes]
+            "delay_ms": float(e.rtt_ms or 0.0), "link": e.rtt_ms is not None} for e in episodes]
     return {"results": rows, "config": config, "plots": plots, "episodes": eps}
 
 
@@ -316,23 +344,25 @@ def run(a: argparse.Namespace) -> tuple[list[EpisodeResult], int]:
                          w.chunks_received, time.monotonic() - t0)
                 t_run, done = time.monotonic(), i
             sm = smoother_method(method, a.rtc_method)
-            link = LinkSpec(profile="none", rtt_ms=delay, jitter_frac=JITTER_FRAC, seed=seed)
+            link = None if delay is None else LinkSpec(profile="none", rtt_ms=delay,
+                                                       jitter_frac=JITTER_FRAC, seed=seed)
+            label = delay_label(delay) + ("" if delay is None else "ms")
             for attempt in (1, 2):
                 try:
-                    e = es.episode(task, seed, method=sm, link=link, tag=f"{sm}-{delay:g}ms")
+                    e = es.episode(task, seed, method=sm, link=link, tag=f"{sm}-{label}")
                     break
                 except Exception as exc:  # a process that did not come up: not the policy
                     if attempt == 2:
                         raise
                     retries += 1
-                    log.warning("episode %s seed %d %s %g ms failed to run (%s); retrying",
-                                task, seed, sm, delay, str(exc).splitlines()[0])
+                    log.warning("episode %s seed %d %s %s failed to run (%s); retrying",
+                                task, seed, sm, label, str(exc).splitlines()[0])
                     es.stop_gateway()   # the retry starts a fresh gateway too
             episodes.append(e)
             el = time.monotonic() - t0
             eta = (time.monotonic() - t_run) / (i + 1 - done) * (len(todo) - i - 1)
-            log.info("[%d/%d] %s seed %d %-5s %4g ms: %s (%d chunks); %.0f s elapsed, ~%.0f s "
-                     "left", i + 1, len(todo), task, seed, method, delay,
+            log.info("[%d/%d] %s seed %d %-5s %6s: %s (%d chunks); %.0f s elapsed, ~%.0f s "
+                     "left", i + 1, len(todo), task, seed, method, label,
                      f"success {e.time_to_success_s:.1f} s" if e.success else "no success",
                      e.chunks_received, el, eta)
     return episodes, retries
@@ -355,7 +385,8 @@ def main(argv: list[str] | None = None) -> int:
     files = [plot(rows, a.out / "closed_loop.png", a.timeout)]
     config = {"checkpoint": str(a.checkpoint), "tasks": a.tasks, "episodes": a.episodes,
               "seeds": [a.seed, a.seed + a.episodes - 1], "timeout_s": a.timeout,
-              "delays_ms": a.delay_list, "methods": a.method_list, "rtc_method": a.rtc_method,
+              "delays_ms": [DIRECT if d is None else d for d in a.delay_list],
+              "methods": a.method_list, "rtc_method": a.rtc_method,
               "execution_horizon": a.execution_horizon, "d_init": a.d_init,
               "camera_rate_hz": a.camera_rate, "noise_scale": a.noise_scale,
               "retried_episodes": retries,

@@ -28,7 +28,7 @@ from tether_training.evaluate import EpisodeResult, LinkSpec  # noqa: E402
 from tether_training.procs import smoother_binary  # noqa: E402
 
 
-def _ep(method: str, rtt: float, seed: int, tts: float | None, **kw) -> EpisodeResult:
+def _ep(method: str, rtt: float | None, seed: int, tts: float | None, **kw) -> EpisodeResult:
     return EpisodeResult("pick_cube", "original", "pick up the red cube", seed, tts is not None,
                          tts, method=method, rtt_ms=rtt, **kw)
 
@@ -114,6 +114,26 @@ def test_summarize_rows() -> None:
     assert n["measured_delay_steps_p50"] is None and n["link_one_way_ms_p50"] is None
 
 
+def test_direct_cells_are_their_own_rows(tmp_path) -> None:
+    """Episodes without the link emulator (rtt_ms None) are not merged into the 0 ms cells:
+    `direct` rows come first, with delay_ms 0 and link false, in the table, plot and JSON."""
+    direct = [_ep("rtc_identity", None, 1000, 2.0, chunks_received=35),
+              _ep("rtc_identity", None, 1001, None, chunks_received=36)]
+    rows = cl.summarize(EPISODES + direct)
+    assert [(cl.row_label(r), r["method"]) for r in rows] == \
+        [("direct", "rtc"), ("0", "sync"), ("0", "rtc"), ("200", "naive"), ("200", "rtc")]
+    d, z = rows[0], _row(rows[1:], "rtc", 0.0)
+    assert (d["delay_ms"], d["link"], d["episodes"], d["successes"]) == (0.0, False, 2, 1)
+    assert d["seeds"] == [1000, 1001] and d["link_one_way_ms_p50"] is None
+    assert (z["link"], z["episodes"], z["seeds"]) == (True, 1, [1000])   # not merged
+    t = cl.table(rows).splitlines()
+    assert t[1].split()[:3] == ["pick_cube", "rtc", "(rtc_identity)"] and " direct " in t[1]
+    assert cl.plot(rows, tmp_path / "p.png", timeout_s=30.0)
+    out = json.loads(json.dumps(cl.result_json(rows, EPISODES + direct, {}, [])))
+    _check_schema(out)
+    assert [e["link"] for e in out["episodes"]][-3:] == [True, False, False]
+
+
 def test_table_json_and_plot(tmp_path) -> None:
     rows = cl.summarize(EPISODES)
     t = cl.table(rows).splitlines()
@@ -158,7 +178,8 @@ def _ck(tmp_path) -> Path:
 @pytest.mark.parametrize("argv, message", [
     (["--episodes", "0"], "--episodes 0: at least 1"),
     (["--timeout", "0"], "--timeout 0.0: must be > 0"),
-    (["--delays", "0,abc"], "comma-separated numbers"),
+    (["--delays", "0,abc"], "comma-separated round-trip ms, or 'direct'"),
+    (["--delays", "direct,direct"], "must not repeat"),
     (["--delays", "0,-100"], "round-trip delays >= 0"),
     (["--delays", ""], "round-trip delays >= 0"),
     (["--methods", "rtc,hard"], "unknown ['hard']"),
@@ -195,6 +216,10 @@ def test_defaults_and_quick(tmp_path) -> None:
     q = cl.parse_args(["--checkpoint", str(ck), "--quick", "--methods", "rtc", "--delays", "200"])
     assert (q.episodes, q.timeout, q.method_list, q.delay_list) == (1, cl.QUICK_TIMEOUT_S,
                                                                     ["rtc"], [200.0])
+    d = cl.parse_args(["--checkpoint", str(ck), "--delays", "direct,0,200"])
+    assert d.delay_list == [None, 0.0, 200.0]
+    assert [x for _, _, x, _ in cl.plan(["pick_cube"], [1000], d.delay_list, ["rtc"])] == \
+        [None, 0.0, 200.0]
     q = cl.parse_args(["--checkpoint", str(ck), "--quick", "--episodes", "2", "--timeout", "5"])
     assert (q.episodes, q.timeout) == (2, 5.0)
     assert a.noise_scale is None                    # the checkpoint's own
@@ -211,10 +236,11 @@ def test_listed_by_tether_bench() -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(150)
+@pytest.mark.timeout(200)
 def test_quick_run_through_the_link(tmp_path) -> None:
-    """One rtc episode at 200 ms round trip on an untrained checkpoint, through `./tether`.
-    Cameras at 10 Hz: rendering two llvmpipe views at 30 Hz costs most of a core here."""
+    """One rtc episode at 200 ms round trip and one without the link (`direct`) on an untrained
+    checkpoint, through `./tether`. Cameras at 10 Hz: rendering two llvmpipe views at 30 Hz
+    costs most of a core here."""
     assert smoother_binary().exists(), f"{smoother_binary()} missing: cargo build --release"
     ck = tmp_path / "tiny"
     subprocess.run([sys.executable, "-m", "tether_expert.checkpoint", "--init", "tiny",
@@ -223,24 +249,30 @@ def test_quick_run_through_the_link(tmp_path) -> None:
     out_dir = tmp_path / "bench"
     t0 = time.monotonic()
     p = subprocess.run([str(REPO / "tether"), "bench", "closed-loop", "--quick", "--methods",
-                        "rtc", "--delays", "200", "--timeout", "5", "--camera-rate", "10",
+                        "rtc", "--delays", "direct,200", "--timeout", "5", "--camera-rate", "10",
                         "--noise-scale", "0", "--checkpoint", str(ck),
                         "--out", str(out_dir)], cwd=REPO, capture_output=True, text=True,
-                       timeout=140)
+                       timeout=190)
     wall = time.monotonic() - t0
     assert p.returncode == 0, f"exit {p.returncode}:\n{p.stdout[-2000:]}\n{p.stderr[-4000:]}"
     lines = p.stdout.strip().splitlines()
     out = json.loads(lines[-1])
     assert "95% CI" in lines[0]                      # the human table comes first
     _check_schema(out)
-    (row,) = out["results"]
-    assert (row["task"], row["method"], row["smoother_method"], row["delay_ms"]) == \
-        ("pick_cube", "rtc", "rtc_identity", 200.0)
+    direct, row = out["results"]
+    assert (row["task"], row["method"], row["smoother_method"], row["delay_ms"], row["link"]) == \
+        ("pick_cube", "rtc", "rtc_identity", 200.0, True)
+    # the direct cell: same scene, no emulator, so no link report and a shorter delay
+    assert (direct["delay_ms"], direct["link"], direct["seeds"]) == (0.0, False, [1000])
+    assert direct["chunks_received_mean"] >= 1 and direct["link_one_way_ms_p50"] is None
+    assert direct["limit_violations"] == 0
+    assert direct["other_cpu_cores_max"] is not None and row["other_cpu_cores_max"] is not None
+    assert not list((out_dir / "logs").glob("link-pick_cube-rtc_identity-direct-*"))
     assert row["episodes"] == 1 and row["seeds"] == [1000]
     assert row["limit_violations"] == 0
     # the episode ran through the link: the smoother received chunks, the requests (camera
     # JPEGs) crossed the emulator, which delayed them by ~100 ms each way
-    (ep,) = out["episodes"]
+    (ep,) = [e for e in out["episodes"] if e["link"]]
     assert ep["chunks_received"] >= 1 and row["chunks_received_mean"] >= 1
     assert ep["link_up_bytes"] > 10_000
     assert 90.0 <= row["link_one_way_ms_p50"] <= 200.0
@@ -256,5 +288,5 @@ def test_quick_run_through_the_link(tmp_path) -> None:
     assert out["config"]["noise_scale"] == 0.0
     assert "noise scale 0," in (out_dir / "logs" / "action_expert.log").read_text(errors="replace")
     assert (out_dir / "closed_loop.png").read_bytes()[:4] == b"\x89PNG"
-    assert "[1/1]" in p.stderr                        # progress
+    assert "[2/2]" in p.stderr                        # progress
     print(f"smoke run: {wall:.0f} s wall\n" + "\n".join(lines))

@@ -146,6 +146,14 @@ def test_progress_records_where_the_gripper_first_closed() -> None:
     at = cols.index("chunks/ep")
     assert cols[at:at + 4] == ["chunks/ep", "delay p50 (steps)", "stale", "viol"]
     assert vals[at:at + 4] == ["81.0", "6.5", "3", "3"]
+    # and what ran beside it: the most CPU outside the stack in any episode (host_cpu)
+    assert s["other_cpu_cores_max"] is None and vals[at + 4] == "-"
+    c.results[0].other_cpu_cores, c.results[2].other_cpu_cores = 0.04, 1.236
+    s = c.summary()
+    assert s["other_cpu_cores_max"] == 1.24
+    header, row = format_table([c]).splitlines()[:2]
+    vals = [v.strip() for v in row.split("  ") if v.strip()]
+    assert cols[at + 4] == "other CPU (max)" and vals[at + 4] == "1.24"
 
 
 def test_progress_records_which_arms_held_the_target_aloft() -> None:

@@ -16,7 +16,13 @@ def add_arguments(p) -> None:
     p.add_argument("--wordings", default="original,seen,held_out",
                    help="comma list of original, seen, held_out")
     p.add_argument("--link", default="", metavar="PROFILE",
-                   help="put the link emulator (wifi-good, wifi-busy) between smoother and policy")
+                   help="put the link emulator (none, wifi-good, wifi-busy) between smoother and "
+                        "policy")
+    p.add_argument("--link-rtt", type=float, default=None, metavar="MS",
+                   help="through the link emulator with this round trip (each way half of it, "
+                        "+-10 %% jitter), in place of the profile's delay; without --link, the "
+                        "'none' profile. 0 puts the hop in with no delay, as every cell of "
+                        "`./tether bench closed-loop` has it")
     p.add_argument("--method", default="rtc_identity",
                    choices=["sync", "naive", "hard", "rtc_vjp", "rtc_identity"])
     p.add_argument("--model", default="tiny", help="policy model id (key placeholder)")
@@ -45,7 +51,8 @@ def run(args) -> int:
         cfg = EvalConfig(checkpoint=Path(args.checkpoint), tasks=tuple(args.task),
                          episodes=args.episodes, seed=args.seed, timeout_s=args.timeout,
                          kinds=tuple(k.strip() for k in args.wordings.split(",") if k.strip()),
-                         link_profile=args.link, method=args.method, model_id=args.model,
+                         link_profile=args.link, link_rtt_ms=args.link_rtt,
+                         method=args.method, model_id=args.model,
                          log_dir=Path(args.log_dir), traces=args.traces,
                          noise_scale=args.noise_scale, action_mode=args.action_mode)
         cells = evaluate(cfg)
@@ -60,6 +67,7 @@ def run(args) -> int:
     noise = pc.noise_scale if args.noise_scale is None else args.noise_scale
     mode = args.action_mode or pc.action_mode
     print(json.dumps({"checkpoint": args.checkpoint, "noise_scale": noise, "action_mode": mode,
-                      "method": args.method, "results": [c.summary() for c in cells],
+                      "method": args.method, "link": args.link or None,
+                      "link_rtt_ms": args.link_rtt, "results": [c.summary() for c in cells],
                       "episodes": [vars(r) for c in cells for r in c.results]}))
     return 0

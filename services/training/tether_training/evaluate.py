@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from tether_training.demos import embodiment_for
+from tether_training.host_cpu import OtherCpu
 from tether_training.paraphrase import held_out_wordings, training_wordings
 from tether_training.procs import Stack, loopback, smoother_binary
 
@@ -66,6 +67,8 @@ class EvalConfig:
     timeout_s: float = 30.0
     kinds: tuple[str, ...] = KINDS
     link_profile: str = ""          # "" = direct; else a linkemu profile (wifi-good, ...)
+    link_rtt_ms: float | None = None  # a round trip through the link (LinkSpec.rtt_ms): the
+                                      # profile's delay replaced; with no profile, "none"'s
     method: str = "rtc_identity"
     model_id: str = "tiny"
     robot_id: str = "eval0"
@@ -87,6 +90,13 @@ class EvalConfig:
             raise ValueError("episodes >= 1 and timeout_s > 0 required")
         if self.method not in METHODS:
             raise ValueError(f"method {self.method!r}: expected one of {METHODS}")
+        if self.link_profile:
+            from tether_orchestration.linkemu import profile
+
+            profile(self.link_profile)   # ValueError naming the profiles (and a near one)
+        if self.link_rtt_ms is not None and not (math.isfinite(self.link_rtt_ms)
+                                                 and self.link_rtt_ms >= 0):
+            raise ValueError(f"link_rtt_ms {self.link_rtt_ms}: a round trip >= 0 ms")
         if self.action_mode not in (None, "joint", "ee"):
             raise ValueError(f"action_mode {self.action_mode!r}: expected joint or ee")
         if self.noise_scale is not None:
@@ -160,12 +170,16 @@ class EpisodeResult:
     served_target_error_first_m: float | None = None
     served_target_error_m: float | None = None    # median
     served_target_along_m: float | None = None    # median, along the tool's travel
+    # cores' worth of CPU the host spent outside the stack's processes during the episode
+    # (host_cpu.OtherCpu): results move with it (Cell.summary), so every episode says it
+    other_cpu_cores: float | None = None
 
 
 LIFTED_M = 0.03      # a target raised this much off its start has been grasped
 CLOSED_FRACTION = 0.1  # a gripper this fraction of its range below its start has closed
 REOPENED_FRACTION = 0.05  # ... and has opened again once back within this fraction of it
 ON_TARGET_M = 0.03   # a first close this near (horizontally) the named object is "on" it
+BUSY_HOST_CORES = 0.25  # an episode with more CPU than this spent beside it gets a warning
 HELD_M = 0.05        # a closed tool this near a lifted target holds it (ALOHA's holding arm
                      # measured 0.5-4.1 cm from the cube's centre, the other 10-29 cm)
 
@@ -334,7 +348,14 @@ class Cell:
                 "measured_delay_steps_median": _median(
                     [r.measured_delay_steps_p50 for r in self.results]),
                 "stale_chunks": sum(r.stale_chunks for r in self.results),
-                "limit_violations": sum(r.limit_violations for r in self.results)}
+                "limit_violations": sum(r.limit_violations for r in self.results),
+                # the most CPU any episode of the cell had running beside it (host_cpu)
+                "other_cpu_cores_max": _max([r.other_cpu_cores for r in self.results])}
+
+
+def _max(vals: list[float | None]) -> float | None:
+    v = [x for x in vals if x is not None]
+    return round(max(v), 2) if v else None
 
 
 def _median(vals: list[float | None]) -> float | None:
@@ -482,6 +503,10 @@ class EvalStack:
         if trace is not None:
             trace.on_state(self._q)
 
+    def _pids(self) -> list[int]:
+        """The stack's live processes (gateway, encoder, expert, link, smoother)."""
+        return [p.popen.pid for p in self.stack.procs if p.alive]
+
     def _kinematics(self):
         """The sim's own FK for progress metrics; None where it has none (no metric)."""
         from tether_schemas import EmbodimentDescription
@@ -540,6 +565,7 @@ class EvalStack:
         link_proc = report = None
         watch, sm_session, sm_bus, sm = StatusWatch(), None, None, None
         ok, tts = False, None
+        cpu, other_cpu = None, None
         try:
             policy_ep = self.policy_ep
             if link is not None:
@@ -555,6 +581,8 @@ class EvalStack:
                 str(self.zenoh_config)], env={"RUST_LOG": "info"})
             self.stack.need(sm, "described", 30)
             t0, w0 = time.monotonic(), time.time()
+            cpu = OtherCpu(self._pids)
+            cpu.start()
             if cfg.traces and tag != "warmup":
                 from tether_training.trace import EpisodeTrace
 
@@ -580,6 +608,8 @@ class EvalStack:
         finally:
             self._trace = None
             w1 = time.time()
+            if cpu is not None:
+                other_cpu = cpu.stop()   # before the smoother and the link stop
             if sm_bus is not None:
                 sm_bus.close()
                 sm_session.close()
@@ -597,7 +627,8 @@ class EvalStack:
                           first_close_along_m=_round(progress.first_close_along_m),
                           first_close_across_m=_round(progress.first_close_across_m),
                           closes=progress.closes, target=progress.name,
-                          lifted_by=tuple(sorted(progress.lifted_by)))
+                          lifted_by=tuple(sorted(progress.lifted_by)),
+                          other_cpu_cores=_max([other_cpu]))
         if self.target_log is not None and trace is not None:
             fc = progress.first_close_t
             self._served_targets(r, st, progress, None if fc is None else w0 + (fc - t0), w0, w1)
@@ -615,6 +646,10 @@ class EvalStack:
         log.info("%s seed %d [%s %s] %r: %s (%d chunks)", task, seed, tag or kind, method,
                  wording, f"success after {tts:.1f} s" if ok else "no success",
                  r.chunks_received)
+        if other_cpu is not None and other_cpu > BUSY_HOST_CORES and tag != "warmup":
+            log.warning("%s seed %d: %.2f cores busy beside the evaluation's processes; "
+                        "closed-loop results move with host load (docs/evaluation.md)", task,
+                        seed, other_cpu)
         if trace is not None:
             verdict = f"success after {tts:.1f} s" if ok else "no success"
             d = r.min_target_distance_m
@@ -680,7 +715,8 @@ def _kinds_for(task: str, instruction: str, kinds: tuple[str, ...]) -> tuple[str
 def evaluate(cfg: EvalConfig) -> list[Cell]:
     cells: list[Cell] = []
     rng = random.Random(cfg.seed)
-    link = LinkSpec(profile=cfg.link_profile) if cfg.link_profile else None
+    link = (LinkSpec(profile=cfg.link_profile or "none", rtt_ms=cfg.link_rtt_ms)
+            if cfg.link_profile or cfg.link_rtt_ms is not None else None)
     with EvalStack(cfg) as es:
         for task in cfg.tasks:
             es.use_task(task)
@@ -701,7 +737,7 @@ def format_table(cells: list[Cell]) -> str:
              "lifted", "closest (median)", "1st close: on / nearest named / closed",
              "1st close miss: along / |across| (median)", "speed at 1st close (median)",
              "regrasped (succeeded)", "lifted by arm", "chunks/ep", "delay p50 (steps)",
-             "stale", "viol")]
+             "stale", "viol", "other CPU (max)")]
     sums = [c.summary() for c in cells]
     for s in sums:
         t = s["time_to_success_s_median"]
@@ -721,7 +757,9 @@ def format_table(cells: list[Cell]) -> str:
                      "-" if s["chunks_received_mean"] is None else f"{s['chunks_received_mean']:.1f}",
                      "-" if s["measured_delay_steps_median"] is None
                      else f"{s['measured_delay_steps_median']:g}",
-                     str(s["stale_chunks"]), str(s["limit_violations"])))
+                     str(s["stale_chunks"]), str(s["limit_violations"]),
+                     "-" if s["other_cpu_cores_max"] is None
+                     else f"{s['other_cpu_cores_max']:.2f}"))
     if any(s["served_target_error_m_median"] is not None for s in sums):
         rows[0] += ("served target error / along (median)",)
         for i, s in enumerate(sums, 1):
