@@ -27,6 +27,15 @@ def find_free_port() -> int:
         return s.getsockname()[1]
 
 
+def untrained_checkpoint(out: Path, seed: int = 0) -> Path:
+    """A `tiny` checkpoint with freshly initialised weights at `out` (the real CLI, offline):
+    for tests of the serving path that need weights but not a trained policy."""
+    subprocess.run([PYTHON, "-m", "tether_expert.checkpoint", "--init", "tiny", "--out",
+                    str(out), "--seed", str(seed)], check=True, cwd=REPO, capture_output=True,
+                   env={**os.environ, "HF_HUB_OFFLINE": "1"}, timeout=120)
+    return out
+
+
 def loopback_endpoint(port: int | None = None) -> str:
     return f"tcp/127.0.0.1:{port or find_free_port()}"
 

@@ -11,7 +11,6 @@ it the test fails (it does not skip).
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 import time
@@ -19,7 +18,7 @@ from collections import Counter
 from pathlib import Path
 
 import pytest
-from conftest import REPO
+from conftest import REPO, untrained_checkpoint
 
 sys.path.insert(0, str(REPO / "bench"))
 import closed_loop as cl  # noqa: E402  (bench/closed_loop.py)
@@ -242,10 +241,7 @@ def test_quick_run_through_the_link(tmp_path) -> None:
     checkpoint, through `./tether`. Cameras at 10 Hz: rendering two llvmpipe views at 30 Hz
     costs most of a core here."""
     assert smoother_binary().exists(), f"{smoother_binary()} missing: cargo build --release"
-    ck = tmp_path / "tiny"
-    subprocess.run([sys.executable, "-m", "tether_expert.checkpoint", "--init", "tiny",
-                    "--out", str(ck), "--seed", "0"], check=True, cwd=REPO, capture_output=True,
-                   env={**os.environ, "HF_HUB_OFFLINE": "1"}, timeout=90)
+    ck = untrained_checkpoint(tmp_path / "tiny")
     out_dir = tmp_path / "bench"
     t0 = time.monotonic()
     p = subprocess.run([str(REPO / "tether"), "bench", "closed-loop", "--quick", "--methods",

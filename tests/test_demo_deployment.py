@@ -7,13 +7,12 @@ from __future__ import annotations
 
 import os
 import signal
-import subprocess
 import threading
 import time
 
 import pytest
 
-from conftest import PYTHON, REPO, close_bus, find_free_port
+from conftest import REPO, close_bus, find_free_port, untrained_checkpoint
 from test_smoother_e2e import check_limits
 from tether_bus import Bus, TransportConfig, open_session
 from tether_schemas import EmbodimentDescription, JointCommand, SmootherState, SmootherStatus
@@ -45,8 +44,7 @@ def test_policy_sigkill_restart_holds_safely_and_stop_is_clean(tmp_path, monkeyp
     from tether_orchestration.background import BackgroundLaunch
 
     ck = tmp_path / "ck"
-    subprocess.run([PYTHON, "-m", "tether_expert.checkpoint", "--init", "tiny", "--out", str(ck),
-                    "--seed", "0"], check=True, cwd=REPO, capture_output=True)
+    untrained_checkpoint(ck)
     ports = {k: find_free_port() for k in ("ROBOT", "LINK", "GPU")}
     for k, v in ports.items():
         monkeypatch.setenv(f"TETHER_DEMO_{k}_PORT", str(v))

@@ -9,13 +9,11 @@ test fails (it does not skip).
 from __future__ import annotations
 
 import json
-import os
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
-from conftest import REPO
+from conftest import REPO, untrained_checkpoint
 
 from tether_training.evaluate import EvalConfig
 from tether_training.procs import smoother_binary
@@ -54,10 +52,7 @@ def test_one_episode_through_a_link_with_a_round_trip(tmp_path) -> None:
     """`--link-rtt 100`: the episode's requests cross the emulator at about 50 ms each way, and
     the result says so (rtt_ms, the link's own one-way median, the smoother's delay)."""
     assert smoother_binary().exists(), f"{smoother_binary()} missing: cargo build --release"
-    ck = tmp_path / "tiny"
-    subprocess.run([sys.executable, "-m", "tether_expert.checkpoint", "--init", "tiny",
-                    "--out", str(ck), "--seed", "0"], check=True, cwd=REPO, capture_output=True,
-                   env={**os.environ, "HF_HUB_OFFLINE": "1"}, timeout=90)
+    ck = untrained_checkpoint(tmp_path / "tiny")
     logs = tmp_path / "logs"
     p = subprocess.run([str(REPO / "tether"), "eval", "--checkpoint", str(ck), "--task",
                         "pick_cube", "--episodes", "1", "--wordings", "original", "--timeout",

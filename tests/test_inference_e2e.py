@@ -4,12 +4,11 @@ EmbodimentDescription) with a chunk whose native waypoints are within the robot'
 
 from __future__ import annotations
 
-import subprocess
 
 import numpy as np
 import pytest
 
-from conftest import PYTHON, REPO, close_bus, loopback_endpoint
+from conftest import close_bus, loopback_endpoint, untrained_checkpoint
 from tether_bus import Bus, TransportConfig, open_session
 from tether_gateway import ObservationCollector
 from tether_schemas import ActionChunk, DType
@@ -21,8 +20,7 @@ pytestmark = pytest.mark.timeout(240)
 @pytest.fixture(scope="module")
 def stack(launch_module, tmp_path_factory):
     ck = tmp_path_factory.mktemp("ck") / "tiny"
-    subprocess.run([PYTHON, "-m", "tether_expert.checkpoint", "--init", "tiny", "--out", str(ck),
-                    "--seed", "1"], check=True, cwd=REPO, capture_output=True)
+    untrained_checkpoint(ck, seed=1)
     gw, vlm_ep, ex = loopback_endpoint(), loopback_endpoint(), loopback_endpoint()
     env = {"HF_HUB_OFFLINE": "1", "MUJOCO_GL": "egl"}
     procs = {}

@@ -10,7 +10,7 @@ import time
 import numpy as np
 import pytest
 
-from conftest import PYTHON, REPO, close_bus, open_bus
+from conftest import PYTHON, REPO, close_bus, open_bus, untrained_checkpoint
 from embodiments import aloha_description, random_q, ur5e_description
 from tether_bus import RemoteError
 from tether_schemas import ErrorCode
@@ -46,10 +46,7 @@ def make_request(desc, rng, step: int = 0) -> InferenceRequest:
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory):
     ck = tmp_path_factory.mktemp("ck") / "tiny"
-    subprocess.run([PYTHON, "-m", "tether_expert.checkpoint", "--init", "tiny", "--out", str(ck),
-                    "--seed", "0"], check=True, cwd=REPO, capture_output=True,
-                   env={"HF_HUB_OFFLINE": "1", "PATH": "/usr/bin:/bin"})
-    return ck
+    return untrained_checkpoint(ck)
 
 
 @pytest.fixture(scope="module")

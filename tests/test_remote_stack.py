@@ -23,11 +23,10 @@ import json
 import os
 import re
 import signal
-import subprocess
 import time
 
 import pytest
-from conftest import PYTHON, REPO, Launcher, remote_deployment
+from conftest import PYTHON, REPO, Launcher, remote_deployment, untrained_checkpoint
 
 from tether_orchestration import zenoh_config
 from tether_orchestration.deployment import Tls, UsrPwd
@@ -86,8 +85,7 @@ def stack(tmp_path_factory):
         pytest.skip(str(e))
     tmp = tmp_path_factory.mktemp("remote_stack")
     ck = tmp / "ck"
-    subprocess.run([PYTHON, "-m", "tether_expert.checkpoint", "--init", "tiny", "--out", str(ck),
-                    "--seed", "0"], check=True, cwd=REPO, capture_output=True, timeout=120)
+    untrained_checkpoint(ck)
     pair = NetnsPair(tag=f"s{os.getpid() % 10000}", net="10.77.1", bandwidth_mbit=50.0)
     pair.create()
     procs = Launcher(tmp)
