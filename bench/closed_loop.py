@@ -181,8 +181,8 @@ def delay_label(delay: float | None) -> str:
 
 
 def row_label(r: dict) -> str:
-    """A summary row's delay label (rows without `link` come from before direct cells)."""
-    return delay_label(r["delay_ms"] if r.get("link", True) else None)
+    """A summary row's delay label."""
+    return delay_label(r["delay_ms"] if r["link"] else None)
 
 
 def summarize(episodes: list[EpisodeResult], methods: tuple[str, ...] | list[str] = METHODS
@@ -242,7 +242,7 @@ def table(rows: list[dict]) -> str:
                     else f"{r['measured_delay_steps_p50']:.1f}",
                     "-" if r["link_one_way_ms_p50"] is None else f"{r['link_one_way_ms_p50']:.0f}",
                     str(r["stale_chunks"]), str(r["limit_violations"]),
-                    "-" if r.get("other_cpu_cores_max") is None
+                    "-" if r["other_cpu_cores_max"] is None
                     else f"{r['other_cpu_cores_max']:.2f}"))
     w = [max(len(row[i]) for row in out) for i in range(len(head))]
     return "\n".join("  ".join(c.ljust(w[i]) for i, c in enumerate(row)) for row in out)

@@ -260,6 +260,7 @@ def test_quick_run_through_the_link(tmp_path) -> None:
         ("pick_cube", "rtc", "rtc_identity", 200.0, True)
     # the direct cell: same scene, no emulator, so no link report and a shorter delay
     assert (direct["delay_ms"], direct["link"], direct["seeds"]) == (0.0, False, [1000])
+    assert direct["measured_delay_steps_p50"] < row["measured_delay_steps_p50"]
     assert direct["chunks_received_mean"] >= 1 and direct["link_one_way_ms_p50"] is None
     assert direct["limit_violations"] == 0
     assert direct["other_cpu_cores_max"] is not None and row["other_cpu_cores_max"] is not None

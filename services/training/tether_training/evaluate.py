@@ -628,7 +628,7 @@ class EvalStack:
                           first_close_across_m=_round(progress.first_close_across_m),
                           closes=progress.closes, target=progress.name,
                           lifted_by=tuple(sorted(progress.lifted_by)),
-                          other_cpu_cores=_max([other_cpu]))
+                          other_cpu_cores=None if other_cpu is None else round(other_cpu, 2))
         if self.target_log is not None and trace is not None:
             fc = progress.first_close_t
             self._served_targets(r, st, progress, None if fc is None else w0 + (fc - t0), w0, w1)
