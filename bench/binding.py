@@ -103,7 +103,8 @@ def run_layout(layout: str, views: Path, args, progress: bool) -> list[dict]:
     from tether_training.heads import Localisation, LocalisationErrors, aux_heads, \
         localisation_norms
     from tether_training.scene_views import SceneViewSource
-    from tether_training.train import Augmenter, TrainConfig, lr_factor, seed_everything
+    from tether_training.schedule import lr_factor
+    from tether_training.train import Augmenter, TrainConfig, seed_everything
     from tether_vlm.config import vlm_preset
     from tether_vlm.model import build_encoder
 

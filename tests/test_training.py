@@ -114,20 +114,21 @@ def test_training_stops_at_the_time_limit_and_saves(recording, tmp_path, caplog)
                for r in caplog.records), [r.getMessage() for r in caplog.records]
 
 
-def test_budget_warning_says_when_the_clock_cuts_the_schedule_short() -> None:
-    """`tether train --max-minutes`: measured early, a step time at which the limit stops the
-    run before its cosine schedule ends is reported with the steps that fit and the learning
-    rate left then; a step time that fits, or no limit, says nothing."""
-    from tether_training.train import TrainConfig, budget_warning
+def test_anneal_by_clock_ends_the_decay_when_the_clock_stops(recording, tmp_path) -> None:
+    """`--anneal-by-clock`: a run that --max-minutes stops long before its steps end still ends
+    near min_lr_ratio; the same stop without it leaves the rate at its peak."""
+    from tether_training.train import TrainError, train
 
-    cfg = TrainConfig(episodes=("x",), out="y", steps=2800, warmup_steps=150, max_minutes=80)
-    msg = budget_warning(cfg, done=40, elapsed_s=180.0, step_s=3.75)
-    # 40 + (4800 - 180) / 3.75 = 1272 steps; the cosine is then at 66 % of the peak
-    assert msg is not None and "about 1272 of 2800 steps" in msg and "66%" in msg, msg
-    assert "--steps 1272" in msg
-    assert budget_warning(cfg, done=40, elapsed_s=180.0, step_s=1.5) is None
-    assert budget_warning(TrainConfig(episodes=("x",), out="y", steps=2800), 40, 180.0,
-                          3.75) is None
+    with pytest.raises(TrainError, match="anneal_by_clock needs max_minutes"):
+        _small_cfg(recording, tmp_path / "bad", anneal_by_clock=True)
+    end = {}
+    for clock in (False, True):
+        cfg = _small_cfg(recording, tmp_path / f"c{clock}", steps=100_000, max_minutes=0.06,
+                         anneal_by_clock=clock)
+        tr = train(cfg)
+        assert 3 <= len(tr.losses) < cfg.steps
+        end[clock] = tr.sched.get_last_lr()[0] / cfg.lr
+    assert end[False] > 0.99 and end[True] < cfg.min_lr_ratio + 0.05, end
 
 
 def test_training_lowers_loss_and_checkpoint_serves(recording, tmp_path) -> None:

@@ -23,6 +23,10 @@ def add_arguments(p) -> None:
     p.add_argument("--max-minutes", type=float, default=0.0, metavar="M",
                    help="stop and save after M minutes of training even if steps remain "
                         "(0: no limit)")
+    p.add_argument("--anneal-by-clock", action="store_true",
+                   help="with --max-minutes: decay the learning rate by the clock as well as "
+                        "by the steps, so a run the clock stops still ends at its lowest "
+                        "rate (the run is then no longer bit-reproducible)")
     p.add_argument("--aux-weight", type=float, default=0.5, metavar="W",
                    help="weight of the auxiliary localisation losses (where the named "
                         "object and every cube are, from the recordings' privileged object "
@@ -141,7 +145,8 @@ def run(args) -> int:
                           seed=args.seed, init=args.init, batch=args.batch, lr=args.lr,
                           warmup_steps=args.warmup_steps, k_repeat=args.k_repeat,
                           stride=args.stride, checkpoint_every=args.checkpoint_every,
-                          max_minutes=args.max_minutes, aux_weight=args.aux_weight,
+                          max_minutes=args.max_minutes, anneal_by_clock=args.anneal_by_clock,
+                          aux_weight=args.aux_weight,
                           aux_point=args.aux_point,
                           image_size=args.image_size, relative_joints=args.relative_joints,
                           state_input=not args.no_state_input, state_noise=args.state_noise,

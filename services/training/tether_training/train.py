@@ -38,6 +38,7 @@ import numpy as np
 from tether_training.grow import with_target_input, with_target_token
 from tether_training.paraphrase import held_out_wordings
 from tether_training.plots import write_loss_plot
+from tether_training.schedule import BUDGET_CHECK_STEPS, DecayClock, budget_warning, lr_factor
 from tether_training.stats import compute_stats, finetune_stats, is_identity, target_norms
 
 log = logging.getLogger("tether.training")
@@ -75,6 +76,7 @@ class TrainConfig:
     stride: int = 3                # observation every `stride` policy steps
     checkpoint_every: int = 0      # 0: only at the end
     max_minutes: float = 0.0       # > 0: stop (and save) after this much wall time
+    anneal_by_clock: bool = False  # the cosine also follows max_minutes' clock (schedule.py)
     threads: int = 2
     progress: bool = True
     aux_weight: float = 0.5        # auxiliary localisation loss (module doc); 0 = off
@@ -115,6 +117,8 @@ class TrainConfig:
             raise TrainError("episodes: at least one recording pattern")
         if self.max_minutes < 0:
             raise TrainError(f"max_minutes {self.max_minutes}: must be >= 0 (0 = no limit)")
+        if self.anneal_by_clock and not self.max_minutes:
+            raise TrainError("anneal_by_clock needs max_minutes > 0: the clock it anneals by")
         if self.steps < 1 or self.batch < 1 or self.k_repeat < 1:
             raise TrainError("steps, batch and k_repeat must be >= 1")
         if not (0 <= self.prompt_dropout <= 1 and 0 <= self.jitter < 1 and self.lr > 0
@@ -191,15 +195,6 @@ def seed_everything(seed: int) -> None:
     random.seed(seed)
     np.random.seed(seed % 2**32)
     torch.manual_seed(seed)
-
-
-def lr_factor(step: int, cfg: TrainConfig) -> float:
-    """Linear warm-up to 1, then cosine to min_lr_ratio at the last step."""
-    w = min(cfg.warmup_steps, max(cfg.steps - 1, 0))
-    if step < w:
-        return (step + 1) / w
-    p = (step - w) / max(cfg.steps - w, 1)
-    return cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * p))
 
 
 def colour_jitter(images: np.ndarray, rng: np.random.Generator, amount: float) -> np.ndarray:
@@ -426,7 +421,9 @@ class Trainer:
         no_decay = [p for p in params if p.ndim < 2]
         self.opt = torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay},
                                       {"params": no_decay, "weight_decay": 0.0}], lr=cfg.lr)
-        self.sched = torch.optim.lr_scheduler.LambdaLR(self.opt, lambda s: lr_factor(s, cfg))
+        self.clock = DecayClock(cfg)
+        self.sched = torch.optim.lr_scheduler.LambdaLR(self.opt, 
+                                                      lambda s: lr_factor(s, cfg, self.clock.progress(s)))
         self.plan = BatchPlan([self.ds.group(i) for i in range(len(self.ds))], cfg.batch,
                               cfg.seed)
         self.aug = Augmenter(cfg, cfg.seed)
@@ -671,27 +668,6 @@ def _last_finite(xs: list[float]) -> float | None:
 
 
 PROGRESS_LOG_S = 60.0   # s between progress lines when the bar is off
-# The step time for the --max-minutes check is measured between these steps: the first few
-# are slow (allocation, the first scene validation); the mean over the 30 after them is fair.
-BUDGET_CHECK_STEPS = (10, 40)
-
-
-def budget_warning(cfg: TrainConfig, done: int, elapsed_s: float, step_s: float) -> str | None:
-    """What to say when --max-minutes will stop the run before its schedule ends, else None.
-
-    Why: the cosine schedule is laid out over cfg.steps, so a run cut short by the clock ends
-    at a high learning rate; the same recipe's step time varies about 2x between these VMs.
-    """
-    if not cfg.max_minutes or step_s <= 0:
-        return None
-    fits = done + int(max(60 * cfg.max_minutes - elapsed_s, 0) / step_s)
-    if fits >= cfg.steps:
-        return None
-    return (f"at {step_s:.2f} s/step, --max-minutes {cfg.max_minutes:g} holds about {fits} of "
-            f"{cfg.steps} steps: the learning rate will still be {lr_factor(fits, cfg):.0%} "
-            f"of its peak when the clock stops the run (--steps {fits} would decay it fully)")
-
-
 def train(cfg: TrainConfig) -> Trainer:
     """Run the whole training; checkpoint (+ loss.png, train.json) in cfg.out."""
     from tqdm import tqdm
@@ -703,12 +679,15 @@ def train(cfg: TrainConfig) -> Trainer:
     bar = tqdm(range(cfg.steps), desc="train", unit="step", disable=not cfg.progress,
                dynamic_ncols=True)
     t_start = last_log = time.monotonic()
+    tr.clock.start(t_start)
     t_check = None
     for i in bar:
         if cfg.max_minutes and time.monotonic() - t_start > 60 * cfg.max_minutes:
-            # The schedule assumed cfg.steps: the learning rate has not decayed all the way.
-            log.warning("stopping after %d of %d steps: --max-minutes %.0f reached", i,
-                        cfg.steps, cfg.max_minutes)
+            # Without anneal_by_clock the schedule assumed cfg.steps: the learning rate has
+            # not decayed all the way.
+            (log.info if cfg.anneal_by_clock else log.warning)(
+                "stopping after %d of %d steps: --max-minutes %.0f reached (learning rate "
+                "%.2e)", i, cfg.steps, cfg.max_minutes, tr.sched.get_last_lr()[0])
             break
         v = tr.step()
         bar.set_postfix(loss=f"{v:.4f}", aux=f"{tr._aux_last:.3f}",
@@ -724,7 +703,7 @@ def train(cfg: TrainConfig) -> Trainer:
                 # measured on the first pass, which encodes every sample it draws
                 msg += "; with freeze_vlm the steps after the first pass over the data are faster"
             if msg:
-                log.warning("%s", msg)
+                (log.info if cfg.anneal_by_clock else log.warning)("%s", msg)
         if not cfg.progress and (time.monotonic() - last_log >= PROGRESS_LOG_S
                                  or i + 1 == cfg.steps):
             # Without the bar (logs to a file) a line a minute says how far it is.
