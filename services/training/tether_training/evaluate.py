@@ -151,7 +151,7 @@ class EpisodeResult:
     first_close_named_m: float | None = None
     first_close_nearest: str | None = None
     # how fast that tool was moving then (over the poll before): a grasp that closes while
-    # the arm still converges on the cube closes short of it (docs/training-history.md)
+    # the arm still converges on the cube closes short of it (docs/training-history-14-28.md)
     first_close_speed_m_s: float | None = None
     # that tool's horizontal miss split along the line from where it started to the target
     # (positive: past the target, negative: short of it) and across it (signed, positive to

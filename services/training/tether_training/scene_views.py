@@ -24,7 +24,7 @@ off it horizontally (more the higher it is), as a policy's hand is just before i
 views at home never show the arm covering a cube, and in closed loop the served target's
 error grew from 1.6 cm (median, hand far away) to a 90th percentile of 4-6 cm with the hand
 within 6 cm of the cube, and the hand pushed the cube instead of grasping it. (Session 20's
-one run with such views did worse: docs/training-history.md.)
+one run with such views did worse: docs/training-history-14-28.md.)
 """
 
 from __future__ import annotations
