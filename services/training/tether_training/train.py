@@ -422,8 +422,8 @@ class Trainer:
         self.opt = torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay},
                                       {"params": no_decay, "weight_decay": 0.0}], lr=cfg.lr)
         self.clock = DecayClock(cfg)
-        self.sched = torch.optim.lr_scheduler.LambdaLR(self.opt, 
-                                                      lambda s: lr_factor(s, cfg, self.clock.progress(s)))
+        self.sched = torch.optim.lr_scheduler.LambdaLR(
+            self.opt, lambda s: lr_factor(s, cfg, self.clock.progress(s)))
         self.plan = BatchPlan([self.ds.group(i) for i in range(len(self.ds))], cfg.batch,
                               cfg.seed)
         self.aug = Augmenter(cfg, cfg.seed)
