@@ -71,11 +71,11 @@ def system(launch_module, checkpoint):
     close_bus(bus)
 
 
-def infer(bus, req, timeout_s: float = 30.0) -> ActionChunk:
+def infer(bus, req, timeout_s: float = 30.0, model: str = "tiny") -> ActionChunk:
     last = None
     for _ in range(20):  # routes to a freshly declared queryable may need a moment
         try:
-            return bus.query("infer", req, ActionChunk, timeout_s=timeout_s, model="tiny")
+            return bus.query("infer", req, ActionChunk, timeout_s=timeout_s, model=model)
         except RemoteError:
             raise
         except Exception as e:  # QueryTimeout while routes settle
@@ -213,6 +213,50 @@ def test_noise_scale_zero_serves_one_deterministic_chunk(system, launch_module, 
                         "--noise-scale", "-1", "--listen", ep], cwd=REPO, capture_output=True,
                        text=True, timeout=120, env={"HF_HUB_OFFLINE": "1", "PATH": "/usr/bin:/bin"})
     assert r.returncode == 2 and "noise_scale" in r.stderr, r.stderr
+
+
+def test_shipped_aloha_checkpoint_serves_the_same_chunk_twice_within_limits(launch_module):
+    """checkpoints/aloha (what `./tether demo --embodiment aloha` serves) is an ALOHA-only
+    ee policy under 20 MB that samples at noise scale 0, the scale it was evaluated at: both
+    services load it, and one ALOHA request gets the same chunk twice, inside the limits."""
+    from conftest import find_free_port
+    from tether_expert.checkpoint import load_checkpoint
+
+    ck = REPO / "checkpoints" / "aloha"
+    size = sum(f.stat().st_size for f in ck.rglob("*") if f.is_file())
+    assert size < 20e6, f"{ck} is {size / 1e6:.1f} MB"
+    pol = load_checkpoint(ck, expert=True, vlm=True)
+    assert pol.cfg.embodiments == ("robot_aloha",) and pol.cfg.action_mode == "ee"
+    assert pol.cfg.noise_scale == 0.0
+    s = pol.stats["robot_aloha"]
+    assert np.all(s.q99 > s.q01) and not np.all(s.q01 == -1)
+    vlm_ep, ep = (f"tcp/127.0.0.1:{find_free_port()}" for _ in range(2))
+    env = {"HF_HUB_OFFLINE": "1"}
+    vlm = launch_module.python_module("vlm-aloha", "tether_vlm", "--model", "aloha",
+                                      "--checkpoint", str(ck), "--listen", vlm_ep, env=env)
+    assert vlm.wait_for_log("ready", 60), vlm.log_text()
+    expert = launch_module.python_module("expert-aloha", "tether_expert", "--model", "aloha",
+                                         "--checkpoint", str(ck), "--vlm-model", "aloha",
+                                         "--connect", vlm_ep, "--listen", ep, env=env)
+    assert expert.wait_for_log("ready", 60), expert.log_text()
+    bus = open_bus(ep)
+    try:
+        desc = aloha_description()
+        req = make_request(desc, np.random.default_rng(5), step=7)
+        req.prompt.instruction = "transfer the red cube to the green square on the left side"
+        first = infer(bus, req, model="aloha")
+        again = infer(bus, req, model="aloha")
+    finally:
+        close_bus(bus)
+        expert.stop(timeout_s=10)
+        vlm.stop(timeout_s=10)
+    wp = from_tensor(first.waypoints)
+    assert wp.shape == (H, len(desc.joints)) and np.isfinite(wp).all()
+    np.testing.assert_array_equal(wp, from_tensor(again.waypoints))
+    lo = np.array([j.min_position for j in desc.joints])
+    hi = np.array([j.max_position for j in desc.joints])
+    assert (wp >= lo - 1e-9).all() and (wp <= hi + 1e-9).all()
+    assert first.model_id == "aloha" and first.step == 7
 
 
 def test_vlm_down_gives_unavailable_and_sigterm_is_clean(system):

@@ -158,8 +158,8 @@ def test_training_lowers_loss_and_checkpoint_serves(recording, tmp_path) -> None
 
 
 def test_shipped_checkpoint_loads_and_serves(recording, tmp_path) -> None:
-    """checkpoints/tiny (what `./tether demo` uses) is a trained UR5e policy that both services
-    load and answer with."""
+    """checkpoints/tiny (what `./tether demo --embodiment ur5e` uses) is a trained UR5e policy
+    that both services load and answer with."""
     from tether_expert.checkpoint import load_checkpoint
 
     ck = Path(__file__).resolve().parents[1] / "checkpoints" / "tiny"

@@ -25,16 +25,20 @@ from tether_cli.paths import ROOT
 log = logging.getLogger("tether.demo")
 
 SHIPPED_CHECKPOINT = ROOT / "checkpoints" / "tiny"
+# the shipped ALOHA-only policy (checkpoints/aloha/README.md): the default robot's
+SHIPPED_ALOHA_CHECKPOINT = ROOT / "checkpoints" / "aloha"
+# ALOHA's transfer is two grasps and a hand-off: its successes take 19-25 s, UR5e's pick 10-15 s
+DEFAULT_SECONDS = {"aloha": 35.0, "ur5e": 20.0}
 
 
 def add_arguments(p) -> None:
     p.add_argument("--episodes", type=int, default=3, help="episodes to run (default 3)")
-    p.add_argument("--seconds", type=float, default=20.0,
-                   help="time limit of one episode in s (default 20)")
+    p.add_argument("--seconds", type=float, default=None,
+                   help="time limit of one episode in s (default 35 for aloha, 20 for ur5e)")
     p.add_argument("--embodiment", choices=["aloha", "ur5e"], default=None,
-                   help="sim robot (default: ur5e if the checkpoint was trained for it, the "
-                        "task the shipped policy does best; else its other platform; aloha for "
-                        "an untrained policy)")
+                   help="sim robot (default: aloha with the shipped checkpoints; with "
+                        "--checkpoint, ur5e if it was trained for it, else its other platform; "
+                        "aloha for an untrained policy)")
     p.add_argument("--seed", type=int, default=1000,
                    help="scene seed of the first episode, then +1 (default 1000: scenes the "
                         "demonstrations, seeds 0..999, never showed)")
@@ -43,8 +47,9 @@ def add_arguments(p) -> None:
     p.add_argument("--method", default="rtc_identity",
                    choices=["sync", "naive", "hard", "rtc_vjp", "rtc_identity"])
     p.add_argument("--checkpoint", type=Path, default=None,
-                   help=f"policy checkpoint (default: {SHIPPED_CHECKPOINT.relative_to(ROOT)} "
-                        "if present, else a freshly initialized untrained one)")
+                   help=f"policy checkpoint (default: {SHIPPED_ALOHA_CHECKPOINT.relative_to(ROOT)}"
+                        f" for aloha, {SHIPPED_CHECKPOINT.relative_to(ROOT)} for ur5e; "
+                        "if neither is present, a freshly initialized untrained one)")
     p.add_argument("--out", type=Path, default=None,
                    help="output directory (default runs/demo/<time>)")
     p.add_argument("--no-view", action="store_true", help="skip writing the Rerun .rrd file")
@@ -59,8 +64,14 @@ def _free_port() -> int:
 def _checkpoint(args, out: Path) -> tuple[Path, bool]:
     if args.checkpoint:
         return args.checkpoint.resolve(), (args.checkpoint / "stats.json").exists()
-    if (SHIPPED_CHECKPOINT / "config.json").exists():
-        return SHIPPED_CHECKPOINT, True
+    # the ALOHA-only policy does ALOHA's transfer better (8/16) than the two-robot policy does
+    # either task (UR5e 1/6, ALOHA 0/6): it is the default robot's, the two-robot one the UR5e's
+    shipped = [SHIPPED_CHECKPOINT]
+    if args.embodiment in (None, "aloha"):
+        shipped.insert(0, SHIPPED_ALOHA_CHECKPOINT)
+    for ck in shipped:
+        if (ck / "config.json").exists():
+            return ck, True
     ck = out / "checkpoint-untrained"
     subprocess.run([sys.executable, "-m", "tether_expert.checkpoint", "--init", "tiny", "--out",
                     str(ck), "--seed", "0"], check=True, cwd=ROOT, capture_output=True)
@@ -69,8 +80,8 @@ def _checkpoint(args, out: Path) -> tuple[Path, bool]:
 
 def _embodiment(args, ck: Path) -> str:
     """--embodiment, else a platform the checkpoint was trained on (config.json `embodiments`;
-    UR5e first: the shipped policy succeeds at its pick_cube and not yet at ALOHA's
-    transfer, docs/training.md), else ALOHA."""
+    UR5e first: the two-robot checkpoint succeeds at its pick_cube and not at ALOHA's
+    transfer, docs/training-results.md), else ALOHA."""
     if args.embodiment:
         return args.embodiment
     try:
@@ -79,6 +90,16 @@ def _embodiment(args, ck: Path) -> str:
         trained = []
     names = {"robot_aloha": "aloha", "robot_ur5e": "ur5e"}
     return next((names[p] for p in ("robot_ur5e", "robot_aloha") if p in trained), "aloha")
+
+
+def _resolve(args, out: Path) -> tuple[Path, bool]:
+    """The checkpoint (and whether it is trained); fills in args.embodiment and args.seconds
+    where they were left to their defaults."""
+    ck, trained = _checkpoint(args, out)
+    args.embodiment = _embodiment(args, ck)
+    if args.seconds is None:
+        args.seconds = DEFAULT_SECONDS[args.embodiment]
+    return ck, trained
 
 
 def _pct(xs: list[float], q: float) -> float | None:
@@ -128,8 +149,7 @@ def run(args) -> int:
 
     out = (args.out or ROOT / "runs" / "demo" / time.strftime("%Y%m%d-%H%M%S")).resolve()
     out.mkdir(parents=True, exist_ok=True)
-    ck, trained = _checkpoint(args, out)
-    args.embodiment = _embodiment(args, ck)
+    ck, trained = _resolve(args, out)
     ports = {k: str(_free_port()) for k in ("ROBOT", "LINK", "GPU")}
     env = {f"TETHER_DEMO_{k}_PORT": v for k, v in ports.items()}
     env.update(TETHER_DEMO_OUT=str(out), TETHER_CHECKPOINT=str(ck), TETHER_DEMO_LINK=args.link,
