@@ -49,23 +49,28 @@ def checkpoint(tmp_path_factory):
     return untrained_checkpoint(ck)
 
 
-@pytest.fixture(scope="module")
-def system(launch_module, checkpoint):
+def launch_services(launch, ck, model: str, name: str = ""):
+    """The VLM encoder and the action expert serving `ck` as `model`: (vlm, expert, the
+    expert's endpoint). A chain as in deployment: client -> expert (front door) -> VLM
+    encoder. Peers do not forward for each other, so each hop is an explicit connect to a
+    listener."""
     from conftest import find_free_port
 
-    ck = checkpoint
-    # A chain as in deployment: client -> expert (front door) -> VLM encoder. Peers do not
-    # forward for each other, so each hop is an explicit connect to a listener.
-    vlm_ep = f"tcp/127.0.0.1:{find_free_port()}"
-    ep = f"tcp/127.0.0.1:{find_free_port()}"
+    vlm_ep, ep = (f"tcp/127.0.0.1:{find_free_port()}" for _ in range(2))
     env = {"HF_HUB_OFFLINE": "1"}
-    vlm = launch_module.python_module("vlm", "tether_vlm", "--model", "tiny", "--checkpoint",
-                                      str(ck), "--listen", vlm_ep, env=env)
+    vlm = launch.python_module(f"vlm{name}", "tether_vlm", "--model", model, "--checkpoint",
+                               str(ck), "--listen", vlm_ep, env=env)
     assert vlm.wait_for_log("ready", 60), vlm.log_text()
-    expert = launch_module.python_module("expert", "tether_expert", "--model", "tiny",
-                                         "--checkpoint", str(ck), "--vlm-model", "tiny",
-                                         "--connect", vlm_ep, "--listen", ep, env=env)
+    expert = launch.python_module(f"expert{name}", "tether_expert", "--model", model,
+                                  "--checkpoint", str(ck), "--vlm-model", model,
+                                  "--connect", vlm_ep, "--listen", ep, env=env)
     assert expert.wait_for_log("ready", 60), expert.log_text()
+    return vlm, expert, ep
+
+
+@pytest.fixture(scope="module")
+def system(launch_module, checkpoint):
+    vlm, expert, ep = launch_services(launch_module, checkpoint, "tiny")
     bus = open_bus(ep)
     yield bus, vlm, expert
     close_bus(bus)
@@ -219,7 +224,6 @@ def test_shipped_aloha_checkpoint_serves_the_same_chunk_twice_within_limits(laun
     """checkpoints/aloha (what `./tether demo --embodiment aloha` serves) is an ALOHA-only
     ee policy under 20 MB that samples at noise scale 0, the scale it was evaluated at: both
     services load it, and one ALOHA request gets the same chunk twice, inside the limits."""
-    from conftest import find_free_port
     from tether_expert.checkpoint import load_checkpoint
 
     ck = REPO / "checkpoints" / "aloha"
@@ -230,15 +234,7 @@ def test_shipped_aloha_checkpoint_serves_the_same_chunk_twice_within_limits(laun
     assert pol.cfg.noise_scale == 0.0
     s = pol.stats["robot_aloha"]
     assert np.all(s.q99 > s.q01) and not np.all(s.q01 == -1)
-    vlm_ep, ep = (f"tcp/127.0.0.1:{find_free_port()}" for _ in range(2))
-    env = {"HF_HUB_OFFLINE": "1"}
-    vlm = launch_module.python_module("vlm-aloha", "tether_vlm", "--model", "aloha",
-                                      "--checkpoint", str(ck), "--listen", vlm_ep, env=env)
-    assert vlm.wait_for_log("ready", 60), vlm.log_text()
-    expert = launch_module.python_module("expert-aloha", "tether_expert", "--model", "aloha",
-                                         "--checkpoint", str(ck), "--vlm-model", "aloha",
-                                         "--connect", vlm_ep, "--listen", ep, env=env)
-    assert expert.wait_for_log("ready", 60), expert.log_text()
+    vlm, expert, ep = launch_services(launch_module, ck, "aloha", "-aloha")
     bus = open_bus(ep)
     try:
         desc = aloha_description()

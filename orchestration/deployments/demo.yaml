@@ -46,7 +46,10 @@ services:
   vlm_encoder:
     kind: vlm_encoder
     host: local
-    args: [--model, tiny, --checkpoint, "${TETHER_CHECKPOINT:-checkpoints/tiny}"]
+    # One torch thread each, as `tether eval` runs them: on a 2-core host the two services at
+    # two threads each (their default) oversubscribe the cores, and every chunk comes later.
+    args: [--model, tiny, --checkpoint, "${TETHER_CHECKPOINT:-checkpoints/tiny}",
+           --threads, "${TETHER_DEMO_TORCH_THREADS:-1}"]
     zenoh: { connect: [tcp/127.0.0.1:${TETHER_DEMO_GPU_PORT:-7453}] }
     depends_on: [router_gpu]
     ready: { liveliness: vlm_encoder, timeout_s: 180 }
@@ -55,7 +58,7 @@ services:
     kind: action_expert
     host: local
     args: [--model, tiny, --checkpoint, "${TETHER_CHECKPOINT:-checkpoints/tiny}",
-           --vlm-model, tiny]
+           --vlm-model, tiny, --threads, "${TETHER_DEMO_TORCH_THREADS:-1}"]
     zenoh: { connect: [tcp/127.0.0.1:${TETHER_DEMO_GPU_PORT:-7453}] }
     depends_on: [vlm_encoder]
     ready: { liveliness: action_expert, timeout_s: 180 }
