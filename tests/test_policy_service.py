@@ -221,7 +221,7 @@ def test_noise_scale_zero_serves_one_deterministic_chunk(system, launch_module, 
 
 
 def test_shipped_aloha_checkpoint_serves_the_same_chunk_twice_within_limits(launch_module):
-    """checkpoints/aloha (what `./tether demo --embodiment aloha` serves) is an ALOHA-only
+    """checkpoints/aloha (what `./tether demo` serves by default) is an ALOHA-only
     ee policy under 20 MB that samples at noise scale 0, the scale it was evaluated at: both
     services load it, and one ALOHA request gets the same chunk twice, inside the limits."""
     from tether_expert.checkpoint import load_checkpoint
