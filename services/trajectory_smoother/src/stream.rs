@@ -110,6 +110,11 @@ fn stop_bound(v: f64, a: f64, am: f64, jm: f64) -> f64 {
 /// Fraction of the velocity limit a tracked target may ask for, so that the plan keeps
 /// headroom to correct position error without touching the limit.
 const TARGET_VEL_FRACTION: f64 = 0.9;
+/// A tracked target is kept this far inside each position limit (rad or m). On the limit
+/// itself (ALOHA's fingers when the policy opens them wide) ruckig's plans end a rounding
+/// error past it or find no profile at all, and the tick falls back to hold or brake:
+/// hundreds of such ticks per episode in session 31's evaluations.
+const TARGET_LIMIT_MARGIN: f64 = 1e-6;
 
 pub struct Streamer {
     otg: Ruckig<0, ThrowErrorHandler>,
@@ -201,7 +206,8 @@ impl Streamer {
     fn safe_target(&mut self, pos: &[f64], vel: &[f64]) {
         let l = &self.limits;
         for j in 0..pos.len() {
-            let p = pos[j].clamp(l.min_pos[j], l.max_pos[j]);
+            let m = TARGET_LIMIT_MARGIN.min(0.25 * (l.max_pos[j] - l.min_pos[j]));
+            let p = pos[j].clamp(l.min_pos[j] + m, l.max_pos[j] - m);
             let mut v = vel[j].clamp(-TARGET_VEL_FRACTION * l.max_vel[j], TARGET_VEL_FRACTION * l.max_vel[j]);
             let room = if v > 0.0 { l.max_pos[j] - p } else { p - l.min_pos[j] };
             // v^2 / (2a) + v a / (2 j) <= room / 2, solved loosely by taking the smaller bound.
