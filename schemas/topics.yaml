@@ -118,6 +118,16 @@ keys:
     priority: interactive_high
     express: false
     doc: current task, seed and success predicate (query payload may be empty)
+  episode_started:
+    key: tether/{robot}/episode/started
+    kind: publish
+    type: tether.v1.EpisodeStatus
+    rate_hz: 0
+    reliability: reliable
+    congestion: block
+    priority: interactive_high
+    express: true
+    doc: the gateway reset the scene (a sim reset teleports the arm home); the smoother re-anchors at the measured state
   infer:
     key: tether/policy/{model}/infer
     kind: queryable

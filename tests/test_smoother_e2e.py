@@ -279,3 +279,65 @@ def test_prompt_follows_the_episode_instruction(launch) -> None:
             if b is not None:
                 b.close()
                 b.session.close()
+
+
+def test_a_reset_re_anchors_the_smoother_at_the_measured_state(launch) -> None:
+    """A sim reset teleports the arm home. The smoother hears `episode/started`, drops its
+    chunk and holds at the state measured after the reset, instead of pulling the arm back to
+    where the last chunk left it (which it did before: one smoother across the demo's
+    episodes started every episode after the first from the previous one's end pose)."""
+    from tether_schemas import EpisodeStatus, ResetRequest
+
+    robot, sim_ep, sm_ep = "r-reset", loopback_endpoint(), loopback_endpoint(find_free_port())
+    sim = launch.python_module("sim", "tether_sim", "--robot-id", robot, "--embodiment", "ur5e",
+                               "--no-cameras", "--listen", sim_ep)
+    assert sim.wait_for_log("ready", 60), sim.log_text()
+    smoother = launch("smoother", [
+        str(SMOOTHER), "--robot-id", robot, "--source", "scripted", "--execution-horizon", "5",
+        "--d-init", "2", "--connect", sim_ep, "--listen", sm_ep], env={"RUST_LOG": "info"})
+    assert smoother.wait_for_log("described", 30), smoother.log_text()
+    from tether_bus import Bus, TransportConfig, open_session
+    session = open_session(TransportConfig(mode="peer", connect=(sim_ep, sm_ep)))
+    bus = Bus(session, name="test")
+    rec = Recorder.__new__(Recorder)
+    try:
+        # the Recorder of this file, on this test's robot id
+        rec.lock = threading.Lock()
+        rec.commands, rec.states, rec.statuses, rec.chunks = [], [], [], []
+        bus.subscribe("command", JointCommand, rec._cmd, robot=robot)
+        bus.subscribe("state", JointState, rec._state, robot=robot)
+        bus.subscribe("status", SmootherStatus, rec._status, robot=robot)
+        desc = bus.query("describe", None, EmbodimentDescription, timeout_s=5.0, robot=robot)
+        source = launch.python_module(
+            "scripted", "tether_sim.scripted", "--robot-id", robot, "--pattern", "sinusoid",
+            "--amplitude", "0.4", "--period", "3", "--connect", sim_ep, "--connect", sm_ep)
+        assert rec.wait_state(SmootherState.SMOOTHER_STATE_RUNNING, 20), smoother.log_text()
+        time.sleep(1.2)                      # a quarter period out: far from home
+        assert source.stop() == 0
+        assert rec.wait_state(SmootherState.SMOOTHER_STATE_HOLDING, 5)
+        time.sleep(0.5)
+        with rec.lock:
+            held = rec.commands[-1][1].copy()
+        st = bus.query("episode_reset", ResetRequest(seed=3), EpisodeStatus, timeout_s=10.0,
+                       robot=robot)
+        t_reset = time.time()
+        home = np.array(st.state.position)
+        assert home.shape == held.shape, "the reset reply carries the measured state"
+        assert np.abs(held - home).max() > 0.05, f"the source moved the arm: {held} vs {home}"
+        time.sleep(1.0)
+        with rec.lock:
+            after = [c for c in rec.commands if c[3] > t_reset + 0.05]
+            states = [s for s in rec.states if s[0] > t_reset + 0.5]
+            status = rec.statuses[-1]
+        assert after and states
+        q = np.stack([c[1] for c in after])
+        # 1e-5: a joint on its limit (the gripper at home) is held 1e-6 inside it
+        assert np.abs(q - home).max() < 1e-5, \
+            f"setpoints left the reset pose towards the old hold: {np.abs(q - home).max(axis=0)}"
+        assert np.abs(states[-1][1] - home).max() < 5e-3, "the arm stayed home"
+        check_limits(after, desc)
+        assert status.reanchors == 1 and status.limit_violations == 0, status
+        assert "re-anchored at the measured state" in smoother.log_text()
+    finally:
+        bus.close()
+        session.close()

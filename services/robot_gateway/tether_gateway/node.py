@@ -2,7 +2,7 @@
 
 Keys (schemas/topics.yaml): publishes `state` at the control rate and `camera/<name>` frames,
 subscribes `command`, answers `describe` (and `episode/reset`, `episode/status` when the gateway
-implements EpisodeControl), and declares the `gateway` liveliness token once everything is up.
+implements EpisodeControl, announcing every reset on `episode/started`), and declares the `gateway` liveliness token once everything is up.
 A bad command is logged with its key, counted in `stats.commands_rejected` and never applied;
 the process keeps running.
 """
@@ -58,6 +58,7 @@ class GatewayNode:
         self._stop = threading.Event()
         self._state_thread: threading.Thread | None = None
         self._cam_pubs: dict = {}
+        self._episode_pub = None
 
     # -- lifecycle -----------------------------------------------------------------------
     def start(self) -> None:
@@ -80,6 +81,9 @@ class GatewayNode:
         self.bus.queryable("describe", EmbodimentDescription, EmbodimentDescription,
                            self._on_describe, allow_empty=True, robot=r)
         if isinstance(self.gateway, EpisodeControl):
+            # A reset moves the arm outside the command stream (the sim teleports it home): the
+            # smoother must re-anchor at the measured state instead of pulling it back.
+            self._episode_pub = self.bus.publisher("episode_started", EpisodeStatus, robot=r)
             self.bus.queryable("episode_reset", ResetRequest, EpisodeStatus, self._on_reset,
                                robot=r)
             self.bus.queryable("episode_status", ResetRequest, EpisodeStatus,
@@ -111,14 +115,18 @@ class GatewayNode:
     def _publish_state(self, s: JointSample) -> None:
         if self._stop.is_set():
             return
-        msg = JointState(position=s.position.tolist(), velocity=s.velocity.tolist(),
-                         effort=s.effort.tolist())
+        msg = self._joint_state(s)
         if self.stats.states_published % 500 == 0:
             # Names in every message would triple its size; every 500th lets a late joiner
             # check the joint order without a describe query.
             msg.names.extend(self._names)
         self._state_pub.put(msg)
         self.stats.states_published += 1
+
+    @staticmethod
+    def _joint_state(s: JointSample) -> JointState:
+        return JointState(position=s.position.tolist(), velocity=s.velocity.tolist(),
+                          effort=s.effort.tolist())
 
     def _state_loop(self) -> None:
         period = 1.0 / self.gateway.config.control_rate_hz
@@ -160,9 +168,17 @@ class GatewayNode:
 
     def _on_reset(self, req: ResetRequest) -> EpisodeStatus:
         try:
-            return self.gateway.reset_episode(req.seed, req.task)
+            status = self.gateway.reset_episode(req.seed, req.task)
         except UnknownTaskError as e:
             raise ReplyError(ErrorCode.ERROR_CODE_INVALID_ARGUMENT, str(e)) from None
+        if not status.HasField("state"):
+            # Read after the reset returned: the gateway's latest sample is a post-reset one.
+            status.state.CopyFrom(self._joint_state(self.gateway.read_state()))
+        # Published before the reply: whoever asked for the reset sees the smoother's
+        # re-anchor already under way. Its stamp is after the reset's state snapshot, so a
+        # listener can tell pre- from post-reset states by their stamps.
+        self._episode_pub.put(status)
+        return status
 
     def _on_status(self, _req: ResetRequest) -> EpisodeStatus:
         return self.gateway.episode_status()

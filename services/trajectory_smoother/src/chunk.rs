@@ -87,6 +87,9 @@ pub enum Offer {
     Stale { index: u64, limit: u64 },
     /// Computed from an observation older than the executing chunk's.
     OutOfOrder { step: u64, current: u64 },
+    /// Asked for before the smoother re-anchored at `since` (an episode reset moved the arm):
+    /// computed from a scene that is gone.
+    Superseded { sent_step: u64, since: u64 },
 }
 
 #[derive(Debug, Default)]
@@ -126,6 +129,12 @@ impl ChunkStore {
         self.pending = None;
         self.current = Some(chunk);
         Offer::Switched { index }
+    }
+
+    /// Forget the executing and the pending chunk (a re-anchor); the counters stay.
+    pub fn clear(&mut self) {
+        self.current = None;
+        self.pending = None;
     }
 
     /// Called every tick: a pending chunk whose first step has come takes over.

@@ -44,6 +44,9 @@ pub struct Core {
     first_chunk_checked: bool,
     tpos: Vec<f64>,
     tvel: Vec<f64>,
+    /// Policy step of the last re-anchor: answers to requests sent before it are dropped.
+    reanchored_at: u64,
+    pub reanchors: u64,
 }
 
 impl Core {
@@ -69,6 +72,8 @@ impl Core {
             first_chunk_checked: false,
             tpos: vec![0.0; n],
             tvel: vec![0.0; n],
+            reanchored_at: 0,
+            reanchors: 0,
             limits,
             cfg,
         }
@@ -95,6 +100,11 @@ impl Core {
         self.received += 1;
         if let Some(s) = sent_step {
             self.sched.on_answer(s, t, true);
+            if s < self.reanchored_at {
+                tracing::info!(policy_step = t, sent_step = s, since = self.reanchored_at,
+                    "chunk asked for before the re-anchor dropped");
+                return Ok(Offer::Superseded { sent_step: s, since: self.reanchored_at });
+            }
         }
         let r = self.accept(msg, t);
         if let Err(e) = &r {
@@ -134,7 +144,7 @@ impl Core {
             Offer::Switched { index } => {
                 tracing::debug!(policy_step = t, chunk_step = msg.step, index, "switched chunk");
             }
-            Offer::Pending => {}
+            Offer::Pending | Offer::Superseded { .. } => {}
         }
         Ok(offer)
     }
@@ -145,6 +155,33 @@ impl Core {
         self.sched.on_answer(sent_step, t, false);
         tracing::warn!(policy_step = t, sent_step, "policy request failed: {error}");
         self.last_error = error;
+    }
+
+    /// The arm was moved outside the command stream (an episode reset teleported it to `q`,
+    /// the measured state): start over there, at rest, holding, with no chunk. Setpoints
+    /// continue from `q` instead of pulling the arm back to where the last chunk left it, and
+    /// the next request's remainder is empty (nothing of the old episode's chunk is kept).
+    /// A `q` of the wrong length or with a non-finite value is refused and changes nothing.
+    pub fn reanchor(&mut self, q: &[f64]) -> Result<(), String> {
+        if q.len() != self.limits.dof() || q.iter().any(|x| !x.is_finite()) {
+            return Err(format!("re-anchor state has {} positions (finite: {}), the robot {} joints",
+                q.len(), q.iter().all(|x| x.is_finite()), self.limits.dof()));
+        }
+        let t = self.clock.step();
+        if let Err(e) = self.stream.reanchor(q) {
+            // The state is set to q at rest even so; the next tick plans from there.
+            tracing::warn!(policy_step = t, "{e}");
+        }
+        self.store.clear();
+        self.sched.forget_in_flight();
+        let holds = self.watchdog.holds;
+        self.watchdog = Watchdog::new(&self.stream.pos);
+        self.watchdog.holds = holds;
+        // The jump from the old setpoint to q is the reset's, not a setpoint of ours.
+        self.checker.reset();
+        self.reanchored_at = t;
+        self.reanchors += 1;
+        Ok(())
     }
 
     /// Start the safe stop: decelerate within limits, then report STOPPED.

@@ -4,7 +4,8 @@
 //! - request worker: assembles the observation and queries the policy with a deadline, so a
 //!   dead server only ever delays chunks, never the control loop;
 //! - publisher: status (10 Hz) and re-published accepted chunks, off the control thread;
-//! - zenoh's own callback threads fill `Latest` and the inbox (scripted chunks).
+//! - zenoh's own callback threads fill `Latest` and the inbox (scripted chunks, episode
+//!   resets).
 
 use crate::clock::Pacer;
 use crate::config::{SmootherConfig, Source};
@@ -25,6 +26,9 @@ use tether_schemas::{topics, v1};
 pub enum Event {
     Chunk { msg: Box<v1::ActionChunk>, sent_step: Option<u64> },
     Failed { sent_step: u64, error: String },
+    /// The gateway reset the episode (`episode/started`): re-anchor at `position`, the state
+    /// measured right after the reset; `stamp_ns` is the announcement's (gateway clock).
+    Reset { position: Vec<f64>, stamp_ns: i64, episode: u64, seed: u64 },
 }
 
 /// Something for the publisher thread.
@@ -37,6 +41,9 @@ enum Outgoing {
 const STATUS_PERIOD_S: f64 = 0.1;
 /// The safe stop gives up braking after this long (the arm is then at rest in practice).
 const STOP_TIMEOUT_S: f64 = 5.0;
+/// After a re-anchor the next request waits for post-reset camera frames at most this long
+/// (a camera that stopped sending must not stop the policy for good).
+const FRESH_FRAMES_TIMEOUT_S: f64 = 1.0;
 
 fn describe(bus: &Bus, robot: &str, retries: u32) -> Result<v1::EmbodimentDescription> {
     let key = topics::key("describe", &[("robot", robot)]);
@@ -195,6 +202,12 @@ pub fn run(cfg: SmootherConfig, transport: &TransportArgs) -> Result<()> {
             })?);
         }
     }
+    let tx = inbox_tx.clone();
+    _subs.push(bus.subscribe::<v1::EpisodeStatus, _>(&topics::key("episode_started", &r), move |m| {
+        let position = m.state.map(|s| s.position).unwrap_or_default();
+        let stamp_ns = m.header.map(|h| h.stamp_ns).unwrap_or(0);
+        let _ = tx.send(Event::Reset { position, stamp_ns, episode: m.episode, seed: m.seed });
+    })?);
     let q0 = wait_state(&latest, limits.dof(), Duration::from_secs(10))?;
     let (out_tx, out_rx) = mpsc::channel::<Outgoing>();
     spawn_publisher(&bus, &robot, out_rx)?;
@@ -202,7 +215,8 @@ pub fn run(cfg: SmootherConfig, transport: &TransportArgs) -> Result<()> {
     let core = Core::new(cfg.clone(), limits, desc.policy_rate_hz, &q0);
 
     let control = std::thread::Builder::new().name("control".into()).spawn(move || {
-        control_loop(core, cfg, cmd_pub, inbox, req_tx, out_tx, stop)
+        let io = LoopIo { cmd_pub, inbox, requests: req_tx, out: out_tx, latest, desc };
+        control_loop(core, cfg, io, stop)
     })?;
     let final_status = control.join().map_err(|_| anyhow::anyhow!("control thread panicked"))??;
     // Publish the final STOPPED status from here, synchronously, so it leaves before exit.
@@ -216,15 +230,18 @@ pub fn run(cfg: SmootherConfig, transport: &TransportArgs) -> Result<()> {
     Ok(())
 }
 
-fn control_loop(
-    mut core: Core,
-    cfg: SmootherConfig,
-    mut cmd_pub: tether_bus::TypedPublisher<v1::JointCommand>,
+/// What the control loop talks to.
+struct LoopIo {
+    cmd_pub: tether_bus::TypedPublisher<v1::JointCommand>,
     inbox: Receiver<Event>,
     requests: Sender<RequestSpec>,
     out: Sender<Outgoing>,
-    stop: Arc<AtomicBool>,
-) -> Result<v1::SmootherStatus> {
+    latest: Arc<Latest>,
+    desc: v1::EmbodimentDescription,
+}
+
+fn control_loop(mut core: Core, cfg: SmootherConfig, io: LoopIo, stop: Arc<AtomicBool>) -> Result<v1::SmootherStatus> {
+    let LoopIo { mut cmd_pub, inbox, requests, out, latest, desc } = io;
     match crate::clock::set_realtime(cfg.rt_priority) {
         Ok(()) => tracing::info!(priority = cfg.rt_priority, "control thread scheduling"),
         Err(e) => tracing::warn!(priority = cfg.rt_priority, "no SCHED_FIFO ({e}); normal scheduling"),
@@ -234,6 +251,9 @@ fn control_loop(
     let want_requests = cfg.source == Source::Policy;
     let mut stop_started: Option<Instant> = None;
     let mut cmd = v1::JointCommand::default();
+    // Since a re-anchor, until every camera has a post-reset frame: no request, so that the
+    // first chunk of the new episode is computed from the new scene.
+    let mut frames_wait: Option<Instant> = None;
     loop {
         pacer.wait();
         while let Ok(ev) = inbox.try_recv() {
@@ -246,13 +266,30 @@ fn control_loop(
                     }
                 }
                 Event::Failed { sent_step, error } => core.request_failed(sent_step, error),
+                Event::Reset { position, stamp_ns, episode, seed } => match core.reanchor(&position) {
+                    Ok(()) => {
+                        tracing::info!(episode, seed, policy_step = core.policy_step(),
+                            "episode reset: re-anchored at the measured state");
+                        latest.mark(stamp_ns);
+                        frames_wait = (want_requests && !desc.cameras.is_empty()).then(Instant::now);
+                    }
+                    Err(e) => tracing::error!(episode, seed, "episode reset not followed: {e}"),
+                },
+            }
+        }
+        if let Some(t0) = frames_wait {
+            if latest.frames_fresh(&desc) {
+                frames_wait = None;
+            } else if t0.elapsed().as_secs_f64() > FRESH_FRAMES_TIMEOUT_S {
+                tracing::warn!("no post-reset frame from every camera in {FRESH_FRAMES_TIMEOUT_S} s; requesting anyway");
+                frames_wait = None;
             }
         }
         if stop.load(Ordering::Relaxed) && stop_started.is_none() {
             core.begin_stop();
             stop_started = Some(Instant::now());
         }
-        if let Some(spec) = core.tick(want_requests) {
+        if let Some(spec) = core.tick(want_requests && frames_wait.is_none()) {
             if requests.send(spec).is_err() {
                 tracing::error!("request worker gone");
             }

@@ -13,7 +13,20 @@ use tether_schemas::{tensor, v1};
 pub struct Latest {
     state: Mutex<Option<v1::JointState>>,
     images: Mutex<BTreeMap<String, v1::Image>>,
+    fresh: Mutex<Fresh>,
 }
+
+/// Frames per camera stamped after a mark (an episode reset's stamp, same host clock).
+#[derive(Default)]
+struct Fresh {
+    since_ns: i64,
+    count: BTreeMap<String, u32>,
+}
+
+/// A camera's first frame stamped after a reset can still show the scene before it (it was
+/// rendered from a state copied before the reset, then published after); its second was
+/// rendered after the first was published, so after the reset.
+pub const FRESH_FRAMES: u32 = 2;
 
 impl Latest {
     pub fn set_state(&self, s: v1::JointState) {
@@ -23,6 +36,11 @@ impl Latest {
     }
 
     pub fn set_image(&self, img: v1::Image) {
+        if let Ok(mut f) = self.fresh.lock() {
+            if img.header.as_ref().is_some_and(|h| h.stamp_ns > f.since_ns) {
+                *f.count.entry(img.camera.clone()).or_default() += 1;
+            }
+        }
         if let Ok(mut g) = self.images.lock() {
             g.insert(img.camera.clone(), img);
         }
@@ -30,6 +48,22 @@ impl Latest {
 
     pub fn state(&self) -> Option<v1::JointState> {
         self.state.lock().ok().and_then(|g| g.clone())
+    }
+
+    /// Count frames from now on only where they are stamped after `since_ns`.
+    pub fn mark(&self, since_ns: i64) {
+        if let Ok(mut f) = self.fresh.lock() {
+            f.since_ns = since_ns;
+            f.count.clear();
+        }
+    }
+
+    /// Whether every described camera has sent `FRESH_FRAMES` frames since the mark.
+    pub fn frames_fresh(&self, desc: &v1::EmbodimentDescription) -> bool {
+        match self.fresh.lock() {
+            Ok(f) => desc.cameras.iter().all(|c| f.count.get(&c.name).copied().unwrap_or(0) >= FRESH_FRAMES),
+            Err(_) => true,
+        }
     }
 
     /// Latest frames in the description's camera order (cameras without a frame yet are

@@ -98,6 +98,15 @@ impl Scheduler {
         }
     }
 
+    /// After a re-anchor: the request in flight asked about a scene that is gone, so the next
+    /// one may go out at once (its answer is dropped on arrival, `Offer::Superseded`). The
+    /// delay estimate stays: the link and the server did not change.
+    pub fn forget_in_flight(&mut self) {
+        self.in_flight = None;
+        self.last_request = None;
+        self.retry_at = 0;
+    }
+
     pub fn is_sync(&self) -> bool {
         self.method == Method::Sync
     }

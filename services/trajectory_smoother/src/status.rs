@@ -32,5 +32,6 @@ pub fn status(core: &Core, pacer: &Pacer, state: v1::SmootherState) -> v1::Smoot
         }),
         last_error: core.last_error.clone(),
         lateness_us: pacer.lateness_us,
+        reanchors: core.reanchors,
     }
 }

@@ -197,6 +197,20 @@ impl Streamer {
         }
     }
 
+    /// Start over at rest at the measured position `q` (clamped into the limits): after an
+    /// episode reset moved the arm outside the command stream. The hold planned here replaces
+    /// the last good plan, which a failed tick would otherwise follow back towards the old
+    /// pose. At rest, because a reset ends at rest (the sim zeroes the velocities).
+    pub fn reanchor(&mut self, q: &[f64]) -> Result<(), StreamError> {
+        let mut p = q.to_vec();
+        self.limits.clamp_position(&mut p);
+        let zero = vec![0.0; p.len()];
+        self.set_state(&p, &zero, &zero);
+        self.along = 0.0;
+        self.safe_target(&p, &zero);
+        self.to_state("re-anchor hold", None)
+    }
+
     pub fn is_at_rest(&self, tol: f64) -> bool {
         self.vel.iter().all(|v| v.abs() < tol) && self.acc.iter().all(|a| a.abs() < tol * 10.0)
     }

@@ -200,3 +200,61 @@ fn policy_schedule_switches_by_elapsed_steps_and_drops_stale() {
     assert!(matches!(c.offer(&msg(r.step, &rows), Some(r.step)), Ok(Offer::Stale { .. })));
     assert_eq!(c.store.stale, 1);
 }
+
+#[test]
+fn reanchor_after_a_reset_continues_from_the_measured_state() {
+    let mut c = core(&["--execution-horizon", "5", "--d-init", "2", "--method", "rtc_identity"]);
+    let first = c.tick(true).expect("bootstrap request");
+    // Run a chunk towards (0.8, 2.0, 0.04) until the arm is well on its way and a second
+    // request is in flight.
+    let far = vec![vec![0.8, 2.0, 0.04]; 40];
+    c.tick(true);
+    assert!(matches!(c.offer(&msg(first.step, &far), Some(first.step)), Ok(Offer::Switched { .. })));
+    let mut pending = None;
+    for _ in 0..400 {
+        if let Some(r) = c.tick(true) {
+            pending = Some(r);
+        }
+    }
+    let pending = pending.expect("a request in flight before the reset");
+    assert!(c.stream.pos[1] > 1.0, "moved towards the chunk: {:?}", c.stream.pos);
+
+    // The gateway teleported the arm home: re-anchor there.
+    let home = [-0.5, -1.0, 0.01];
+    c.reanchor(&home).expect("valid state");
+    assert_eq!(c.stream.pos, home.to_vec(), "setpoints continue from the measured state");
+    assert_eq!(c.state(), SmootherState::Holding, "no chunk after a reset");
+    // The answer to the request sent before the reset is dropped, not executed.
+    let old = c.offer(&msg(pending.step, &far), Some(pending.step)).unwrap();
+    assert!(matches!(old, Offer::Superseded { .. }), "{old:?}");
+    assert!(c.store.current().is_none());
+    // The next request goes out at once, with nothing of the old chunk as its prefix.
+    let r = c.tick(true).expect("a fresh request right after the re-anchor");
+    assert_eq!(r.prefix_rows, 0, "remainder of the old episode's chunk sent");
+    for _ in 0..200 {
+        c.tick(true);
+        for j in 0..3 {
+            assert!((c.stream.pos[j] - home[j]).abs() < 1e-9, "drifted from home: {:?}", c.stream.pos);
+        }
+    }
+    assert_eq!(c.checker.violations, 0, "the reset's jump counted as a setpoint violation");
+    assert_eq!(c.reanchors, 1);
+    // A new chunk from home is followed.
+    let near = vec![vec![-0.4, -1.0, 0.01]; 40];
+    assert!(matches!(c.offer(&msg(r.step, &near), Some(r.step)), Ok(Offer::Switched { .. })));
+    for _ in 0..300 {
+        c.tick(true);
+    }
+    assert!((c.stream.pos[0] + 0.4).abs() < 1e-3, "{:?}", c.stream.pos);
+    assert_eq!(c.checker.violations, 0);
+}
+
+#[test]
+fn reanchor_refuses_a_state_of_the_wrong_shape() {
+    let mut c = core(&["--execution-horizon", "5", "--d-init", "2"]);
+    let before = c.stream.pos.clone();
+    assert!(c.reanchor(&[0.0, 0.0]).unwrap_err().contains("2 positions"));
+    assert!(c.reanchor(&[0.0, f64::NAN, 0.0]).is_err());
+    assert_eq!(c.stream.pos, before);
+    assert_eq!(c.reanchors, 0);
+}

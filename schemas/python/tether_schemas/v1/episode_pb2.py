@@ -23,19 +23,20 @@ _sym_db = _symbol_database.Default()
 
 
 from tether_schemas.v1 import common_pb2 as tether_dot_v1_dot_common__pb2
+from tether_schemas.v1 import robot_pb2 as tether_dot_v1_dot_robot__pb2
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x17tether/v1/episode.proto\x12\ttether.v1\x1a\x16tether/v1/common.proto\"M\n\x0cResetRequest\x12!\n\x06header\x18\x01 \x01(\x0b\x32\x11.tether.v1.Header\x12\x0c\n\x04seed\x18\x02 \x01(\x04\x12\x0c\n\x04task\x18\x03 \x01(\t\"\xbf\x01\n\rEpisodeStatus\x12!\n\x06header\x18\x01 \x01(\x0b\x32\x11.tether.v1.Header\x12\x0c\n\x04task\x18\x02 \x01(\t\x12\x13\n\x0binstruction\x18\x03 \x01(\t\x12\x0c\n\x04seed\x18\x04 \x01(\x04\x12\x0f\n\x07success\x18\x05 \x01(\x08\x12\x10\n\x08sim_time\x18\x06 \x01(\x01\x12\x0f\n\x07\x65pisode\x18\x07 \x01(\x04\x12&\n\x07objects\x18\x08 \x03(\x0b\x32\x15.tether.v1.ObjectPose\"`\n\nObjectPose\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\x1d\n\x04pose\x18\x02 \x01(\x0b\x32\x0f.tether.v1.Pose\x12%\n\x0chalf_extents\x18\x03 \x01(\x0b\x32\x0f.tether.v1.Vec3b\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x17tether/v1/episode.proto\x12\ttether.v1\x1a\x16tether/v1/common.proto\x1a\x15tether/v1/robot.proto\"M\n\x0cResetRequest\x12!\n\x06header\x18\x01 \x01(\x0b\x32\x11.tether.v1.Header\x12\x0c\n\x04seed\x18\x02 \x01(\x04\x12\x0c\n\x04task\x18\x03 \x01(\t\"\xe5\x01\n\rEpisodeStatus\x12!\n\x06header\x18\x01 \x01(\x0b\x32\x11.tether.v1.Header\x12\x0c\n\x04task\x18\x02 \x01(\t\x12\x13\n\x0binstruction\x18\x03 \x01(\t\x12\x0c\n\x04seed\x18\x04 \x01(\x04\x12\x0f\n\x07success\x18\x05 \x01(\x08\x12\x10\n\x08sim_time\x18\x06 \x01(\x01\x12\x0f\n\x07\x65pisode\x18\x07 \x01(\x04\x12&\n\x07objects\x18\x08 \x03(\x0b\x32\x15.tether.v1.ObjectPose\x12$\n\x05state\x18\t \x01(\x0b\x32\x15.tether.v1.JointState\"`\n\nObjectPose\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\x1d\n\x04pose\x18\x02 \x01(\x0b\x32\x0f.tether.v1.Pose\x12%\n\x0chalf_extents\x18\x03 \x01(\x0b\x32\x0f.tether.v1.Vec3b\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
 _builder.BuildTopDescriptorsAndMessages(DESCRIPTOR, 'tether.v1.episode_pb2', _globals)
 if not _descriptor._USE_C_DESCRIPTORS:
   DESCRIPTOR._loaded_options = None
-  _globals['_RESETREQUEST']._serialized_start=62
-  _globals['_RESETREQUEST']._serialized_end=139
-  _globals['_EPISODESTATUS']._serialized_start=142
-  _globals['_EPISODESTATUS']._serialized_end=333
-  _globals['_OBJECTPOSE']._serialized_start=335
-  _globals['_OBJECTPOSE']._serialized_end=431
+  _globals['_RESETREQUEST']._serialized_start=85
+  _globals['_RESETREQUEST']._serialized_end=162
+  _globals['_EPISODESTATUS']._serialized_start=165
+  _globals['_EPISODESTATUS']._serialized_end=394
+  _globals['_OBJECTPOSE']._serialized_start=396
+  _globals['_OBJECTPOSE']._serialized_end=492
 # @@protoc_insertion_point(module_scope)

@@ -25,17 +25,17 @@ _sym_db = _symbol_database.Default()
 from tether_schemas.v1 import common_pb2 as tether_dot_v1_dot_common__pb2
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x18tether/v1/smoother.proto\x12\ttether.v1\x1a\x16tether/v1/common.proto\"\x97\x01\n\tLoopStats\x12\x0f\n\x07rate_hz\x18\x01 \x01(\x01\x12\x1c\n\x14period_jitter_p50_us\x18\x02 \x01(\x01\x12\x1c\n\x14period_jitter_p99_us\x18\x03 \x01(\x01\x12\x1c\n\x14ruckig_update_p99_us\x18\x04 \x01(\x01\x12\x10\n\x08overruns\x18\x05 \x01(\x04\x12\r\n\x05ticks\x18\x06 \x01(\x04\"\x81\x03\n\x0eSmootherStatus\x12!\n\x06header\x18\x01 \x01(\x0b\x32\x11.tether.v1.Header\x12\'\n\x05state\x18\x02 \x01(\x0e\x32\x18.tether.v1.SmootherState\x12\x13\n\x0bpolicy_step\x18\x03 \x01(\x04\x12\x12\n\nchunk_step\x18\x04 \x01(\x04\x12\x13\n\x0b\x63hunk_index\x18\x05 \x01(\r\x12\x17\n\x0f\x63hunks_received\x18\x06 \x01(\x04\x12\x17\n\x0f\x63hunks_rejected\x18\x07 \x01(\x04\x12\x14\n\x0cstale_chunks\x18\x08 \x01(\x04\x12\x18\n\x10limit_violations\x18\t \x01(\x04\x12\x1c\n\x14\x64\x65lay_estimate_steps\x18\n \x01(\x01\x12\x18\n\x10last_delay_steps\x18\x0b \x01(\x01\x12\"\n\x04loop\x18\x0c \x01(\x0b\x32\x14.tether.v1.LoopStats\x12\x12\n\nlast_error\x18\r \x01(\t\x12\x13\n\x0blateness_us\x18\x0e \x01(\x03*\x83\x01\n\rSmootherState\x12\x1e\n\x1aSMOOTHER_STATE_UNSPECIFIED\x10\x00\x12\x1a\n\x16SMOOTHER_STATE_RUNNING\x10\x01\x12\x1a\n\x16SMOOTHER_STATE_HOLDING\x10\x02\x12\x1a\n\x16SMOOTHER_STATE_STOPPED\x10\x03\x62\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x18tether/v1/smoother.proto\x12\ttether.v1\x1a\x16tether/v1/common.proto\"\x97\x01\n\tLoopStats\x12\x0f\n\x07rate_hz\x18\x01 \x01(\x01\x12\x1c\n\x14period_jitter_p50_us\x18\x02 \x01(\x01\x12\x1c\n\x14period_jitter_p99_us\x18\x03 \x01(\x01\x12\x1c\n\x14ruckig_update_p99_us\x18\x04 \x01(\x01\x12\x10\n\x08overruns\x18\x05 \x01(\x04\x12\r\n\x05ticks\x18\x06 \x01(\x04\"\x94\x03\n\x0eSmootherStatus\x12!\n\x06header\x18\x01 \x01(\x0b\x32\x11.tether.v1.Header\x12\'\n\x05state\x18\x02 \x01(\x0e\x32\x18.tether.v1.SmootherState\x12\x13\n\x0bpolicy_step\x18\x03 \x01(\x04\x12\x12\n\nchunk_step\x18\x04 \x01(\x04\x12\x13\n\x0b\x63hunk_index\x18\x05 \x01(\r\x12\x17\n\x0f\x63hunks_received\x18\x06 \x01(\x04\x12\x17\n\x0f\x63hunks_rejected\x18\x07 \x01(\x04\x12\x14\n\x0cstale_chunks\x18\x08 \x01(\x04\x12\x18\n\x10limit_violations\x18\t \x01(\x04\x12\x1c\n\x14\x64\x65lay_estimate_steps\x18\n \x01(\x01\x12\x18\n\x10last_delay_steps\x18\x0b \x01(\x01\x12\"\n\x04loop\x18\x0c \x01(\x0b\x32\x14.tether.v1.LoopStats\x12\x12\n\nlast_error\x18\r \x01(\t\x12\x13\n\x0blateness_us\x18\x0e \x01(\x03\x12\x11\n\treanchors\x18\x0f \x01(\x04*\x83\x01\n\rSmootherState\x12\x1e\n\x1aSMOOTHER_STATE_UNSPECIFIED\x10\x00\x12\x1a\n\x16SMOOTHER_STATE_RUNNING\x10\x01\x12\x1a\n\x16SMOOTHER_STATE_HOLDING\x10\x02\x12\x1a\n\x16SMOOTHER_STATE_STOPPED\x10\x03\x62\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
 _builder.BuildTopDescriptorsAndMessages(DESCRIPTOR, 'tether.v1.smoother_pb2', _globals)
 if not _descriptor._USE_C_DESCRIPTORS:
   DESCRIPTOR._loaded_options = None
-  _globals['_SMOOTHERSTATE']._serialized_start=606
-  _globals['_SMOOTHERSTATE']._serialized_end=737
+  _globals['_SMOOTHERSTATE']._serialized_start=625
+  _globals['_SMOOTHERSTATE']._serialized_end=756
   _globals['_LOOPSTATS']._serialized_start=64
   _globals['_LOOPSTATS']._serialized_end=215
   _globals['_SMOOTHERSTATUS']._serialized_start=218
-  _globals['_SMOOTHERSTATUS']._serialized_end=603
+  _globals['_SMOOTHERSTATUS']._serialized_end=622
 # @@protoc_insertion_point(module_scope)

@@ -36,7 +36,7 @@ class LoopStats(_message.Message):
     def __init__(self, rate_hz: _Optional[float] = ..., period_jitter_p50_us: _Optional[float] = ..., period_jitter_p99_us: _Optional[float] = ..., ruckig_update_p99_us: _Optional[float] = ..., overruns: _Optional[int] = ..., ticks: _Optional[int] = ...) -> None: ...
 
 class SmootherStatus(_message.Message):
-    __slots__ = ("header", "state", "policy_step", "chunk_step", "chunk_index", "chunks_received", "chunks_rejected", "stale_chunks", "limit_violations", "delay_estimate_steps", "last_delay_steps", "loop", "last_error", "lateness_us")
+    __slots__ = ("header", "state", "policy_step", "chunk_step", "chunk_index", "chunks_received", "chunks_rejected", "stale_chunks", "limit_violations", "delay_estimate_steps", "last_delay_steps", "loop", "last_error", "lateness_us", "reanchors")
     HEADER_FIELD_NUMBER: _ClassVar[int]
     STATE_FIELD_NUMBER: _ClassVar[int]
     POLICY_STEP_FIELD_NUMBER: _ClassVar[int]
@@ -51,6 +51,7 @@ class SmootherStatus(_message.Message):
     LOOP_FIELD_NUMBER: _ClassVar[int]
     LAST_ERROR_FIELD_NUMBER: _ClassVar[int]
     LATENESS_US_FIELD_NUMBER: _ClassVar[int]
+    REANCHORS_FIELD_NUMBER: _ClassVar[int]
     header: _common_pb2.Header
     state: SmootherState
     policy_step: int
@@ -65,4 +66,5 @@ class SmootherStatus(_message.Message):
     loop: LoopStats
     last_error: str
     lateness_us: int
-    def __init__(self, header: _Optional[_Union[_common_pb2.Header, _Mapping]] = ..., state: _Optional[_Union[SmootherState, str]] = ..., policy_step: _Optional[int] = ..., chunk_step: _Optional[int] = ..., chunk_index: _Optional[int] = ..., chunks_received: _Optional[int] = ..., chunks_rejected: _Optional[int] = ..., stale_chunks: _Optional[int] = ..., limit_violations: _Optional[int] = ..., delay_estimate_steps: _Optional[float] = ..., last_delay_steps: _Optional[float] = ..., loop: _Optional[_Union[LoopStats, _Mapping]] = ..., last_error: _Optional[str] = ..., lateness_us: _Optional[int] = ...) -> None: ...
+    reanchors: int
+    def __init__(self, header: _Optional[_Union[_common_pb2.Header, _Mapping]] = ..., state: _Optional[_Union[SmootherState, str]] = ..., policy_step: _Optional[int] = ..., chunk_step: _Optional[int] = ..., chunk_index: _Optional[int] = ..., chunks_received: _Optional[int] = ..., chunks_rejected: _Optional[int] = ..., stale_chunks: _Optional[int] = ..., limit_violations: _Optional[int] = ..., delay_estimate_steps: _Optional[float] = ..., last_delay_steps: _Optional[float] = ..., loop: _Optional[_Union[LoopStats, _Mapping]] = ..., last_error: _Optional[str] = ..., lateness_us: _Optional[int] = ..., reanchors: _Optional[int] = ...) -> None: ...

@@ -239,86 +239,6 @@ impl ErrorCode {
         }
     }
 }
-/// Request of tether/<robot>/episode/reset.
-#[derive(Clone, PartialEq, Eq, Hash, ::prost::Message)]
-pub struct ResetRequest {
-    #[prost(message, optional, tag = "1")]
-    pub header: ::core::option::Option<Header>,
-    #[prost(uint64, tag = "2")]
-    pub seed: u64,
-    /// scene task name; empty = gateway default
-    #[prost(string, tag = "3")]
-    pub task: ::prost::alloc::string::String,
-}
-impl ::prost::Name for ResetRequest {
-    const NAME: &'static str = "ResetRequest";
-    const PACKAGE: &'static str = "tether.v1";
-    fn full_name() -> ::prost::alloc::string::String {
-        "tether.v1.ResetRequest".into()
-    }
-    fn type_url() -> ::prost::alloc::string::String {
-        "/tether.v1.ResetRequest".into()
-    }
-}
-/// Reply of reset and of tether/<robot>/episode/status.
-#[derive(Clone, PartialEq, ::prost::Message)]
-pub struct EpisodeStatus {
-    #[prost(message, optional, tag = "1")]
-    pub header: ::core::option::Option<Header>,
-    #[prost(string, tag = "2")]
-    pub task: ::prost::alloc::string::String,
-    /// instruction the task was generated with
-    #[prost(string, tag = "3")]
-    pub instruction: ::prost::alloc::string::String,
-    #[prost(uint64, tag = "4")]
-    pub seed: u64,
-    /// the task's success predicate, now
-    #[prost(bool, tag = "5")]
-    pub success: bool,
-    /// seconds since reset
-    #[prost(double, tag = "6")]
-    pub sim_time: f64,
-    /// counts resets since the gateway started
-    #[prost(uint64, tag = "7")]
-    pub episode: u64,
-    /// Privileged simulator state (sim gateways only; real robots leave it empty): the pose of
-    /// every task object and target zone in the robot base frame, for scripted demonstrators
-    /// and evaluations. Never an input of the policy.
-    #[prost(message, repeated, tag = "8")]
-    pub objects: ::prost::alloc::vec::Vec<ObjectPose>,
-}
-impl ::prost::Name for EpisodeStatus {
-    const NAME: &'static str = "EpisodeStatus";
-    const PACKAGE: &'static str = "tether.v1";
-    fn full_name() -> ::prost::alloc::string::String {
-        "tether.v1.EpisodeStatus".into()
-    }
-    fn type_url() -> ::prost::alloc::string::String {
-        "/tether.v1.EpisodeStatus".into()
-    }
-}
-#[derive(Clone, PartialEq, ::prost::Message)]
-pub struct ObjectPose {
-    /// e.g. "red_cube", "bin"
-    #[prost(string, tag = "1")]
-    pub name: ::prost::alloc::string::String,
-    /// T_base_object
-    #[prost(message, optional, tag = "2")]
-    pub pose: ::core::option::Option<Pose>,
-    /// box half sizes in m (object frame); zero if not a box
-    #[prost(message, optional, tag = "3")]
-    pub half_extents: ::core::option::Option<Vec3>,
-}
-impl ::prost::Name for ObjectPose {
-    const NAME: &'static str = "ObjectPose";
-    const PACKAGE: &'static str = "tether.v1";
-    fn full_name() -> ::prost::alloc::string::String {
-        "tether.v1.ObjectPose".into()
-    }
-    fn type_url() -> ::prost::alloc::string::String {
-        "/tether.v1.ObjectPose".into()
-    }
-}
 /// Limits of one native joint. Positions in rad (revolute) or m (prismatic); derivatives in
 /// the same unit per s, s^2, s^3. The smoother never commands outside these.
 #[derive(Clone, PartialEq, ::prost::Message)]
@@ -717,6 +637,91 @@ impl ImageEncoding {
             "IMAGE_ENCODING_MONO8" => Some(Self::Mono8),
             _ => None,
         }
+    }
+}
+/// Request of tether/<robot>/episode/reset.
+#[derive(Clone, PartialEq, Eq, Hash, ::prost::Message)]
+pub struct ResetRequest {
+    #[prost(message, optional, tag = "1")]
+    pub header: ::core::option::Option<Header>,
+    #[prost(uint64, tag = "2")]
+    pub seed: u64,
+    /// scene task name; empty = gateway default
+    #[prost(string, tag = "3")]
+    pub task: ::prost::alloc::string::String,
+}
+impl ::prost::Name for ResetRequest {
+    const NAME: &'static str = "ResetRequest";
+    const PACKAGE: &'static str = "tether.v1";
+    fn full_name() -> ::prost::alloc::string::String {
+        "tether.v1.ResetRequest".into()
+    }
+    fn type_url() -> ::prost::alloc::string::String {
+        "/tether.v1.ResetRequest".into()
+    }
+}
+/// Reply of reset and of tether/<robot>/episode/status.
+#[derive(Clone, PartialEq, ::prost::Message)]
+pub struct EpisodeStatus {
+    #[prost(message, optional, tag = "1")]
+    pub header: ::core::option::Option<Header>,
+    #[prost(string, tag = "2")]
+    pub task: ::prost::alloc::string::String,
+    /// instruction the task was generated with
+    #[prost(string, tag = "3")]
+    pub instruction: ::prost::alloc::string::String,
+    #[prost(uint64, tag = "4")]
+    pub seed: u64,
+    /// the task's success predicate, now
+    #[prost(bool, tag = "5")]
+    pub success: bool,
+    /// seconds since reset
+    #[prost(double, tag = "6")]
+    pub sim_time: f64,
+    /// counts resets since the gateway started
+    #[prost(uint64, tag = "7")]
+    pub episode: u64,
+    /// Privileged simulator state (sim gateways only; real robots leave it empty): the pose of
+    /// every task object and target zone in the robot base frame, for scripted demonstrators
+    /// and evaluations. Never an input of the policy.
+    #[prost(message, repeated, tag = "8")]
+    pub objects: ::prost::alloc::vec::Vec<ObjectPose>,
+    /// Replies of episode/reset and messages of episode/started only: the measured joint state
+    /// right after the reset (native order), where the smoother re-anchors. Empty in status
+    /// replies.
+    #[prost(message, optional, tag = "9")]
+    pub state: ::core::option::Option<JointState>,
+}
+impl ::prost::Name for EpisodeStatus {
+    const NAME: &'static str = "EpisodeStatus";
+    const PACKAGE: &'static str = "tether.v1";
+    fn full_name() -> ::prost::alloc::string::String {
+        "tether.v1.EpisodeStatus".into()
+    }
+    fn type_url() -> ::prost::alloc::string::String {
+        "/tether.v1.EpisodeStatus".into()
+    }
+}
+#[derive(Clone, PartialEq, ::prost::Message)]
+pub struct ObjectPose {
+    /// e.g. "red_cube", "bin"
+    #[prost(string, tag = "1")]
+    pub name: ::prost::alloc::string::String,
+    /// T_base_object
+    #[prost(message, optional, tag = "2")]
+    pub pose: ::core::option::Option<Pose>,
+    /// box half sizes in m (object frame); zero if not a box
+    #[prost(message, optional, tag = "3")]
+    pub half_extents: ::core::option::Option<Vec3>,
+}
+impl ::prost::Name for ObjectPose {
+    const NAME: &'static str = "ObjectPose";
+    const PACKAGE: &'static str = "tether.v1";
+    fn full_name() -> ::prost::alloc::string::String {
+        "tether.v1.ObjectPose".into()
+    }
+    fn type_url() -> ::prost::alloc::string::String {
+        "/tether.v1.ObjectPose".into()
     }
 }
 /// Structured embodiment prompt (MODEL.md section 4). Empty string / 0 = field absent.
@@ -1160,6 +1165,9 @@ pub struct SmootherStatus {
     /// how late the latest control tick started
     #[prost(int64, tag = "14")]
     pub lateness_us: i64,
+    /// episode resets the smoother re-anchored at
+    #[prost(uint64, tag = "15")]
+    pub reanchors: u64,
 }
 impl ::prost::Name for SmootherStatus {
     const NAME: &'static str = "SmootherStatus";

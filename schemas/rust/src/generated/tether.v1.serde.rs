@@ -1455,6 +1455,9 @@ impl serde::Serialize for EpisodeStatus {
         if !self.objects.is_empty() {
             len += 1;
         }
+        if self.state.is_some() {
+            len += 1;
+        }
         let mut struct_ser = serializer.serialize_struct("tether.v1.EpisodeStatus", len)?;
         if let Some(v) = self.header.as_ref() {
             struct_ser.serialize_field("header", v)?;
@@ -1484,6 +1487,9 @@ impl serde::Serialize for EpisodeStatus {
         if !self.objects.is_empty() {
             struct_ser.serialize_field("objects", &self.objects)?;
         }
+        if let Some(v) = self.state.as_ref() {
+            struct_ser.serialize_field("state", v)?;
+        }
         struct_ser.end()
     }
 }
@@ -1503,6 +1509,7 @@ impl<'de> serde::Deserialize<'de> for EpisodeStatus {
             "simTime",
             "episode",
             "objects",
+            "state",
         ];
 
         #[allow(clippy::enum_variant_names)]
@@ -1515,6 +1522,7 @@ impl<'de> serde::Deserialize<'de> for EpisodeStatus {
             SimTime,
             Episode,
             Objects,
+            State,
         }
         impl<'de> serde::Deserialize<'de> for GeneratedField {
             fn deserialize<D>(deserializer: D) -> std::result::Result<GeneratedField, D::Error>
@@ -1544,6 +1552,7 @@ impl<'de> serde::Deserialize<'de> for EpisodeStatus {
                             "simTime" | "sim_time" => Ok(GeneratedField::SimTime),
                             "episode" => Ok(GeneratedField::Episode),
                             "objects" => Ok(GeneratedField::Objects),
+                            "state" => Ok(GeneratedField::State),
                             _ => Err(serde::de::Error::unknown_field(value, FIELDS)),
                         }
                     }
@@ -1571,6 +1580,7 @@ impl<'de> serde::Deserialize<'de> for EpisodeStatus {
                 let mut sim_time__ = None;
                 let mut episode__ = None;
                 let mut objects__ = None;
+                let mut state__ = None;
                 while let Some(k) = map_.next_key()? {
                     match k {
                         GeneratedField::Header => {
@@ -1627,6 +1637,12 @@ impl<'de> serde::Deserialize<'de> for EpisodeStatus {
                             }
                             objects__ = Some(map_.next_value()?);
                         }
+                        GeneratedField::State => {
+                            if state__.is_some() {
+                                return Err(serde::de::Error::duplicate_field("state"));
+                            }
+                            state__ = map_.next_value()?;
+                        }
                     }
                 }
                 Ok(EpisodeStatus {
@@ -1638,6 +1654,7 @@ impl<'de> serde::Deserialize<'de> for EpisodeStatus {
                     sim_time: sim_time__.unwrap_or_default(),
                     episode: episode__.unwrap_or_default(),
                     objects: objects__.unwrap_or_default(),
+                    state: state__,
                 })
             }
         }
@@ -4906,6 +4923,9 @@ impl serde::Serialize for SmootherStatus {
         if self.lateness_us != 0 {
             len += 1;
         }
+        if self.reanchors != 0 {
+            len += 1;
+        }
         let mut struct_ser = serializer.serialize_struct("tether.v1.SmootherStatus", len)?;
         if let Some(v) = self.header.as_ref() {
             struct_ser.serialize_field("header", v)?;
@@ -4965,6 +4985,11 @@ impl serde::Serialize for SmootherStatus {
             #[allow(clippy::needless_borrows_for_generic_args)]
             struct_ser.serialize_field("latenessUs", ToString::to_string(&self.lateness_us).as_str())?;
         }
+        if self.reanchors != 0 {
+            #[allow(clippy::needless_borrow)]
+            #[allow(clippy::needless_borrows_for_generic_args)]
+            struct_ser.serialize_field("reanchors", ToString::to_string(&self.reanchors).as_str())?;
+        }
         struct_ser.end()
     }
 }
@@ -5000,6 +5025,7 @@ impl<'de> serde::Deserialize<'de> for SmootherStatus {
             "lastError",
             "lateness_us",
             "latenessUs",
+            "reanchors",
         ];
 
         #[allow(clippy::enum_variant_names)]
@@ -5018,6 +5044,7 @@ impl<'de> serde::Deserialize<'de> for SmootherStatus {
             Loop,
             LastError,
             LatenessUs,
+            Reanchors,
         }
         impl<'de> serde::Deserialize<'de> for GeneratedField {
             fn deserialize<D>(deserializer: D) -> std::result::Result<GeneratedField, D::Error>
@@ -5053,6 +5080,7 @@ impl<'de> serde::Deserialize<'de> for SmootherStatus {
                             "loop" => Ok(GeneratedField::Loop),
                             "lastError" | "last_error" => Ok(GeneratedField::LastError),
                             "latenessUs" | "lateness_us" => Ok(GeneratedField::LatenessUs),
+                            "reanchors" => Ok(GeneratedField::Reanchors),
                             _ => Err(serde::de::Error::unknown_field(value, FIELDS)),
                         }
                     }
@@ -5086,6 +5114,7 @@ impl<'de> serde::Deserialize<'de> for SmootherStatus {
                 let mut r#loop__ = None;
                 let mut last_error__ = None;
                 let mut lateness_us__ = None;
+                let mut reanchors__ = None;
                 while let Some(k) = map_.next_key()? {
                     match k {
                         GeneratedField::Header => {
@@ -5192,6 +5221,14 @@ impl<'de> serde::Deserialize<'de> for SmootherStatus {
                                 Some(map_.next_value::<::pbjson::private::NumberDeserialize<_>>()?.0)
                             ;
                         }
+                        GeneratedField::Reanchors => {
+                            if reanchors__.is_some() {
+                                return Err(serde::de::Error::duplicate_field("reanchors"));
+                            }
+                            reanchors__ = 
+                                Some(map_.next_value::<::pbjson::private::NumberDeserialize<_>>()?.0)
+                            ;
+                        }
                     }
                 }
                 Ok(SmootherStatus {
@@ -5209,6 +5246,7 @@ impl<'de> serde::Deserialize<'de> for SmootherStatus {
                     r#loop: r#loop__,
                     last_error: last_error__.unwrap_or_default(),
                     lateness_us: lateness_us__.unwrap_or_default(),
+                    reanchors: reanchors__.unwrap_or_default(),
                 })
             }
         }
