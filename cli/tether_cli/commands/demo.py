@@ -228,6 +228,8 @@ def run(args) -> int:
         "limit_violations": status.limit_violations if status else None,
         "stale_chunks": status.stale_chunks if status else None,
         "chunks_rejected": status.chunks_rejected if status else None,
+        # episode resets the smoother followed (one per episode after the first)
+        "reanchors": status.reanchors if status else None,
         "method": args.method, "link": args.link,
         "recording": str(mcap) if mcap.exists() else None,
         "visualization": str(rrd) if rrd.exists() else None,

@@ -47,6 +47,11 @@ pub struct Core {
     /// Policy step of the last re-anchor: answers to requests sent before it are dropped.
     reanchored_at: u64,
     pub reanchors: u64,
+    /// Streaming errors are logged at most once per second of policy steps, with a count of
+    /// those left out: each carries ruckig's whole input, and a run of them at 500 Hz made
+    /// 49 MB of log in 16 demo episodes (session 31).
+    err_logged_at: Option<u64>,
+    errs_unlogged: u64,
 }
 
 impl Core {
@@ -74,6 +79,8 @@ impl Core {
             tvel: vec![0.0; n],
             reanchored_at: 0,
             reanchors: 0,
+            err_logged_at: None,
+            errs_unlogged: 0,
             limits,
             cfg,
         }
@@ -215,7 +222,15 @@ impl Core {
         };
         if let Err(e) = self.stream.step(goal) {
             self.last_error = e.to_string();
-            tracing::error!(policy_step = t, "{e}");
+            let every = (1.0 / self.policy_dt).round().max(1.0) as u64;
+            if self.err_logged_at.is_none_or(|s| t >= s + every) {
+                tracing::error!(policy_step = t, not_logged_since = self.errs_unlogged,
+                    fallback_ticks = self.stream.errors, "{e}");
+                self.err_logged_at = Some(t);
+                self.errs_unlogged = 0;
+            } else {
+                self.errs_unlogged += 1;
+            }
         }
         self.ruckig_us.record(self.stream.last_update_us);
         if self.checker.check(&self.stream.pos) > 0 {

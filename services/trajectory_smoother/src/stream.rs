@@ -116,6 +116,14 @@ const TARGET_VEL_FRACTION: f64 = 0.9;
 /// hundreds of such ticks per episode in session 31's evaluations.
 const TARGET_LIMIT_MARGIN: f64 = 1e-6;
 
+/// A speed from which a joint stops within `room`: v^2 / (2a) + v a / (2 j) <= room / 2,
+/// solved loosely by taking the smaller of the two bounds.
+fn stop_cap(room: f64, max_acc: f64, max_jerk: f64) -> f64 {
+    let by_acc = (max_acc * room.max(0.0)).sqrt();
+    let by_jerk = max_jerk * room.max(0.0) / max_acc;
+    by_acc.min(by_jerk)
+}
+
 pub struct Streamer {
     otg: Ruckig<0, ThrowErrorHandler>,
     input: InputParameter<0>,
@@ -216,19 +224,30 @@ impl Streamer {
     }
 
     /// Clamp a tracked target into the position limits, and its velocity to a fraction of
-    /// the limit and to what can still stop before the position limit it points at.
+    /// the limit, to what can still stop before the position limit it points at, and to what
+    /// fits behind the target where the joint must overshoot it.
     fn safe_target(&mut self, pos: &[f64], vel: &[f64]) {
         let l = &self.limits;
         for j in 0..pos.len() {
             let m = TARGET_LIMIT_MARGIN.min(0.25 * (l.max_pos[j] - l.min_pos[j]));
             let p = pos[j].clamp(l.min_pos[j] + m, l.max_pos[j] - m);
             let mut v = vel[j].clamp(-TARGET_VEL_FRACTION * l.max_vel[j], TARGET_VEL_FRACTION * l.max_vel[j]);
-            let room = if v > 0.0 { l.max_pos[j] - p } else { p - l.min_pos[j] };
-            // v^2 / (2a) + v a / (2 j) <= room / 2, solved loosely by taking the smaller bound.
-            let by_acc = (l.max_acc[j] * room.max(0.0)).sqrt();
-            let by_jerk = l.max_jerk[j] * room.max(0.0) / l.max_acc[j];
-            let cap = by_acc.min(by_jerk);
+            // Room ahead: after the target the joint must still stop before the limit it
+            // moves towards.
+            let ahead = if v > 0.0 { l.max_pos[j] - p } else { p - l.min_pos[j] };
+            let cap = stop_cap(ahead, l.max_acc[j], l.max_jerk[j]);
             v = v.clamp(-cap, cap);
+            // Room behind: from the wrong side of the target (below it with a target velocity
+            // pointing down, or above it pointing up) the joint passes the target only after
+            // overshooting it, into the room between the target and the limit behind it. Next
+            // to a limit that room is tiny: ALOHA's fingers, 2e-5 m under a target 1e-6 m
+            // inside the open limit, asked to pass it going down, had no plan (session 31).
+            let cur = self.pos[j];
+            if (v < 0.0 && cur <= p) || (v > 0.0 && cur >= p) {
+                let behind = if v < 0.0 { l.max_pos[j] - p } else { p - l.min_pos[j] };
+                let cap = stop_cap(behind, l.max_acc[j], l.max_jerk[j]);
+                v = v.clamp(-cap, cap);
+            }
             self.tpos[j] = p;
             self.tvel[j] = v;
         }

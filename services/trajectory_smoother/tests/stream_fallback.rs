@@ -141,7 +141,10 @@ fn fallbacks_keep_every_setpoint_within_limits() {
 /// failed on most ticks ("no profile within position limits", dof 10) while the fallbacks let
 /// it speed up to 3 rad/s, 0.6 rad from the limit: too fast to stop there at 10 rad/s^2. The
 /// clamp into the limits then stopped it dead: 8 jerk violations here (10 in the bench, up
-/// to 2.3e5 rad/s^3 against a limit of 100).
+/// to 2.3e5 rad/s^3 against a limit of 100). The stop guard (session 27) made it brake in
+/// time; since session 32 the target velocity is also capped by the room behind the target
+/// (`safe_target`), and the replay tracks without a single fallback: the failing plans were
+/// targets by the limit whose velocity pointed back from it.
 #[test]
 fn tracking_towards_a_limit_too_fast_to_stop_brakes_in_time() {
     let f: serde_json::Value = serde_json::from_str(include_str!("fixtures/aloha_forearm_roll_limit.json")).unwrap();
@@ -185,8 +188,8 @@ fn tracking_towards_a_limit_too_fast_to_stop_brakes_in_time() {
     }
     assert_eq!(c.violations, 0, "{} ({} fallback ticks)", c.last_violation, s.errors);
     assert!(worst <= 1e-9, "position limit exceeded by {worst}");
-    assert!(s.guard_brakes > 0, "the stop guard braked");
-    // it braked in time: the forearm_roll turned back short of its limit, towards the target
+    assert_eq!(s.errors, 0, "fallback ticks ({} by the stop guard)", s.guard_brakes);
+    // the forearm_roll turned back short of its limit, towards the target
     assert!(peak < l.max_pos[10] - 1e-3, "forearm_roll peaked at {peak}");
     let last = &targets[targets.len() - 1].0;
     assert!((s.pos[10] - last[10]).abs() < 0.1, "forearm_roll at {} (target {})", s.pos[10], last[10]);
