@@ -14,9 +14,9 @@ import time
 
 import numpy as np
 import pytest
-from conftest import find_free_port, loopback_endpoint
+from conftest import loopback_endpoint
 from tether_schemas import EmbodimentDescription, EpisodeStatus, SmootherStatus
-from test_smoother_e2e import ROBOT, SMOOTHER, Recorder, check_limits
+from test_smoother_e2e import ROBOT, SMOOTHER, Recorder, check_limits, start_scripted_stack
 
 pytestmark = [pytest.mark.skipif(not SMOOTHER.exists(), reason=f"{SMOOTHER} not built"),
               pytest.mark.timeout(90)]
@@ -29,15 +29,8 @@ def _json_lines(text: str) -> list[dict]:
 
 def run_demo(launch, embodiment: str, task: str, seed: int, episodes: int = 1,
              timeout_s: float = EPISODE_TIMEOUT_S, extra: tuple[str, ...] = ()) -> dict:
-    sim_ep, sm_ep = loopback_endpoint(), loopback_endpoint(find_free_port())
-    sim = launch.python_module(
-        "sim", "tether_sim", "--robot-id", ROBOT, "--embodiment", embodiment, "--task", task,
-        "--seed", str(seed), "--no-cameras", "--listen", sim_ep)
-    assert sim.wait_for_log("ready", 60), sim.log_text()
-    smoother = launch("smoother", [
-        str(SMOOTHER), "--robot-id", ROBOT, "--source", "scripted", "--execution-horizon", "5",
-        "--d-init", "2", "--connect", sim_ep, "--listen", sm_ep], env={"RUST_LOG": "info"})
-    assert smoother.wait_for_log("described", 30), smoother.log_text()
+    sim_ep, sm_ep, smoother = start_scripted_stack(
+        launch, ROBOT, embodiment, ("--task", task, "--seed", str(seed)))
 
     from tether_bus import Bus, TransportConfig, open_session
     session = open_session(TransportConfig(mode="peer", connect=(sim_ep, sm_ep)))
@@ -59,10 +52,11 @@ def run_demo(launch, embodiment: str, task: str, seed: int, episodes: int = 1,
         status = bus.query("episode_status", None, EpisodeStatus, timeout_s=5.0, robot=ROBOT)
         with rec.lock:
             commands = list(rec.commands)
+            resets = list(rec.resets)
             chunk_ids = [c.model_id for _, c in rec.chunks]   # as the smoother re-published
         last: SmootherStatus | None = rec.last_status()
-        return dict(desc=desc, lines=lines, status=status, commands=commands, last=last,
-                    elapsed=elapsed, log=source.log_text(), chunk_ids=chunk_ids)
+        return dict(desc=desc, lines=lines, status=status, commands=commands, resets=resets,
+                    last=last, elapsed=elapsed, log=source.log_text(), chunk_ids=chunk_ids)
     finally:
         bus.close()
         session.close()
@@ -75,7 +69,8 @@ def assert_demo_ok(r: dict, seed: int, episodes: int = 1) -> None:
         assert line["success"], (line, r["log"][-3000:])
     assert r["status"].success, r["log"][-3000:]
     assert len(r["commands"]) > 2000, "the smoother streamed setpoints the whole episode"
-    check_limits(r["commands"], r["desc"])
+    assert len(r["resets"]) == episodes, "every episode's reset announced"
+    check_limits(r["commands"], r["desc"], r["resets"])
     assert r["last"].limit_violations == 0 and r["last"].chunks_rejected == 0, r["last"]
     q = np.stack([c[1] for c in r["commands"]])
     assert np.ptp(q, axis=0).max() > 0.3, "the arm moved"

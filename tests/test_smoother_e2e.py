@@ -17,7 +17,8 @@ import numpy as np
 import pytest
 from conftest import find_free_port, loopback_endpoint
 from tether_schemas import (
-    ActionChunk, EmbodimentDescription, JointCommand, JointState, SmootherState, SmootherStatus,
+    ActionChunk, EmbodimentDescription, EpisodeStatus, JointCommand, JointState, SmootherState,
+    SmootherStatus,
 )
 from tether_schemas.tensors import from_tensor
 
@@ -32,16 +33,18 @@ pytestmark = pytest.mark.skipif(not SMOOTHER.exists(), reason=f"{SMOOTHER} not b
 class Recorder:
     """Subscribes to command, state, status and accepted chunks; keeps everything in memory."""
 
-    def __init__(self, bus) -> None:
+    def __init__(self, bus, robot: str = ROBOT) -> None:
         self.lock = threading.Lock()
         self.commands: list[tuple[int, np.ndarray, np.ndarray, float]] = []  # tick, pos, vel, t
         self.states: list[tuple[float, np.ndarray]] = []               # stamp s, pos
         self.statuses: list[SmootherStatus] = []
         self.chunks: list[tuple[SmootherStatus | None, ActionChunk]] = []
-        bus.subscribe("command", JointCommand, self._cmd, robot=ROBOT)
-        bus.subscribe("state", JointState, self._state, robot=ROBOT)
-        bus.subscribe("status", SmootherStatus, self._status, robot=ROBOT)
-        bus.subscribe("chunk", ActionChunk, self._chunk, robot=ROBOT)
+        self.resets: list[float] = []                                  # announcement stamps, s
+        bus.subscribe("command", JointCommand, self._cmd, robot=robot)
+        bus.subscribe("state", JointState, self._state, robot=robot)
+        bus.subscribe("status", SmootherStatus, self._status, robot=robot)
+        bus.subscribe("chunk", ActionChunk, self._chunk, robot=robot)
+        bus.subscribe("episode_started", EpisodeStatus, self._reset, robot=robot)
 
     def _cmd(self, m: JointCommand) -> None:
         with self.lock:
@@ -60,6 +63,10 @@ class Recorder:
         with self.lock:
             self.chunks.append((self.statuses[-1] if self.statuses else None, m))
 
+    def _reset(self, m: EpisodeStatus) -> None:
+        with self.lock:
+            self.resets.append(m.header.stamp_ns * 1e-9)
+
     def last_status(self) -> SmootherStatus | None:
         with self.lock:
             return self.statuses[-1] if self.statuses else None
@@ -74,8 +81,32 @@ class Recorder:
         return False
 
 
-def check_limits(commands, desc: EmbodimentDescription) -> None:
-    """Finite-difference velocity/acceleration of consecutive setpoints within the limits."""
+# How long after a reset's announcement the smoother's re-anchor may come (bus latency plus a
+# tick; measured: a few ms).
+REANCHOR_WINDOW_S = 0.2
+
+
+def check_limits(commands, desc: EmbodimentDescription, resets: list[float] = ()) -> None:
+    """Finite-difference velocity/acceleration of consecutive setpoints within the limits.
+    At each episode reset (`resets`: the announcements' stamps) the setpoint jumps once, to
+    the state the reset teleported the arm to; the series is checked on each side of that one
+    jump (the largest step within REANCHOR_WINDOW_S after the announcement), not across it."""
+    cuts = []
+    for e in resets:
+        idx = [i for i in range(1, len(commands))
+               if e <= commands[i][3] <= e + REANCHOR_WINDOW_S]
+        if idx:
+            cuts.append(max(idx, key=lambda i: np.abs(commands[i][1] - commands[i - 1][1]).max()))
+    bounds = [0, *sorted(cuts), len(commands)]
+    segments = [commands[a:b] for a, b in zip(bounds[:-1], bounds[1:]) if b - a >= 3]
+    assert segments, "no setpoints to check"
+    for seg in segments:
+        _check_segment(seg, desc)
+    ticks = np.array([c[0] for c in commands])
+    assert (np.diff(ticks) == 1).mean() > 0.9, "most setpoints arrived in order"
+
+
+def _check_segment(commands, desc: EmbodimentDescription) -> None:
     lo = np.array([j.min_position for j in desc.joints])
     hi = np.array([j.max_position for j in desc.joints])
     vmax = np.array([j.max_velocity for j in desc.joints])
@@ -91,7 +122,6 @@ def check_limits(commands, desc: EmbodimentDescription) -> None:
     a = np.diff(v, axis=0) / CONTROL_DT
     assert np.all(np.abs(a[both]) <= amax * (1 + 1e-6) + 1e-6), \
         f"acceleration {np.abs(a[both]).max(axis=0)} > {amax}"
-    assert consecutive.mean() > 0.9, "most setpoints arrived in order"
 
 
 def best_lag_error(t_ref, x_ref, t, x, max_lag_s: float = 0.3) -> float:
@@ -107,17 +137,25 @@ def best_lag_error(t_ref, x_ref, t, x, max_lag_s: float = 0.3) -> float:
     return best
 
 
-@pytest.fixture(scope="module")
-def rig(launch_module):
+def start_scripted_stack(launch, robot: str = ROBOT, embodiment: str = "ur5e",
+                         sim_args: tuple[str, ...] = ()):
+    """The sim gateway (no cameras) and the smoother with `--source scripted`, as separate
+    processes: (sim endpoint, smoother endpoint, smoother process)."""
     sim_ep, sm_ep = loopback_endpoint(), loopback_endpoint(find_free_port())
-    sim = launch_module.python_module(
-        "sim", "tether_sim", "--robot-id", ROBOT, "--embodiment", "ur5e", "--no-cameras",
-        "--listen", sim_ep)
+    sim = launch.python_module(
+        "sim", "tether_sim", "--robot-id", robot, "--embodiment", embodiment, *sim_args,
+        "--no-cameras", "--listen", sim_ep)
     assert sim.wait_for_log("ready", 60), sim.log_text()
-    smoother = launch_module("smoother", [
-        str(SMOOTHER), "--robot-id", ROBOT, "--source", "scripted", "--execution-horizon", "5",
+    smoother = launch("smoother", [
+        str(SMOOTHER), "--robot-id", robot, "--source", "scripted", "--execution-horizon", "5",
         "--d-init", "2", "--connect", sim_ep, "--listen", sm_ep], env={"RUST_LOG": "info"})
     assert smoother.wait_for_log("described", 30), smoother.log_text()
+    return sim_ep, sm_ep, smoother
+
+
+@pytest.fixture(scope="module")
+def rig(launch_module):
+    sim_ep, sm_ep, smoother = start_scripted_stack(launch_module)
 
     from tether_bus import Bus, TransportConfig, open_session
     session = open_session(TransportConfig(mode="peer", connect=(sim_ep, sm_ep)))
@@ -288,25 +326,13 @@ def test_a_reset_re_anchors_the_smoother_at_the_measured_state(launch) -> None:
     episodes started every episode after the first from the previous one's end pose)."""
     from tether_schemas import EpisodeStatus, ResetRequest
 
-    robot, sim_ep, sm_ep = "r-reset", loopback_endpoint(), loopback_endpoint(find_free_port())
-    sim = launch.python_module("sim", "tether_sim", "--robot-id", robot, "--embodiment", "ur5e",
-                               "--no-cameras", "--listen", sim_ep)
-    assert sim.wait_for_log("ready", 60), sim.log_text()
-    smoother = launch("smoother", [
-        str(SMOOTHER), "--robot-id", robot, "--source", "scripted", "--execution-horizon", "5",
-        "--d-init", "2", "--connect", sim_ep, "--listen", sm_ep], env={"RUST_LOG": "info"})
-    assert smoother.wait_for_log("described", 30), smoother.log_text()
+    robot = "r-reset"
+    sim_ep, sm_ep, smoother = start_scripted_stack(launch, robot)
     from tether_bus import Bus, TransportConfig, open_session
     session = open_session(TransportConfig(mode="peer", connect=(sim_ep, sm_ep)))
     bus = Bus(session, name="test")
-    rec = Recorder.__new__(Recorder)
+    rec = Recorder(bus, robot)
     try:
-        # the Recorder of this file, on this test's robot id
-        rec.lock = threading.Lock()
-        rec.commands, rec.states, rec.statuses, rec.chunks = [], [], [], []
-        bus.subscribe("command", JointCommand, rec._cmd, robot=robot)
-        bus.subscribe("state", JointState, rec._state, robot=robot)
-        bus.subscribe("status", SmootherStatus, rec._status, robot=robot)
         desc = bus.query("describe", None, EmbodimentDescription, timeout_s=5.0, robot=robot)
         source = launch.python_module(
             "scripted", "tether_sim.scripted", "--robot-id", robot, "--pattern", "sinusoid",
