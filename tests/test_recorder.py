@@ -294,3 +294,76 @@ def test_record_episode_api_splits_episodes(tmp_path) -> None:
         assert e.joint_position.shape[0] >= 40 and (e.joint_position == value).all()
     meta = [v for name, v in read_recording(path).metadata if name == "episode"]
     assert [m["task"] for m in meta] == ["stack", "pour"] and meta[0]["source"] == "api"
+
+
+def test_episode_boundaries_are_the_gateways_resets(launch, tmp_path) -> None:
+    """Each episode starts at the reset's `episode/started` announcement, not at the next
+    `episode/status` poll (up to 0.5 s later, which gave the previous episode the new scene's
+    first samples)."""
+    from tether_bus import Bus, TransportConfig, open_session
+    from tether_recorder.reader import open_episodes
+    from tether_recorder.recorder import Recorder, RecorderConfig
+    from tether_schemas import EpisodeStatus, ResetRequest
+
+    robot, sim_ep = "eps0", loopback_endpoint()
+    sim = launch.python_module("sim", "tether_sim", "--robot-id", robot, "--embodiment",
+                               "aloha", "--listen", sim_ep, env={"MUJOCO_GL": "egl"})
+    assert sim.wait_for_log("ready", 90.0), sim.log_text()[-3000:]
+    session = open_session(TransportConfig(mode="peer", connect=(sim_ep,)))
+    bus = Bus(session, name="test", robot_id=robot)
+    started: list[EpisodeStatus] = []
+    bus.subscribe("episode_started", EpisodeStatus, started.append, robot=robot)
+    path = tmp_path / "episodes.mcap"
+    recorder = Recorder(RecorderConfig(robot_id=robot, out=str(path)), bus)
+    try:
+        recorder.start()
+        time.sleep(1.0)
+        for seed in (11, 12):
+            bus.query("episode_reset", ResetRequest(seed=seed, task="transfer_cube"),
+                      EpisodeStatus, timeout_s=10.0, robot=robot)
+            time.sleep(1.5)
+    finally:
+        recorder.stop()
+        bus.close()
+        session.close()
+    assert [s.seed for s in started] == [11, 12]
+    episodes = {e.seed: e for e in open_episodes(path, decode_images=False)}
+    assert {11, 12} <= set(episodes), sorted(episodes)
+    for prev, seed, ann in ((episodes[11], 12, started[1]), (None, 11, started[0])):
+        ep = episodes[seed]
+        assert ep.start_ns == ann.header.stamp_ns, (seed, ep.start_ns - ann.header.stamp_ns)
+        # The first state of the episode is the one the reset announced (none of the old
+        # scene's), and the episode before ends before the reset.
+        assert np.abs(ep.joint_position[0] - np.array(ann.state.position)).max() < 1e-3
+        if prev is not None:
+            assert prev.time_ns.max() < ann.header.stamp_ns
+
+
+def test_an_episode_starts_at_its_earliest_status(tmp_path) -> None:
+    """The recorder writes the reset announcement even when a status poll saw the new
+    episode first (written before it, stamped a few ms later): the reader starts the episode
+    at the announcement, so the samples in between are the new episode's."""
+    from tether_recorder.mcap_sink import McapSink, SinkConfig
+    from tether_recorder.reader import open_episodes
+    from tether_schemas import EpisodeStatus, JointState, schema_name
+
+    path = tmp_path / "race.mcap"
+    sink = McapSink(SinkConfig(str(path)))
+    sink.open()
+    t0 = 1_000_000_000_000
+
+    def put(topic: str, msg, stamp: int) -> None:
+        msg.header.stamp_ns = stamp
+        sink.write(f"tether/r0/{topic}", schema_name(msg), msg.SerializeToString(),
+                   log_time_ns=stamp, publish_time_ns=stamp)
+
+    put("episode/status", EpisodeStatus(task="a", seed=1, episode=1), t0)
+    for i in range(10):   # old scene before the reset at t0 + 100 ms, new scene from it
+        put("state", JointState(position=[0.0 if i < 4 else 1.0]), t0 + 20_000_000 * (i + 1))
+    reset = t0 + 100_000_000
+    put("episode/status", EpisodeStatus(task="a", seed=2, episode=2), reset + 45_000_000)
+    put("episode/started", EpisodeStatus(task="a", seed=2, episode=2), reset)
+    sink.close()
+    first, second = open_episodes(path, decode_images=False)
+    assert (first.seed, second.seed) == (1, 2) and second.start_ns == reset
+    assert (first.joint_position == 0.0).all() and (second.joint_position == 1.0).all()

@@ -364,6 +364,21 @@ def test_a_reset_re_anchors_the_smoother_at_the_measured_state(launch) -> None:
         check_limits(after, desc)
         assert status.reanchors == 1 and status.limit_violations == 0, status
         assert "re-anchored at the measured state" in smoother.log_text()
+
+        # An announcement whose state is not this robot's (0.5 rad off every joint) is
+        # refused: the setpoints stay where the arm is.
+        bogus = EpisodeStatus(task=st.task, seed=99, episode=st.episode + 1)
+        bogus.state.position.extend((home + 0.5).tolist())
+        pub = bus.publisher("episode_started", EpisodeStatus, robot=robot)
+        t_bogus = time.time()
+        pub.put(bogus)
+        time.sleep(1.0)
+        with rec.lock:
+            q = np.stack([c[1] for c in rec.commands if c[3] > t_bogus])
+            status = rec.statuses[-1]
+        assert np.abs(q - home).max() < 1e-5, "a foreign reset moved the setpoints"
+        assert status.reanchors == 1, status
+        assert "episode reset not followed" in smoother.log_text()
     finally:
         bus.close()
         session.close()

@@ -216,7 +216,9 @@ class Episode:
 
 def _boundaries(rec: Recording) -> list[tuple[int, Message, tuple]]:
     """(start time, latest EpisodeStatus, first object poses) of each new episode, in time
-    order. The first status that lists objects holds them as the reset placed them."""
+    order. The first status that lists objects holds them as the reset placed them. An episode
+    starts at the earliest stamp of its statuses: the gateway's reset announcement can be
+    written after a status poll that saw the new episode a few ms later."""
     out: list[tuple[int, Message, tuple]] = []
     last = None
     for m in rec.of("EpisodeStatus"):
@@ -227,7 +229,7 @@ def _boundaries(rec: Recording) -> list[tuple[int, Message, tuple]]:
             last = ident
         elif out:   # keep the latest status (success) of the episode
             start, _, objs = out[-1]
-            out[-1] = (start, st, objs or tuple(st.objects))
+            out[-1] = (min(start, m.publish_time_ns), st, objs or tuple(st.objects))
     return out
 
 

@@ -4,8 +4,10 @@ Subscribes to the robot's publish keys of the catalogue (state, command, camera/
 chunk, scripted_chunk, status), checks each payload's schema tag and that it decodes, and
 queues the original bytes for one writer thread (Zenoh's callback threads never block on the
 disk; a full queue drops and counts). At start it asks `describe` and writes the reply on the
-`tether/<robot>/describe` channel (replay serves it back); it polls `episode/status` and
-writes each change as an EpisodeStatus message plus an `episode` metadata record.
+`tether/<robot>/describe` channel (replay serves it back). Episode boundaries come from the
+gateway's `episode/started` announcements (stamped right after each reset, so the boundary is
+exact); it also polls `episode/status`, for the success predicate and for gateways that do not
+announce. Each change is written as an EpisodeStatus message plus an `episode` metadata record.
 `record_episode(task, instruction, seed)` marks an episode boundary explicitly.
 
 Times: MCAP log_time is this process's receive clock; publish_time is the message header's
@@ -124,6 +126,8 @@ class Recorder:
         self._spawn(self._writer_loop, "mcap-writer")
         self._spawn(self._describe_once, "describe")
         if self.config.episode_poll_s > 0:
+            self._subs.append(self.bus.subscribe("episode_started", EpisodeStatus,
+                                                 self._on_started, robot=r))
             self._spawn(self._episode_loop, "episode-poll")
         log.info("recording robot %s to %s (topics %s)", r, self.config.out,
                  ", ".join(self.config.topics))
@@ -227,7 +231,14 @@ class Recorder:
             if not self._api_owned:
                 self._episode_changed(st, source="gateway")
 
-    def _episode_changed(self, st: EpisodeStatus, *, source: str) -> None:
+    def _on_started(self, st: EpisodeStatus) -> None:
+        # The poll would see the new episode up to episode_poll_s late, and the samples in
+        # between (the new scene, the arm at its reset pose) would end the previous episode.
+        if not self._api_owned:
+            self._episode_changed(st, source="gateway", announced=True)
+
+    def _episode_changed(self, st: EpisodeStatus, *, source: str,
+                         announced: bool = False) -> None:
         ident = (st.episode, st.seed, st.task, st.instruction)
         with self._lock:
             new_episode = ident != self._episode_key
@@ -237,7 +248,9 @@ class Recorder:
                 self._episode_key = ident
                 self._episode_counter = max(self._episode_counter, st.episode)
                 self.stats.episodes += 1
-        if not changed:
+        # An announcement is written even when a poll saw the episode first (the two race):
+        # its stamp is the reset's, and the reader starts the episode at the earliest stamp.
+        if not (changed or announced):
             return
         self._write_message(key("episode_status", robot=self.config.robot_id), st)
         if new_episode:

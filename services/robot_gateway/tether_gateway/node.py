@@ -2,7 +2,8 @@
 
 Keys (schemas/topics.yaml): publishes `state` at the control rate and `camera/<name>` frames,
 subscribes `command`, answers `describe` (and `episode/reset`, `episode/status` when the gateway
-implements EpisodeControl, announcing every reset on `episode/started`), and declares the `gateway` liveliness token once everything is up.
+implements EpisodeControl, announcing every reset on `episode/started`), and declares the
+`gateway` liveliness token once everything is up.
 A bad command is logged with its key, counted in `stats.commands_rejected` and never applied;
 the process keeps running.
 """

@@ -44,6 +44,30 @@ const STOP_TIMEOUT_S: f64 = 5.0;
 /// After a re-anchor the next request waits for post-reset camera frames at most this long
 /// (a camera that stopped sending must not stop the policy for good).
 const FRESH_FRAMES_TIMEOUT_S: f64 = 1.0;
+/// A reset is followed only once a measured state agrees with the announced one to this
+/// (rad or m, every joint), and the re-anchor is at that measured state: an announcement that
+/// is not this robot's (a wrong robot id, a stale message) must not make the setpoint jump.
+/// Between the reset and the re-anchor the arm still gets a few ms of the old setpoints.
+const RESET_STATE_TOL: f64 = 0.05;
+/// How long a measured state that agrees with the announcement is waited for.
+const RESET_MATCH_TIMEOUT_S: f64 = 0.5;
+
+/// A reset heard, waiting for a measured state that agrees with it.
+struct PendingReset {
+    position: Vec<f64>,
+    stamp_ns: i64,
+    episode: u64,
+    seed: u64,
+    since: Instant,
+}
+
+/// The largest difference between two joint vectors (infinite when their lengths differ).
+fn max_abs_diff(a: &[f64], b: &[f64]) -> f64 {
+    if a.len() != b.len() {
+        return f64::INFINITY;
+    }
+    a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max)
+}
 
 fn describe(bus: &Bus, robot: &str, retries: u32) -> Result<v1::EmbodimentDescription> {
     let key = topics::key("describe", &[("robot", robot)]);
@@ -254,6 +278,7 @@ fn control_loop(mut core: Core, cfg: SmootherConfig, io: LoopIo, stop: Arc<Atomi
     // Since a re-anchor, until every camera has a post-reset frame: no request, so that the
     // first chunk of the new episode is computed from the new scene.
     let mut frames_wait: Option<Instant> = None;
+    let mut reset: Option<PendingReset> = None;
     loop {
         pacer.wait();
         while let Ok(ev) = inbox.try_recv() {
@@ -266,15 +291,31 @@ fn control_loop(mut core: Core, cfg: SmootherConfig, io: LoopIo, stop: Arc<Atomi
                     }
                 }
                 Event::Failed { sent_step, error } => core.request_failed(sent_step, error),
-                Event::Reset { position, stamp_ns, episode, seed } => match core.reanchor(&position) {
+                Event::Reset { position, stamp_ns, episode, seed } => {
+                    reset = Some(PendingReset { position, stamp_ns, episode, seed, since: Instant::now() });
+                }
+            }
+        }
+        if let Some(r) = &reset {
+            let measured = latest.state().map(|s| s.position).unwrap_or_default();
+            let diff = max_abs_diff(&measured, &r.position);
+            if diff <= RESET_STATE_TOL {
+                match core.reanchor(&measured) {
                     Ok(()) => {
-                        tracing::info!(episode, seed, policy_step = core.policy_step(),
-                            "episode reset: re-anchored at the measured state");
-                        latest.mark(stamp_ns);
+                        tracing::info!(episode = r.episode, seed = r.seed, policy_step = core.policy_step(),
+                            announced_vs_measured = diff, "episode reset: re-anchored at the measured state");
+                        latest.mark(r.stamp_ns);
                         frames_wait = (want_requests && !desc.cameras.is_empty()).then(Instant::now);
                     }
-                    Err(e) => tracing::error!(episode, seed, "episode reset not followed: {e}"),
-                },
+                    Err(e) => tracing::error!(episode = r.episode, seed = r.seed, "episode reset not followed: {e}"),
+                }
+                reset = None;
+            } else if r.since.elapsed().as_secs_f64() > RESET_MATCH_TIMEOUT_S {
+                tracing::error!(episode = r.episode, seed = r.seed, announced_joints = r.position.len(),
+                    measured_joints = measured.len(),
+                    "episode reset not followed: no measured state within {RESET_STATE_TOL} of the announced one \
+                     in {RESET_MATCH_TIMEOUT_S} s (off by {diff:.4}); still tracking from the last setpoint");
+                reset = None;
             }
         }
         if let Some(t0) = frames_wait {
