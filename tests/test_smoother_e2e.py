@@ -357,10 +357,15 @@ def test_a_reset_re_anchors_the_smoother_at_the_measured_state(launch) -> None:
             status = rec.statuses[-1]
         assert after and states
         q = np.stack([c[1] for c in after])
-        # 1e-5: a joint on its limit (the gripper at home) is held 1e-6 inside it
-        assert np.abs(q - home).max() < 1e-5, \
+        # The re-anchor is at the state measured when it happens: until then (a few ms, more on
+        # a loaded host) the arm still got the old hold and moved a little towards it (2e-3 rad
+        # seen in CI), where without the re-anchor it is pulled all the way (0.4 rad and more).
+        anchored = q[0]
+        assert np.abs(anchored - home).max() < 0.02, \
             f"setpoints left the reset pose towards the old hold: {np.abs(q - home).max(axis=0)}"
-        assert np.abs(states[-1][1] - home).max() < 5e-3, "the arm stayed home"
+        # 1e-5: a joint on its limit (the gripper at home) is held 1e-6 inside it
+        assert np.abs(q - anchored).max() < 1e-5, "the setpoints moved after the re-anchor"
+        assert np.abs(states[-1][1] - home).max() < 0.02, "the arm stayed home"
         check_limits(after, desc)
         assert status.reanchors == 1 and status.limit_violations == 0, status
         assert "re-anchored at the measured state" in smoother.log_text()
@@ -376,7 +381,7 @@ def test_a_reset_re_anchors_the_smoother_at_the_measured_state(launch) -> None:
         with rec.lock:
             q = np.stack([c[1] for c in rec.commands if c[3] > t_bogus])
             status = rec.statuses[-1]
-        assert np.abs(q - home).max() < 1e-5, "a foreign reset moved the setpoints"
+        assert np.abs(q - anchored).max() < 1e-5, "a foreign reset moved the setpoints"
         assert status.reanchors == 1, status
         assert "episode reset not followed" in smoother.log_text()
     finally:
