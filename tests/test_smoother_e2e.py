@@ -357,33 +357,34 @@ def test_a_reset_re_anchors_the_smoother_at_the_measured_state(launch) -> None:
             status = rec.statuses[-1]
         assert after and states
         q = np.stack([c[1] for c in after])
-        # The re-anchor is at the state measured when it happens: until then (a few ms, more on
-        # a loaded host) the arm still got the old hold and moved a little towards it (2e-3 rad
-        # seen in CI), where without the re-anchor it is pulled all the way (0.4 rad and more).
-        anchored = q[0]
-        assert np.abs(anchored - home).max() < 0.02, \
-            f"setpoints left the reset pose towards the old hold: {np.abs(q - home).max(axis=0)}"
         # 1e-5: a joint on its limit (the gripper at home) is held 1e-6 inside it
-        assert np.abs(q - anchored).max() < 1e-5, "the setpoints moved after the re-anchor"
-        assert np.abs(states[-1][1] - home).max() < 0.02, "the arm stayed home"
+        assert np.abs(q - home).max() < 1e-5, \
+            f"setpoints left the reset pose towards the old hold: {np.abs(q - home).max(axis=0)}"
+        assert np.abs(states[-1][1] - home).max() < 5e-3, "the arm stayed home"
         check_limits(after, desc)
         assert status.reanchors == 1 and status.limit_violations == 0, status
         assert "re-anchored at the measured state" in smoother.log_text()
 
-        # An announcement whose state is not this robot's (0.5 rad off every joint) is
-        # refused: the setpoints stay where the arm is.
-        bogus = EpisodeStatus(task=st.task, seed=99, episode=st.episode + 1)
-        bogus.state.position.extend((home + 0.5).tolist())
+        # Announcements that are not this robot's reset are refused with an error, and the
+        # setpoints stay where the arm is: one from another robot's gateway, and one with a
+        # state outside the joint limits.
         pub = bus.publisher("episode_started", EpisodeStatus, robot=robot)
+        foreign = EpisodeStatus(task=st.task, seed=98, episode=st.episode + 1)
+        foreign.header.robot_id = "someone-else"
+        foreign.state.position.extend((home + 0.3).tolist())
+        outside = EpisodeStatus(task=st.task, seed=99, episode=st.episode + 1)
+        outside.state.position.extend((home + 10.0).tolist())
         t_bogus = time.time()
-        pub.put(bogus)
+        for m in (foreign, outside):
+            pub.put(m)
         time.sleep(1.0)
         with rec.lock:
             q = np.stack([c[1] for c in rec.commands if c[3] > t_bogus])
             status = rec.statuses[-1]
-        assert np.abs(q - anchored).max() < 1e-5, "a foreign reset moved the setpoints"
+        assert np.abs(q - home).max() < 1e-5, "a foreign reset moved the setpoints"
         assert status.reanchors == 1, status
-        assert "episode reset not followed" in smoother.log_text()
+        log = smoother.log_text()
+        assert "announced by robot someone-else" in log and "outside its limits" in log, log[-3000:]
     finally:
         bus.close()
         session.close()

@@ -12,6 +12,9 @@ use crate::watchdog::{Mode, Watchdog};
 use tether_schemas::v1::{self, SmootherState};
 use thiserror::Error;
 
+/// How far past a position limit a re-anchor state may be (rad or m) and still be followed.
+const REANCHOR_LIMIT_TOL: f64 = 0.01;
+
 #[derive(Debug, Error)]
 pub enum CoreError {
     #[error(transparent)]
@@ -173,6 +176,13 @@ impl Core {
         if q.len() != self.limits.dof() || q.iter().any(|x| !x.is_finite()) {
             return Err(format!("re-anchor state has {} positions (finite: {}), the robot {} joints",
                 q.len(), q.iter().all(|x| x.is_finite()), self.limits.dof()));
+        }
+        // A measured state can sit a hair past a limit (a gripper on its stop); one further
+        // out is not this robot's state, and re-anchoring there would be clamped into a jump.
+        let l = &self.limits;
+        if let Some(j) = (0..q.len()).find(|&j| q[j] < l.min_pos[j] - REANCHOR_LIMIT_TOL || q[j] > l.max_pos[j] + REANCHOR_LIMIT_TOL) {
+            return Err(format!("re-anchor state joint {j} = {:.4} is outside its limits [{:.4}, {:.4}]",
+                q[j], l.min_pos[j], l.max_pos[j]));
         }
         let t = self.clock.step();
         if let Err(e) = self.stream.reanchor(q) {

@@ -28,7 +28,7 @@ pub enum Event {
     Failed { sent_step: u64, error: String },
     /// The gateway reset the episode (`episode/started`): re-anchor at `position`, the state
     /// measured right after the reset; `stamp_ns` is the announcement's (gateway clock).
-    Reset { position: Vec<f64>, stamp_ns: i64, episode: u64, seed: u64 },
+    Reset { position: Vec<f64>, stamp_ns: i64, episode: u64, seed: u64, robot_id: String },
 }
 
 /// Something for the publisher thread.
@@ -44,23 +44,6 @@ const STOP_TIMEOUT_S: f64 = 5.0;
 /// After a re-anchor the next request waits for post-reset camera frames at most this long
 /// (a camera that stopped sending must not stop the policy for good).
 const FRESH_FRAMES_TIMEOUT_S: f64 = 1.0;
-/// A reset is followed only once a measured state agrees with the announced one to this
-/// (rad or m, every joint), and the re-anchor is at that measured state: an announcement that
-/// is not this robot's (a wrong robot id, a stale message) must not make the setpoint jump.
-/// Between the reset and the re-anchor the arm still gets a few ms of the old setpoints.
-const RESET_STATE_TOL: f64 = 0.05;
-/// How long a measured state that agrees with the announcement is waited for.
-const RESET_MATCH_TIMEOUT_S: f64 = 0.5;
-
-/// A reset heard, waiting for a measured state that agrees with it.
-struct PendingReset {
-    position: Vec<f64>,
-    stamp_ns: i64,
-    episode: u64,
-    seed: u64,
-    since: Instant,
-}
-
 /// The largest difference between two joint vectors (infinite when their lengths differ).
 fn max_abs_diff(a: &[f64], b: &[f64]) -> f64 {
     if a.len() != b.len() {
@@ -229,8 +212,8 @@ pub fn run(cfg: SmootherConfig, transport: &TransportArgs) -> Result<()> {
     let tx = inbox_tx.clone();
     _subs.push(bus.subscribe::<v1::EpisodeStatus, _>(&topics::key("episode_started", &r), move |m| {
         let position = m.state.map(|s| s.position).unwrap_or_default();
-        let stamp_ns = m.header.map(|h| h.stamp_ns).unwrap_or(0);
-        let _ = tx.send(Event::Reset { position, stamp_ns, episode: m.episode, seed: m.seed });
+        let (stamp_ns, robot_id) = m.header.map(|h| (h.stamp_ns, h.robot_id)).unwrap_or_default();
+        let _ = tx.send(Event::Reset { position, stamp_ns, episode: m.episode, seed: m.seed, robot_id });
     })?);
     let q0 = wait_state(&latest, limits.dof(), Duration::from_secs(10))?;
     let (out_tx, out_rx) = mpsc::channel::<Outgoing>();
@@ -273,12 +256,12 @@ fn control_loop(mut core: Core, cfg: SmootherConfig, io: LoopIo, stop: Arc<Atomi
     let mut pacer = Pacer::new(cfg.control_rate_hz, cfg.spin_us);
     let status_every = ((cfg.control_rate_hz * STATUS_PERIOD_S).round() as u64).max(1);
     let want_requests = cfg.source == Source::Policy;
+    let robot = cfg.robot_id.clone();
     let mut stop_started: Option<Instant> = None;
     let mut cmd = v1::JointCommand::default();
     // Since a re-anchor, until every camera has a post-reset frame: no request, so that the
     // first chunk of the new episode is computed from the new scene.
     let mut frames_wait: Option<Instant> = None;
-    let mut reset: Option<PendingReset> = None;
     loop {
         pacer.wait();
         while let Ok(ev) = inbox.try_recv() {
@@ -291,31 +274,30 @@ fn control_loop(mut core: Core, cfg: SmootherConfig, io: LoopIo, stop: Arc<Atomi
                     }
                 }
                 Event::Failed { sent_step, error } => core.request_failed(sent_step, error),
-                Event::Reset { position, stamp_ns, episode, seed } => {
-                    reset = Some(PendingReset { position, stamp_ns, episode, seed, since: Instant::now() });
-                }
-            }
-        }
-        if let Some(r) = &reset {
-            let measured = latest.state().map(|s| s.position).unwrap_or_default();
-            let diff = max_abs_diff(&measured, &r.position);
-            if diff <= RESET_STATE_TOL {
-                match core.reanchor(&measured) {
-                    Ok(()) => {
-                        tracing::info!(episode = r.episode, seed = r.seed, policy_step = core.policy_step(),
-                            announced_vs_measured = diff, "episode reset: re-anchored at the measured state");
-                        latest.mark(r.stamp_ns);
-                        frames_wait = (want_requests && !desc.cameras.is_empty()).then(Instant::now);
+                Event::Reset { position, stamp_ns, episode, seed, robot_id } => {
+                    // The key is this robot's, but the header names the gateway that reset: a
+                    // message from another robot's gateway must not move this one's setpoint.
+                    if !robot_id.is_empty() && robot_id != robot {
+                        tracing::error!(episode, seed, announced_by = %robot_id,
+                            "episode reset not followed: announced by robot {robot_id}, this smoother drives {robot}");
+                        continue;
                     }
-                    Err(e) => tracing::error!(episode = r.episode, seed = r.seed, "episode reset not followed: {e}"),
+                    // Re-anchored at the state the gateway measured right after the reset, not
+                    // at the latest state heard here: until the smoother hears the reset the arm
+                    // gets the old setpoints, and a fast joint (an ALOHA wrist, 3 rad away) is
+                    // already moving back towards them a few ms later.
+                    let measured = latest.state().map(|s| s.position).unwrap_or_default();
+                    match core.reanchor(&position) {
+                        Ok(()) => {
+                            tracing::info!(episode, seed, policy_step = core.policy_step(),
+                                announced_vs_latest = max_abs_diff(&position, &measured),
+                                "episode reset: re-anchored at the measured state");
+                            latest.mark(stamp_ns);
+                            frames_wait = (want_requests && !desc.cameras.is_empty()).then(Instant::now);
+                        }
+                        Err(e) => tracing::error!(episode, seed, "episode reset not followed: {e}"),
+                    }
                 }
-                reset = None;
-            } else if r.since.elapsed().as_secs_f64() > RESET_MATCH_TIMEOUT_S {
-                tracing::error!(episode = r.episode, seed = r.seed, announced_joints = r.position.len(),
-                    measured_joints = measured.len(),
-                    "episode reset not followed: no measured state within {RESET_STATE_TOL} of the announced one \
-                     in {RESET_MATCH_TIMEOUT_S} s (off by {diff:.4}); still tracking from the last setpoint");
-                reset = None;
             }
         }
         if let Some(t0) = frames_wait {

@@ -250,11 +250,14 @@ fn reanchor_after_a_reset_continues_from_the_measured_state() {
 }
 
 #[test]
-fn reanchor_refuses_a_state_of_the_wrong_shape() {
+fn reanchor_refuses_a_state_of_the_wrong_shape_or_outside_the_limits() {
     let mut c = core(&["--execution-horizon", "5", "--d-init", "2"]);
     let before = c.stream.pos.clone();
     assert!(c.reanchor(&[0.0, 0.0]).unwrap_err().contains("2 positions"));
     assert!(c.reanchor(&[0.0, f64::NAN, 0.0]).is_err());
+    let mut out = before.clone();
+    out[1] = c.limits.max_pos[1] + 0.1;
+    assert!(c.reanchor(&out).unwrap_err().contains("outside its limits"));
     assert_eq!(c.stream.pos, before);
     assert_eq!(c.reanchors, 0);
 }
