@@ -44,6 +44,7 @@ const STOP_TIMEOUT_S: f64 = 5.0;
 /// After a re-anchor the next request waits for post-reset camera frames at most this long
 /// (a camera that stopped sending must not stop the policy for good).
 const FRESH_FRAMES_TIMEOUT_S: f64 = 1.0;
+
 /// The largest difference between two joint vectors (infinite when their lengths differ).
 fn max_abs_diff(a: &[f64], b: &[f64]) -> f64 {
     if a.len() != b.len() {
@@ -284,8 +285,8 @@ fn control_loop(mut core: Core, cfg: SmootherConfig, io: LoopIo, stop: Arc<Atomi
                     }
                     // Re-anchored at the state the gateway measured right after the reset, not
                     // at the latest state heard here: until the smoother hears the reset the arm
-                    // gets the old setpoints, and a fast joint (an ALOHA wrist, 3 rad away) is
-                    // already moving back towards them a few ms later.
+                    // gets the old setpoints and moves back towards them (waiting for a measured
+                    // state to agree refused 4 of 16 demo resets, session 34).
                     let measured = latest.state().map(|s| s.position).unwrap_or_default();
                     match core.reanchor(&position) {
                         Ok(()) => {
