@@ -357,9 +357,14 @@ def test_a_reset_re_anchors_the_smoother_at_the_measured_state(launch) -> None:
             status = rec.statuses[-1]
         assert after and states
         q = np.stack([c[1] for c in after])
-        # 1e-5: a joint on its limit (the gripper at home) is held 1e-6 inside it
-        assert np.abs(q - home).max() < 1e-5, \
-            f"setpoints left the reset pose towards the old hold: {np.abs(q - home).max(axis=0)}"
+        # The gripper at home can be measured a hair past its limit (1.3e-5 m seen in CI):
+        # the re-anchor is clamped into the limits, and a joint on a limit is held 1e-6
+        # inside it.
+        lo = np.array([j.min_position for j in desc.joints])
+        hi = np.array([j.max_position for j in desc.joints])
+        home_in = np.clip(home, lo, hi)
+        assert np.abs(q - home_in).max() < 1e-5, \
+            f"setpoints left the reset pose towards the old hold: {np.abs(q - home_in).max(axis=0)}"
         assert np.abs(states[-1][1] - home).max() < 5e-3, "the arm stayed home"
         check_limits(after, desc)
         assert status.reanchors == 1 and status.limit_violations == 0, status
@@ -381,7 +386,7 @@ def test_a_reset_re_anchors_the_smoother_at_the_measured_state(launch) -> None:
         with rec.lock:
             q = np.stack([c[1] for c in rec.commands if c[3] > t_bogus])
             status = rec.statuses[-1]
-        assert np.abs(q - home).max() < 1e-5, "a foreign reset moved the setpoints"
+        assert np.abs(q - home_in).max() < 1e-5, "a foreign reset moved the setpoints"
         assert status.reanchors == 1, status
         log = smoother.log_text()
         assert "announced by robot someone-else" in log and "outside its limits" in log, log[-3000:]
