@@ -181,8 +181,8 @@ impl Core {
         // out is not this robot's state, and re-anchoring there would be clamped into a jump.
         let l = &self.limits;
         if let Some(j) = (0..q.len()).find(|&j| q[j] < l.min_pos[j] - REANCHOR_LIMIT_TOL || q[j] > l.max_pos[j] + REANCHOR_LIMIT_TOL) {
-            return Err(format!("re-anchor state joint {j} = {:.4} is outside its limits [{:.4}, {:.4}]",
-                q[j], l.min_pos[j], l.max_pos[j]));
+            return Err(format!("re-anchor state joint {j} ({}) = {:.4} is outside its limits [{:.4}, {:.4}]",
+                l.names[j], q[j], l.min_pos[j], l.max_pos[j]));
         }
         let t = self.clock.step();
         if let Err(e) = self.stream.reanchor(q) {
