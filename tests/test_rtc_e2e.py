@@ -161,16 +161,28 @@ def _reference(chunk: rtc.ChunkRec, idx: np.ndarray) -> np.ndarray:
                      for j in range(wp.shape[1])], 1)
 
 
+def _plan_path(chunk: rtc.ChunkRec, idx: np.ndarray) -> np.ndarray:
+    """The chunk's path over each plan's horizon, averaged: from chunk index idx (now) to
+    idx + lookahead (where the plan aims)."""
+    return np.mean([_reference(chunk, idx + la) for la in np.linspace(0.0, LOOKAHEAD, 7)], 0)
+
+
 def test_setpoints_follow_chunks_by_absolute_step(run) -> None:
     """From the commanded trajectory: after each switch the setpoints head for the new chunk
-    at index tau + lookahead - k (absolute alignment). A smoother that restarted the chunk at
-    its first action (the arm "returning a few steps back") would head for tau + lookahead - t.
+    from index tau - k on (absolute alignment). A smoother that restarted the chunk at its first
+    action (the arm "returning a few steps back") would head for it from index tau - t.
 
     The untrained policy's chunks are not trackable (consecutive actions differ by ~0.4 rad,
     the velocity limit allows 0.1 rad per step), so the setpoints lag far behind and position
     error says little. What they do show is where they are pulled to: the commanded
-    acceleration points at the reference the plan aims at. Its sign agrees with the absolutely
-    aligned reference much more often than with the restarted one (chance = 0.5)."""
+    acceleration points at the path the plan follows, the chunk from now to the lookahead.
+    Its sign agrees with the absolutely aligned path much more often than with the restarted
+    one (chance = 0.5), and it does so switch by switch.
+
+    Measured on the 2-core host, 8 runs: 0.70-0.73 against 0.40-0.44, the aligned path ahead
+    in 20 of 20 switches every time. (Judged against the aim point alone, tau + lookahead - k,
+    the agreement was 0.54-0.58 against 0.44-0.46 and the test failed half the time: a plan
+    that must arrive with the chunk's velocity accelerates towards the path before its end.)"""
     sw, trace, desc = run["switches"], run["trace"], run["desc"]
     ticks, q = rtc.command_array(trace)
     tau = ticks * CONTROL_DT * desc.policy_rate_hz   # policy time of each setpoint
@@ -182,12 +194,16 @@ def test_setpoints_follow_chunks_by_absolute_step(run) -> None:
         if m.sum() < 10 or a.delay < 2:
             continue
         for name, start in (("abs", a.k), ("back", a.t)):
-            e = _reference(a.chunk, tau[m] + LOOKAHEAD - start)[:, arm] - q[m][:, arm]
+            e = _plan_path(a.chunk, tau[m] - start)[:, arm] - q[m][:, arm]
             agree[name].append((np.sign(acc[m][:, arm]) == np.sign(e)).mean())
-    assert len(agree["abs"]) >= MIN_SWITCHES // 2
+    judged = len(agree["abs"])
+    assert judged >= MIN_SWITCHES // 2
     ab, back = float(np.mean(agree["abs"])), float(np.mean(agree["back"]))
-    print(f"acceleration sign agrees with the chunk at tau - k: {ab:.3f}, at tau - t: {back:.3f}")
-    assert ab > 0.55 and ab > back + 0.08, (ab, back)
+    ahead = int(np.sum(np.array(agree["abs"]) > np.array(agree["back"])))
+    print(f"acceleration sign agrees with the chunk from tau - k: {ab:.3f}, from tau - t: "
+          f"{back:.3f}; the aligned one ahead in {ahead} of {judged} switches")
+    assert ab > 0.6 and ab > back + 0.15, (ab, back)
+    assert ahead >= 0.8 * judged, (ahead, judged, agree)
 
 
 def test_measured_delay_covers_the_injected_one(run) -> None:
