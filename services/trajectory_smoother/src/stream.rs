@@ -237,17 +237,23 @@ impl Streamer {
             let ahead = if v > 0.0 { l.max_pos[j] - p } else { p - l.min_pos[j] };
             let cap = stop_cap(ahead, l.max_acc[j], l.max_jerk[j]);
             v = v.clamp(-cap, cap);
-            // Room behind: from the wrong side of the target (below it with a target velocity
-            // pointing down, or above it pointing up) the joint passes the target only after
-            // overshooting it, into the room between the target and the limit behind it. Next
-            // to a limit that room is tiny: ALOHA's fingers, 2e-5 m under a target 1e-6 m
-            // inside the open limit, asked to pass it going down, had no plan (session 31).
-            let cur = self.pos[j];
-            if (v < 0.0 && cur <= p) || (v > 0.0 && cur >= p) {
-                let behind = if v < 0.0 { l.max_pos[j] - p } else { p - l.min_pos[j] };
-                let cap = stop_cap(behind, l.max_acc[j], l.max_jerk[j]);
-                v = v.clamp(-cap, cap);
+            // Room behind: to pass the target at v the joint needs a run-up, and it can only
+            // take it in the room between the target and the limit behind it. From the wrong
+            // side (below the target with v pointing down) it must overshoot into that room
+            // first: ALOHA's fingers, 2e-5 m under a target 1e-6 m inside the open limit,
+            // asked to pass it going down, had no plan (session 31). From the right side but
+            // not yet moving that way it must turn round in it: the finger 2e-6 m above such
+            // a target, creeping up, asked to pass it at 0.5 mm/s going down, had none either
+            // (session 34's demo: most of its ~85 fallback ticks per episode). A joint
+            // already on its way there got its speed in that same room and keeps it.
+            let (cur, w) = (self.pos[j], self.vel[j]);
+            let on_its_way = (v < 0.0 && cur > p && w < 0.0) || (v > 0.0 && cur < p && w > 0.0);
+            let behind = if v < 0.0 { l.max_pos[j] - p } else { p - l.min_pos[j] };
+            let mut cap = stop_cap(behind, l.max_acc[j], l.max_jerk[j]);
+            if on_its_way {
+                cap = cap.max(w.abs());
             }
+            v = v.clamp(-cap, cap);
             self.tpos[j] = p;
             self.tvel[j] = v;
         }

@@ -81,9 +81,60 @@ fn a_reference_that_turns_back_at_the_limit_is_tracked_without_fallbacks() {
         c.check(&s.pos);
     }
     assert_eq!(c.violations, 0);
-    // 96 without the cap behind the target. The few left are the ticks just past the peak,
-    // where the finger, 3e-6 m above a target asked to be passed at 2 mm/s in no less than
-    // the lookahead (60 ms), would have to rise first to take that long, and the limit is
-    // 1e-6 m away; the fallback holds at the target for those ticks.
-    assert!(s.errors <= 10, "{} fallback ticks", s.errors);
+    // 96 without the cap behind the target (session 32), 7 with it applied only from the
+    // wrong side of the target: the ticks just past the peak, where the finger, 3e-6 m above
+    // a target asked to be passed at 2 mm/s going down, had first to turn round in the 1e-6 m
+    // left under the limit. Capped on both sides (session 35): none.
+    assert_eq!(s.errors, 0, "{} fallback ticks", s.errors);
+}
+
+/// Session 34's remaining fallbacks, from the 16-episode ALOHA demo's smoother log: 323 of
+/// the 369 logged `no profile within position limits` ticks were a finger on the *right*
+/// side of a target next to a limit (just above a target under the open limit, with a target
+/// velocity pointing down, or the mirror case at the closed limit), but not yet moving that
+/// way. It must turn round first, and the room for the run-up is the few micrometres between
+/// the target and the limit. Each case is (position, velocity, acceleration, target position,
+/// target velocity), copied from that log.
+#[test]
+fn a_target_passed_from_its_right_side_next_to_a_limit_is_capped_by_the_room_behind_it() {
+    let cases = [
+        (0.0568986280278535, 0.0000275446130739, -0.0034606299829322, 0.0568969286975836, -0.0072271563664944),
+        (0.0569877066001248, 0.0000069025183124, -0.0020135897250006, 0.0569852920332558, -0.0022124186622421),
+        (0.0569979419411105, 0.0000070517217326, 0.0, 0.0569972768425270, -0.0020130533046799),
+        (0.0210010395096952, -0.0000004249810403, 0.0, 0.0210015621102354, 0.0004073262877439),
+        (0.0569989994934599, 0.0000000673506877, 0.0, 0.0569989969176469, -0.0008420999851826),
+        (0.0569923086613324, 0.0000105261451144, 0.0, 0.0569923046158853, -0.0008862578464523),
+        (0.0210012721437460, -0.0000010156306488, 0.0, 0.0210026662708924, 0.0007614608640850),
+    ];
+    let l = finger();
+    for (q, v, a, p, pv) in cases {
+        let mut s = Streamer::new(l.clone(), DT, &[q]);
+        s.set_state(&[q], &[v], &[a]);
+        let r = s.step(Goal::Track { pos: &[p], vel: &[pv], arrive_in: 3.0 / 50.0 });
+        assert!(r.is_ok() && s.errors == 0, "finger at {q} ({v} m/s), target {p} at {pv}: {r:?}");
+    }
+}
+
+/// The same for an arm joint, from that log: the right forearm_roll 0.14 rad under its +pi
+/// limit, still rising at 0.75 rad/s and braking hard, asked to pass a target 0.04 rad below
+/// it at 1.64 rad/s going down: no plan. It must turn round on the way to the limit, and the
+/// 0.18 rad between the target and the limit are its run-up; the cap allows 1.35 rad/s.
+#[test]
+fn an_arm_joint_turning_round_under_its_limit_is_capped_by_the_room_behind_the_target() {
+    let l = Limits {
+        names: vec!["forearm_roll".into()],
+        min_pos: vec![-3.14158],
+        max_pos: vec![3.14158],
+        max_vel: vec![3.0],
+        max_acc: vec![10.0],
+        max_jerk: vec![100.0],
+    };
+    let (q, v, a) = (3.0020157811901651, 0.7502626165219767, -9.6000000000000014);
+    let mut s = Streamer::new(l.clone(), DT, &[q]);
+    let mut c = SetpointChecker::new(l.clone(), DT);
+    s.set_state(&[q], &[v], &[a]);
+    let r = s.step(Goal::Track { pos: &[2.9590251742741014], vel: &[-1.6370434502424041], arrive_in: 3.0 / 50.0 });
+    assert!(r.is_ok() && s.errors == 0, "{r:?}");
+    c.check(&s.pos);
+    assert_eq!(c.violations, 0);
 }
