@@ -88,8 +88,9 @@ fn a_reference_that_turns_back_at_the_limit_is_tracked_without_fallbacks() {
     assert_eq!(s.errors, 0, "{} fallback ticks", s.errors);
 }
 
-/// Session 34's remaining fallbacks, from the 16-episode ALOHA demo's smoother log: 323 of
-/// the 369 logged `no profile within position limits` ticks were a finger on the *right*
+/// Session 34's remaining fallbacks, from two 16-episode ALOHA demos' smoother logs: 346 of
+/// the 369 logged fallback ticks (`no profile within position limits`, or ruckig's own
+/// `trajectory ... exceeds position limits`) were a finger on the *right*
 /// side of a target next to a limit (just above a target under the open limit, with a target
 /// velocity pointing down, or the mirror case at the closed limit), but not yet moving that
 /// way. It must turn round first, and the room for the run-up is the few micrometres between
@@ -105,6 +106,10 @@ fn a_target_passed_from_its_right_side_next_to_a_limit_is_capped_by_the_room_beh
         (0.0569989994934599, 0.0000000673506877, 0.0, 0.0569989969176469, -0.0008420999851826),
         (0.0569923086613324, 0.0000105261451144, 0.0, 0.0569923046158853, -0.0008862578464523),
         (0.0210012721437460, -0.0000010156306488, 0.0, 0.0210026662708924, 0.0007614608640850),
+        // ruckig's "trajectory of DoF 6 exceeds position limits"
+        (0.0210345373745287, -0.0000325112697938, -0.0125824365824545, 0.0210425059200228, 0.0026841178588248),
+        (0.0569973652417305, 0.0000088534282444, 0.0, 0.0569873571309726, -0.0011801525766388),
+        (0.0569973553558045, 0.0000218524364150, 0.0, 0.0569839377655520, -0.0013895622109365),
     ];
     let l = finger();
     for (q, v, a, p, pv) in cases {
