@@ -128,6 +128,16 @@ keys:
     priority: interactive_high
     express: true
     doc: the gateway reset the scene (a sim reset teleports the arm home); the smoother re-anchors at the measured state
+  episode_changed:
+    key: tether/{robot}/episode/changed
+    kind: publish
+    type: tether.v1.EpisodeStatus
+    rate_hz: 0
+    reliability: reliable
+    congestion: block
+    priority: interactive_high
+    express: true
+    doc: the episode's status whenever the gateway saw it change (a status query with another success than the last one published), and its final status just before a reset ends it; the recorder keeps what a driver acted on
   infer:
     key: tether/policy/{model}/infer
     kind: queryable

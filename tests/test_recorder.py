@@ -367,3 +367,99 @@ def test_an_episode_starts_at_its_earliest_status(tmp_path) -> None:
     first, second = open_episodes(path, decode_images=False)
     assert (first.seed, second.seed) == (1, 2) and second.start_ns == reset
     assert (first.joint_position == 0.0).all() and (second.joint_position == 1.0).all()
+
+
+def test_a_late_final_status_belongs_to_its_episode(tmp_path) -> None:
+    """The gateway's final status of an episode (stamped before the reset) can be written after
+    the next episode's announcement: the reader files it, and its success, under its own
+    episode. An equal episode further back (a gateway restarted, counting from 1 again) is
+    another episode."""
+    from tether_recorder.mcap_sink import McapSink, SinkConfig
+    from tether_recorder.reader import open_episodes
+    from tether_schemas import EpisodeStatus, schema_name
+
+    path = tmp_path / "late.mcap"
+    sink = McapSink(SinkConfig(str(path)))
+    sink.open()
+    t0, ms = 1_000_000_000_000, 1_000_000
+
+    def put(msg, stamp: int, written: int) -> None:
+        msg.header.stamp_ns = stamp
+        sink.write("tether/r0/episode/status", schema_name(msg), msg.SerializeToString(),
+                   log_time_ns=written, publish_time_ns=stamp)
+
+    put(EpisodeStatus(task="a", seed=1, episode=1), t0, t0)
+    put(EpisodeStatus(task="a", seed=2, episode=2), t0 + 100 * ms, t0 + 101 * ms)
+    put(EpisodeStatus(task="a", seed=1, episode=1, success=True), t0 + 99 * ms, t0 + 102 * ms)
+    put(EpisodeStatus(task="a", seed=1, episode=1), t0 + 300 * ms, t0 + 300 * ms)  # restarted
+    sink.close()
+    eps = open_episodes(path, decode_images=False)
+    assert [(e.seed, e.success) for e in eps] == [(1, True), (2, False), (1, False)]
+    assert eps[1].start_ns == t0 + 100 * ms and eps[2].start_ns == t0 + 300 * ms
+
+
+def test_a_success_a_driver_resets_on_at_once_is_recorded(tmp_path) -> None:
+    """A driver that sees success and resets at once (`tether demo`, `tether eval`) left the
+    recorder, polling episode/status every 0.5 s, without it: 4 of the 7 successes of a
+    16-episode demo were recorded as failures (session 35). The gateway now publishes what a
+    status query saw on `episode/changed` before replying, and each episode's final status
+    just before its reset. Real ALOHA sim and gateway node in this process (so that the test
+    can put the cube into the target by hand), a real recorder on its own Zenoh session whose
+    poll never runs within the test."""
+    import mujoco
+    from tether_bus import Bus, TransportConfig, open_session
+    from tether_gateway.node import GatewayNode
+    from tether_recorder.reader import open_episodes
+    from tether_recorder.recorder import Recorder, RecorderConfig
+    from tether_schemas import EpisodeStatus, ResetRequest
+    from tether_sim.config import SimConfig
+    from tether_sim.gateway import MujocoGateway
+
+    robot, ep = "succ0", loopback_endpoint()
+    gw = MujocoGateway(SimConfig(robot_id=robot, embodiment="aloha", cameras=False))
+    gw_session = open_session(TransportConfig(mode="peer", listen=(ep,)))
+    node = GatewayNode(gw, Bus(gw_session, name="gateway", robot_id=robot))
+    session = open_session(TransportConfig(mode="peer", connect=(ep,)))
+    bus = Bus(session, name="test", robot_id=robot)
+    path = tmp_path / "success.mcap"
+    recorder = Recorder(RecorderConfig(robot_id=robot, out=str(path), episode_poll_s=60.0), bus)
+
+    def cube_into_the_target() -> None:
+        # A hand in the scene: the task's own goal placement, at rest.
+        m, d = gw._model, gw._data
+        with gw._lock:
+            joint, qpos = gw._scene.tasks[gw._task].goal_placement(m, d)
+            adr, dof = m.joint(joint).qposadr[0], m.joint(joint).dofadr[0]
+            d.qpos[adr:adr + 7] = qpos
+            d.qvel[dof:dof + 6] = 0.0
+            mujoco.mj_forward(m, d)
+        time.sleep(0.2)
+
+    def reset(seed: int) -> EpisodeStatus:
+        return bus.query("episode_reset", ResetRequest(seed=seed, task="transfer_cube"),
+                         EpisodeStatus, timeout_s=10.0, robot=robot)
+
+    try:
+        node.start()
+        recorder.start()
+        time.sleep(1.0)
+        reset(31)
+        cube_into_the_target()
+        seen = bus.query("episode_status", ResetRequest(), EpisodeStatus, timeout_s=5.0,
+                         robot=robot)
+        assert seen.success and seen.seed == 31, seen
+        reset(32)                 # at once, as the demo does
+        cube_into_the_target()    # nobody asks: only the final status before the reset says so
+        reset(33)
+        time.sleep(0.5)
+    finally:
+        recorder.stop()
+        bus.close()
+        session.close()
+        node.stop()
+        gw_session.close()
+    episodes = {e.seed: e for e in open_episodes(path, decode_images=False)}
+    assert {31, 32, 33} <= set(episodes), sorted(episodes)
+    assert episodes[31].success, "the success the driver saw before resetting"
+    assert episodes[32].success, "the success at the reset, seen by no one"
+    assert not episodes[33].success

@@ -218,19 +218,32 @@ def _boundaries(rec: Recording) -> list[tuple[int, Message, tuple]]:
     """(start time, latest EpisodeStatus, first object poses) of each new episode, in time
     order. The first status that lists objects holds them as the reset placed them. An episode
     starts at the earliest stamp of its statuses: the gateway's reset announcement can be
-    written after a status poll that saw the new episode a few ms later."""
-    out: list[tuple[int, Message, tuple]] = []
-    last = None
+    written after a status poll that saw the new episode a few ms later. Its status is the
+    latest stamped one (its success), even when written after the next episode had begun
+    (the final status the gateway publishes before a reset, delivered late)."""
+    out: list[list] = []
+    idents: list[tuple] = []
     for m in rec.of("EpisodeStatus"):
-        st = m.message
+        st, t = m.message, m.publish_time_ns
         ident = (st.episode, st.seed, st.task, st.instruction)
-        if ident != last:
-            out.append((m.publish_time_ns, st, tuple(st.objects)))
-            last = ident
-        elif out:   # keep the latest status (success) of the episode
-            start, _, objs = out[-1]
-            out[-1] = (min(start, m.publish_time_ns), st, objs or tuple(st.objects))
-    return out
+        # Only the episode before may get a late status, stamped before the current one
+        # began: a gateway restarted later counts its episodes from 1 again, and an equal
+        # ident after that is another episode.
+        i = None
+        if out and idents[-1] == ident:
+            i = len(out) - 1
+        elif len(out) >= 2 and idents[-2] == ident and t < out[-1][0]:
+            i = len(out) - 2
+        if i is None:
+            idents.append(ident)
+            out.append([t, t, st, tuple(st.objects)])
+            continue
+        e = out[i]
+        e[0] = min(e[0], t)
+        if t >= e[1]:   # keep the latest status (success) of the episode
+            e[1], e[2] = t, st
+        e[3] = e[3] or tuple(st.objects)
+    return [(start, st, objs) for start, _, st, objs in out]
 
 
 def _stack(rows: list, width: int) -> np.ndarray:

@@ -20,6 +20,7 @@ import logging
 import queue
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, field
 
 from tether_bus import Bus, BusError, PayloadError, decode_payload
@@ -108,6 +109,8 @@ class Recorder:
         self._threads: list[threading.Thread] = []
         self._subs: list = []
         self._episode_key: tuple | None = None
+        self._ended: deque[tuple] = deque(maxlen=8)   # the last few episodes' idents
+        self._episode_start_ns = 0                    # stamp of the current one's first status
         self._episode_counter = 0
         self._last_success: bool | None = None
         self._api_owned = False   # after record_episode, the API alone sets boundaries
@@ -128,6 +131,8 @@ class Recorder:
         if self.config.episode_poll_s > 0:
             self._subs.append(self.bus.subscribe("episode_started", EpisodeStatus,
                                                  self._on_started, robot=r))
+            self._subs.append(self.bus.subscribe("episode_changed", EpisodeStatus,
+                                                 self._on_changed, robot=r))
             self._spawn(self._episode_loop, "episode-poll")
         log.info("recording robot %s to %s (topics %s)", r, self.config.out,
                  ", ".join(self.config.topics))
@@ -237,15 +242,31 @@ class Recorder:
         if not self._api_owned:
             self._episode_changed(st, source="gateway", announced=True)
 
+    def _on_changed(self, st: EpisodeStatus) -> None:
+        # What a status query saw (a success the driver may reset on at once) and each
+        # episode's final status before its reset: the poll alone missed successes.
+        if not self._api_owned:
+            self._episode_changed(st, source="gateway")
+
     def _episode_changed(self, st: EpisodeStatus, *, source: str,
                          announced: bool = False) -> None:
         ident = (st.episode, st.seed, st.task, st.instruction)
         with self._lock:
-            new_episode = ident != self._episode_key
-            changed = new_episode or st.success != self._last_success
-            self._last_success = st.success
+            # A late status of an episode that has ended (its final status, stamped before
+            # the reset, delivered after the next one's announcement) is written, and the
+            # reader files it under that episode; it does not start a new one. (A gateway
+            # restarted later counts from 1 again: an equal ident stamped after is new.)
+            late = (ident != self._episode_key and ident in self._ended
+                    and st.header.stamp_ns < self._episode_start_ns)
+            new_episode = ident != self._episode_key and not late
+            changed = late or new_episode or st.success != self._last_success
+            if not late:
+                self._last_success = st.success
             if new_episode:
+                if self._episode_key is not None:
+                    self._ended.append(self._episode_key)
                 self._episode_key = ident
+                self._episode_start_ns = st.header.stamp_ns or time.time_ns()
                 self._episode_counter = max(self._episode_counter, st.episode)
                 self.stats.episodes += 1
         # An announcement is written even when a poll saw the episode first (the two race):

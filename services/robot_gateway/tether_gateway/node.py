@@ -60,6 +60,9 @@ class GatewayNode:
         self._state_thread: threading.Thread | None = None
         self._cam_pubs: dict = {}
         self._episode_pub = None
+        self._changed_pub = None
+        self._changed_lock = threading.Lock()
+        self._last_changed: tuple | None = None   # (episode, seed, task, success) last published
 
     # -- lifecycle -----------------------------------------------------------------------
     def start(self) -> None:
@@ -85,6 +88,10 @@ class GatewayNode:
             # A reset moves the arm outside the command stream (the sim teleports it home): the
             # smoother must re-anchor at the measured state instead of pulling it back.
             self._episode_pub = self.bus.publisher("episode_started", EpisodeStatus, robot=r)
+            # Success is a predicate of the scene now, seen only by whoever asks. A driver that
+            # saw it and reset at once left recorders polling every 0.5 s without it: 4 of 7
+            # successes of a 16-episode demo were recorded as failures (session 35).
+            self._changed_pub = self.bus.publisher("episode_changed", EpisodeStatus, robot=r)
             self.bus.queryable("episode_reset", ResetRequest, EpisodeStatus, self._on_reset,
                                robot=r)
             self.bus.queryable("episode_status", ResetRequest, EpisodeStatus,
@@ -167,7 +174,22 @@ class GatewayNode:
         out.CopyFrom(self._desc)
         return out
 
+    def _publish_changed(self, st: EpisodeStatus, *, final: bool = False) -> None:
+        """Publish what a status query saw when it differs from the last one published, and
+        always an episode's final status (`final`, just before the reset that ends it)."""
+        ident = (st.episode, st.seed, st.task, st.success)
+        with self._changed_lock:
+            if ident == self._last_changed and not final:
+                return
+            self._last_changed = ident
+            self._changed_pub.put(st)
+
     def _on_reset(self, req: ResetRequest) -> EpisodeStatus:
+        try:
+            # Published before the reset: what the scene was when it ended.
+            self._publish_changed(self.gateway.episode_status(), final=True)
+        except Exception:  # the reset is what was asked for; its record must not block it
+            log.exception("final episode status of %s not published", self.robot)
         try:
             status = self.gateway.reset_episode(req.seed, req.task)
         except UnknownTaskError as e:
@@ -182,7 +204,11 @@ class GatewayNode:
         return status
 
     def _on_status(self, _req: ResetRequest) -> EpisodeStatus:
-        return self.gateway.episode_status()
+        st = self.gateway.episode_status()
+        # Published before the reply, so the asker cannot act on a success (reset, stop)
+        # that a recorder has not been sent yet.
+        self._publish_changed(st)
+        return st
 
     def _on_frame(self, frame: CameraFrame) -> None:
         pub = self._cam_pubs.get(frame.camera)
