@@ -207,7 +207,10 @@ class GatewayNode:
         st = self.gateway.episode_status()
         # Published before the reply, so the asker cannot act on a success (reset, stop)
         # that a recorder has not been sent yet.
-        self._publish_changed(st)
+        try:
+            self._publish_changed(st)
+        except Exception:  # the asker still gets its answer
+            log.exception("episode status of %s not published on episode/changed", self.robot)
         return st
 
     def _on_frame(self, frame: CameraFrame) -> None:
