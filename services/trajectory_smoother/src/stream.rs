@@ -244,7 +244,7 @@ impl Streamer {
             // asked to pass it going down, had no plan (session 31). From the right side but
             // not yet moving that way it must turn round in it: the finger 2e-6 m above such
             // a target, creeping up, asked to pass it at 0.5 mm/s going down, had none either
-            // (session 34's demo: most of its ~85 fallback ticks per episode). A joint
+            // (346 of the 369 fallback ticks logged in two of session 34's demos). A joint
             // already on its way there got its speed in that same room and keeps it.
             let (cur, w) = (self.pos[j], self.vel[j]);
             let on_its_way = (v < 0.0 && cur > p && w < 0.0) || (v > 0.0 && cur < p && w > 0.0);
