@@ -20,7 +20,6 @@ import logging
 import queue
 import threading
 import time
-from collections import deque
 from dataclasses import dataclass, field
 
 from tether_bus import Bus, BusError, PayloadError, decode_payload
@@ -109,7 +108,7 @@ class Recorder:
         self._threads: list[threading.Thread] = []
         self._subs: list = []
         self._episode_key: tuple | None = None
-        self._ended: deque[tuple] = deque(maxlen=8)   # the last few episodes' idents
+        self._prev_key: tuple | None = None           # the episode before the current one
         self._episode_start_ns = 0                    # stamp of the current one's first status
         self._episode_counter = 0
         self._last_success: bool | None = None
@@ -252,20 +251,18 @@ class Recorder:
                          announced: bool = False) -> None:
         ident = (st.episode, st.seed, st.task, st.instruction)
         with self._lock:
-            # A late status of an episode that has ended (its final status, stamped before
-            # the reset, delivered after the next one's announcement) is written, and the
-            # reader files it under that episode; it does not start a new one. (A gateway
-            # restarted later counts from 1 again: an equal ident stamped after is new.)
-            late = (ident != self._episode_key and ident in self._ended
+            # A late status of the episode before (its final status, stamped before the
+            # reset, delivered after the next one's announcement) is written, and the reader
+            # files it under that episode; it does not start a new one. (A gateway restarted
+            # later counts from 1 again: an equal ident stamped after is new.)
+            late = (ident != self._episode_key and ident == self._prev_key
                     and st.header.stamp_ns < self._episode_start_ns)
             new_episode = ident != self._episode_key and not late
             changed = late or new_episode or st.success != self._last_success
             if not late:
                 self._last_success = st.success
             if new_episode:
-                if self._episode_key is not None:
-                    self._ended.append(self._episode_key)
-                self._episode_key = ident
+                self._prev_key, self._episode_key = self._episode_key, ident
                 self._episode_start_ns = st.header.stamp_ns or time.time_ns()
                 self._episode_counter = max(self._episode_counter, st.episode)
                 self.stats.episodes += 1
