@@ -78,6 +78,7 @@ def test_progress_records_where_the_gripper_first_closed() -> None:
         q[g] -= frac * span
         p.update(st, q)
         assert p.closes == closes, (frac, p.closes)
+    assert p.closes_by_arm == {0: 2} and p.regrasps == 1
     # The tool's speed at the first close, over the poll before it: zero when only the
     # gripper moved, the FK distance over the interval when the arm was still moving.
     assert p.first_close_speed_m_s == pytest.approx(0.0, abs=1e-9)
@@ -106,11 +107,11 @@ def test_progress_records_where_the_gripper_first_closed() -> None:
     assert p3.first_close_along_m is None and p3.first_close_across_m is None
     c = Cell("pick_cube", "original", [
         EpisodeResult("pick_cube", "original", "x", 1, False, None, first_close_named_m=0.10,
-                      first_close_nearest="red_cube", target="green_cube", closes=2,
+                      first_close_nearest="red_cube", target="green_cube", closes=2, regrasps=1,
                       first_close_speed_m_s=0.03, first_close_along_m=-0.08,
                       first_close_across_m=0.06),
         EpisodeResult("pick_cube", "original", "x", 2, True, 9.0, first_close_named_m=0.01,
-                      first_close_nearest="green_cube", target="green_cube", closes=3,
+                      first_close_nearest="green_cube", target="green_cube", closes=3, regrasps=2,
                       first_close_speed_m_s=0.01, first_close_along_m=0.0,
                       first_close_across_m=-0.01),
         EpisodeResult("pick_cube", "original", "x", 3, False, None)])
@@ -206,12 +207,24 @@ def test_progress_records_which_arms_held_the_target_aloft() -> None:
     put(tool[0] + [0.0, 0.0, -HELD_M / 2])
     p.update(st, both)
     assert p.lifted_by == {0, 1}
+    # A hand-off closes each arm once: two closes, no regrasp. Arm 1 reopening and closing
+    # again is one.
+    assert (p.closes, p.closes_by_arm, p.regrasps) == (2, {0: 1, 1: 1}, 0)
+    reopened = both.copy()
+    reopened[kin.arms[1].gripper] = home[kin.arms[1].gripper]
+    p.update(st, reopened)
+    p.update(st, both)
+    assert (p.closes, p.closes_by_arm, p.regrasps) == (3, {0: 1, 1: 2}, 1)
 
     c = Cell("transfer_cube", "original", [
-        EpisodeResult("transfer_cube", "original", "x", 1, True, 20.0, lifted_by=(0, 1)),
-        EpisodeResult("transfer_cube", "original", "x", 2, False, None, lifted_by=(1,)),
+        EpisodeResult("transfer_cube", "original", "x", 1, True, 20.0, lifted_by=(0, 1),
+                      closes=2),
+        EpisodeResult("transfer_cube", "original", "x", 2, False, None, lifted_by=(1,),
+                      closes=3, regrasps=1),
         EpisodeResult("transfer_cube", "original", "x", 3, False, None)])
     assert c.summary()["lifted_by_arm"] == {"0": 1, "1": 2}
+    # the clean transfer's two closes are no regrasp
+    assert (c.summary()["regrasped"], c.summary()["regrasped_successes"]) == (1, 0)
     assert "0: 1, 1: 2" in format_table([c])
     assert Cell("t", "original", [EpisodeResult("t", "original", "x", 1, False, None)]
                 ).summary()["lifted_by_arm"] == {}

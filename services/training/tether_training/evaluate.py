@@ -159,7 +159,10 @@ class EpisodeResult:
     # and stops short, one that picks the wrong place misses across (Progress)
     first_close_along_m: float | None = None
     first_close_across_m: float | None = None
-    closes: int = 0                               # gripper closes (a retry makes it 2+)
+    closes: int = 0                               # gripper closes, all arms together
+    # closes after each arm's first, summed (Progress.closes_by_arm): a retry makes it 1+.
+    # Not `closes - 1`: ALOHA's hand-off closes each arm once, so a clean transfer has 2.
+    regrasps: int = 0
     # the arms (kinematics' indices) that held the target aloft (Progress.lifted_by): on
     # ALOHA's transfer both do, so a lift by the reaching arm alone is a failed hand-off
     lifted_by: tuple[int, ...] = ()
@@ -210,6 +213,7 @@ class Progress:
         self.first_close_across_m: float | None = None
         self.first_close_t: float | None = None    # the poll's time (update's clock)
         self.closes = 0
+        self.closes_by_arm: dict[int, int] = {}
         self._closed: dict[int, bool] = {}
         self.lifted_by: set[int] = set()         # arms that held the target aloft
         self._last: tuple[float, dict[int, np.ndarray]] | None = None  # previous poll's tools
@@ -248,8 +252,15 @@ class Progress:
             was = self._closed.get(i, False)
             now = g < g0 - CLOSED_FRACTION * span if not was else \
                 g < g0 - REOPENED_FRACTION * span
-            self.closes += int(now and not was)
+            if now and not was:
+                self.closes += 1
+                self.closes_by_arm[i] = self.closes_by_arm.get(i, 0) + 1
             self._closed[i] = now
+
+    @property
+    def regrasps(self) -> int:
+        """Closes after each arm's first (EpisodeResult.regrasps)."""
+        return sum(n - 1 for n in self.closes_by_arm.values())
 
     def _split_miss(self, arm: int, xy: np.ndarray, target_xy: np.ndarray) -> None:
         """The miss `xy - target` along and across the travel from the tool's start to the
@@ -334,8 +345,8 @@ class Cell:
                     [r.served_target_error_m for r in self.results]),
                 "served_target_along_m_median": _median(
                     [r.served_target_along_m for r in self.results]),
-                "regrasped": sum(r.closes >= 2 for r in self.results),
-                "regrasped_successes": sum(r.closes >= 2 and r.success for r in self.results),
+                "regrasped": sum(r.regrasps >= 1 for r in self.results),
+                "regrasped_successes": sum(r.regrasps >= 1 and r.success for r in self.results),
                 # per arm, the episodes in which it held the target aloft
                 "lifted_by_arm": {str(a): sum(a in r.lifted_by for r in self.results)
                                   for a in sorted({a for r in self.results
@@ -626,7 +637,8 @@ class EvalStack:
                           first_close_speed_m_s=_round(progress.first_close_speed_m_s),
                           first_close_along_m=_round(progress.first_close_along_m),
                           first_close_across_m=_round(progress.first_close_across_m),
-                          closes=progress.closes, target=progress.name,
+                          closes=progress.closes, regrasps=progress.regrasps,
+                          target=progress.name,
                           lifted_by=tuple(sorted(progress.lifted_by)),
                           other_cpu_cores=None if other_cpu is None else round(other_cpu, 2))
         if self.target_log is not None and trace is not None:
