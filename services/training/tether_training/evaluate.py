@@ -212,7 +212,6 @@ class Progress:
         self.first_close_along_m: float | None = None
         self.first_close_across_m: float | None = None
         self.first_close_t: float | None = None    # the poll's time (update's clock)
-        self.closes = 0
         self.closes_by_arm: dict[int, int] = {}
         self._closed: dict[int, bool] = {}
         self.lifted_by: set[int] = set()         # arms that held the target aloft
@@ -253,9 +252,13 @@ class Progress:
             now = g < g0 - CLOSED_FRACTION * span if not was else \
                 g < g0 - REOPENED_FRACTION * span
             if now and not was:
-                self.closes += 1
                 self.closes_by_arm[i] = self.closes_by_arm.get(i, 0) + 1
             self._closed[i] = now
+
+    @property
+    def closes(self) -> int:
+        """Gripper closes, all arms together."""
+        return sum(self.closes_by_arm.values())
 
     @property
     def regrasps(self) -> int:
