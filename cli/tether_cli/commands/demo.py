@@ -64,8 +64,9 @@ def _free_port() -> int:
 def _checkpoint(args, out: Path) -> tuple[Path, bool]:
     if args.checkpoint:
         return args.checkpoint.resolve(), (args.checkpoint / "stats.json").exists()
-    # the ALOHA-only policy does ALOHA's transfer better (17/32) than the two-robot policy does
-    # either task (UR5e 1/22, ALOHA 0/6): it is the default robot's, the two-robot one the UR5e's
+    # the ALOHA-only policy does ALOHA's transfer far better (checkpoints/aloha/README.md) than
+    # the two-robot policy does either task (UR5e 1/22, ALOHA 0/6): it is the default robot's,
+    # the two-robot one the UR5e's
     shipped = [SHIPPED_CHECKPOINT]
     if args.embodiment in (None, "aloha"):
         shipped.insert(0, SHIPPED_ALOHA_CHECKPOINT)
