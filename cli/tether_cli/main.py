@@ -30,6 +30,8 @@ COMMANDS: list[tuple[str, str, str]] = [
     ("scene-views", "scene_views",
      "render many seeded scenes' first views + cube positions (localisation training data)"),
     ("train", "train", "train the tiny policy on recorded episodes (checkpoint + loss curve)"),
+    ("train-target", "train_target",
+     "fine-tune a checkpoint's VLM target head (where and how turned the named object is)"),
     ("eval", "eval", "closed-loop success rate of a checkpoint through the distributed stack"),
     ("eval-offline", "eval_offline",
      "offline fit of a checkpoint: served chunks vs recorded demonstrations, in seconds"),

@@ -87,6 +87,14 @@ class FeatureCache:
     def __len__(self) -> int:
         return len(self._rows)
 
+    def has(self, index: int) -> bool:
+        """Whether dataset sample `index` has its features here (loaded or encoded)."""
+        return index in self._rows
+
+    def visual(self, index: int) -> torch.Tensor:
+        """Dataset sample `index`'s visual tokens [T, D] (float16), as `features` reads them."""
+        return self._rows[index][0]
+
     def features(self, batch: Batch) -> Features:
         """The batch's features, encoding the samples not seen before. Needs
         `batch.sample_index` (`Trainer.make_batch` sets it)."""
