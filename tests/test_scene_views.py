@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -180,7 +181,44 @@ def test_hand_near_poses_the_open_hand_over_a_cube_and_leaves_the_cubes(views, t
 
     with pytest.raises(SceneViewsError, match="hand_near"):
         SceneViewsConfig(hand_near=1.5)
-    bad = subprocess.run([sys.executable, "-m", "tether_cli", "scene-views", "--embodiment",
-                          "aloha", "--hand-near", "0.5", "--scenes", "1", "--out",
-                          str(tmp_path / "a.npz")], capture_output=True, text=True, timeout=300)
-    assert bad.returncode == 2 and "hand_near poses one arm" in bad.stderr, bad.stderr
+    with pytest.raises(SceneViewsError, match="hand_near_yaw"):
+        SceneViewsConfig(hand_near=1.0, hand_near_yaw=2.0)
+
+
+def test_hand_near_on_two_arms_poses_the_arm_nearest_the_cube_at_any_yaw() -> None:
+    """ALOHA: the right arm (whose hand starts on the cube's side) is posed over the cube, the
+    left one stays at home; with hand_near_yaw pi/4 the hand's yaw relative to the cube's
+    faces spreads over most of a quarter turn (real IK, real FK)."""
+    import math
+
+    from tether_sim.demonstrator import grasp_yaw, quat_yaw
+    from tether_sim.embodiment import describe_scene
+    from tether_sim.gateway import build_scene
+    from tether_training.scene_views import NEAR_HEIGHT, HandNear
+
+    scene = build_scene("aloha")
+    desc = describe_scene(scene, width=224, height=224, camera_rate_hz=30.0,
+                          control_rate_hz=500.0)
+    hand = HandNear(desc, scene.home, yaw_spread=math.pi / 4)
+    rng = np.random.default_rng(3)
+    rel = []
+    for x, y, yaw in ((0.08, 0.45, 0.3), (0.15, 0.5, -0.7), (0.19, 0.58, 1.2), (0.06, 0.55, 0.0)):
+        cube = SimpleNamespace(name="red_cube", pose=SimpleNamespace(
+            translation=SimpleNamespace(x=x, y=y, z=0.02),
+            rotation=SimpleNamespace(w=math.cos(yaw / 2), x=0.0, y=0.0, z=math.sin(yaw / 2))))
+        q = None
+        for _ in range(5):     # a pose that IK cannot reach is skipped, as in rendering
+            q = hand.pose([cube], rng)
+            if q is not None:
+                break
+        assert q is not None, f"cube at ({x}, {y}): IK failed 5 times"
+        assert hand.arm == 1, "the right arm picks on the right side of the table"
+        tcp, rot = hand.kin.fk(1, q)
+        assert -1e-3 <= tcp[2] - 0.02 <= NEAR_HEIGHT[1] + 1e-3
+        assert np.linalg.norm(tcp[:2] - [x, y]) < 0.06
+        left = hand.kin.arms[0].joints
+        np.testing.assert_allclose(q[left], scene.home[left])
+        hand_yaw = math.atan2(rot[1, 0], rot[0, 0]) - math.atan2(*hand.rest[1][1][[1, 0], 0])
+        rel.append(abs(grasp_yaw(hand_yaw - grasp_yaw(quat_yaw(
+            cube.pose.rotation.w, 0.0, 0.0, cube.pose.rotation.z)))))
+    assert max(rel) > 0.2, f"the hand's yaw follows the cube's: {rel}"

@@ -20,7 +20,12 @@ def add_arguments(p) -> None:
     p.add_argument("--hand-near", type=float, default=0.0, metavar="F",
                    help="in this fraction of the scenes pose the open hand over a random cube "
                         "(0-12 cm above it, up to 1.5-5 cm off), where it covers the cube as "
-                        "just before a grasp (single-arm scenes; default 0: arm at home)")
+                        "just before a grasp (on two arms, the arm nearest that cube; default 0: "
+                        "arm at home)")
+    p.add_argument("--hand-near-yaw", type=float, default=0.3, metavar="RAD",
+                   help="the posed hand's yaw is the cube's grasp yaw within +- this (default "
+                        "0.3; 0.785, a quarter turn's half, shows the cube at every angle to "
+                        "the hand)")
     p.add_argument("--out", required=True, metavar="FILE", help=".npz file to write")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -36,7 +41,8 @@ def run(args) -> int:
     t0 = time.perf_counter()
     try:
         cfg = SceneViewsConfig(embodiment=args.embodiment, task=args.task, scenes=args.scenes,
-                               seed=args.seed, hand_near=args.hand_near)
+                               seed=args.seed, hand_near=args.hand_near,
+                               hand_near_yaw=args.hand_near_yaw)
         views = render_scene_views(cfg, progress=not args.no_progress)
     except (SceneViewsError, ValueError) as e:
         log.error("%s", e)

@@ -18,13 +18,19 @@ task's own wording, which the paraphraser varies during training).
 Seeds: demonstrations use 0..279 and evaluation starts at 1000, so scene views default to
 seeds from 100,000 on: none of them is an evaluated scene.
 
-`hand_near` (a fraction of the scenes; single-arm scenes): the arm is posed by IK with its open
-hand over a random cube instead of at home, 0-12 cm above the grasp point and up to 1.5-5 cm
+`hand_near` (a fraction of the scenes): an arm is posed by IK with its open hand over a random
+cube instead of at home (on two arms, the arm whose hand starts nearest that cube, as the one
+that picks it), 0-12 cm above the grasp point and up to 1.5-5 cm
 off it horizontally (more the higher it is), as a policy's hand is just before it closes. The
 views at home never show the arm covering a cube, and in closed loop the served target's
 error grew from 1.6 cm (median, hand far away) to a 90th percentile of 4-6 cm with the hand
 within 6 cm of the cube, and the hand pushed the cube instead of grasping it. (Session 20's
-one run with such views did worse: docs/training-history-14-28.md.)
+one run with such views did worse: docs/training-history-14-28.md.) The hand's yaw is the
+cube's grasp yaw within +-`hand_near_yaw` (0.3 rad). The demonstrator turns the wrist to the
+grasp yaw on the way, so in every recorded frame near a cube the wrist's own turn says the
+cube's yaw; views with `hand_near_yaw` pi/4 show the cube at every angle to the hand, so that
+its yaw has to be read from the cube (session 40: the closed-loop policy approaches with the
+wrist unturned, and the target head trained on recordings misread the yaw there).
 """
 
 from __future__ import annotations
@@ -57,10 +63,14 @@ class SceneViewsConfig:
     image_size: int = 224        # the gateway's camera size (tether_sim.scene.IMAGE_SIZE)
     jpeg_quality: int = 90       # the gateway's default (GatewayConfig.jpeg_quality)
     hand_near: float = 0.0       # fraction of scenes with the open hand posed over a cube
+    hand_near_yaw: float = 0.3   # rad: the posed hand's yaw is the grasp yaw +- this
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.hand_near <= 1.0:
             raise SceneViewsError(f"hand_near {self.hand_near}: a fraction in [0, 1]")
+        if not 0.0 <= self.hand_near_yaw <= np.pi / 2:
+            raise SceneViewsError(f"hand_near_yaw {self.hand_near_yaw}: radians in [0, pi/2] "
+                                  f"(a cube is symmetric under quarter turns)")
         if self.scenes < 1:
             raise SceneViewsError(f"scenes {self.scenes}: at least 1")
         if not 1 <= self.jpeg_quality <= 100:
@@ -186,18 +196,18 @@ def near_radius(up: float) -> float:
 
 
 class HandNear:
-    """Poses a single arm's open hand over a cube by IK (`SceneViewsConfig.hand_near`)."""
+    """Poses an arm's open hand over a cube by IK (`SceneViewsConfig.hand_near`): the arm whose
+    hand is nearest the cube at home. `arm` is the arm of the last pose."""
 
-    def __init__(self, desc, home: np.ndarray) -> None:
+    def __init__(self, desc, home: np.ndarray, yaw_spread: float = 0.3) -> None:
         from tether_sim.ik import Kinematics
 
-        if len(desc.arms) != 1:
-            raise SceneViewsError(f"hand_near poses one arm; {desc.platform} has "
-                                  f"{len(desc.arms)}")
         self.kin = Kinematics(desc)
-        self.arm = desc.arms[0].arm_index
         self.home = np.asarray(home, np.float64)
-        self.rot0 = self.kin.fk(self.arm, self.home)[1]   # the grasp orientation at yaw 0
+        self.yaw_spread = float(yaw_spread)
+        # per arm: the tool point at home and the grasp orientation at yaw 0
+        self.rest = {a.arm_index: self.kin.fk(a.arm_index, self.home) for a in desc.arms}
+        self.arm = desc.arms[0].arm_index
         self.failed = 0
 
     def pose(self, objects, rng: np.random.Generator) -> np.ndarray | None:
@@ -213,9 +223,13 @@ class HandNear:
         up = rng.uniform(*NEAR_HEIGHT)
         ang, rad = rng.uniform(0, 2 * np.pi), near_radius(up) * np.sqrt(rng.uniform())
         pos = np.array([t.x + rad * np.cos(ang), t.y + rad * np.sin(ang), t.z + up])
-        yaw = grasp_yaw(quat_yaw(r.w, r.x, r.y, r.z)) + rng.uniform(-0.3, 0.3)
+        yaw = grasp_yaw(quat_yaw(r.w, r.x, r.y, r.z)) + rng.uniform(-self.yaw_spread,
+                                                                     self.yaw_spread)
+        self.arm = min(self.rest, key=lambda a: float(np.linalg.norm(
+            self.rest[a][0][:2] - pos[:2])))
         try:
-            return self.kin.ik(self.arm, pos, rot_z(yaw) @ self.rot0, self.home, iters=1000)
+            return self.kin.ik(self.arm, pos, rot_z(yaw) @ self.rest[self.arm][1], self.home,
+                               iters=1000)
         except IkError:
             self.failed += 1
             return None
@@ -255,7 +269,7 @@ def render_scene_views(cfg: SceneViewsConfig, progress: bool = True) -> SceneVie
     disable_fancy_flags(renderer.scene)
     opt = hidden_sites_option()
     names = [c.name for c in scene.cameras]
-    near = HandNear(desc, scene.home) if cfg.hand_near > 0 else None
+    near = HandNear(desc, scene.home, cfg.hand_near_yaw) if cfg.hand_near > 0 else None
     posed = 0
     seeds, jpeg, cubes, masks, rows, uvs, uv_masks = [], [], [], [], [], [], []
     t0 = time.perf_counter()
