@@ -84,3 +84,37 @@ def test_target_head_refuses_what_it_cannot_train(recording, tmp_path) -> None: 
         TargetHeadTrainer(cfg(token, held_out=1))
     with pytest.raises(TargetHeadError, match="steps"):
         cfg(token, steps=0)
+
+
+def test_target_head_trains_on_scene_views_of_the_same_platform_only(recording, tmp_path  # noqa: F811
+                                                                    ) -> None:
+    from tether_training.scene_views import SceneViews, SceneViewsConfig, render_scene_views
+    from tether_training.target_head import (TargetHeadConfig, TargetHeadError,
+                                             TargetHeadTrainer)
+
+    base = _base(recording, tmp_path / "base", target_token=True)
+    views = {e: render_scene_views(SceneViewsConfig(embodiment=e, scenes=3), progress=False)
+             .save(tmp_path / f"{e}.npz") for e in ("ur5e", "aloha")}
+
+    def trainer(*paths):
+        return TargetHeadTrainer(TargetHeadConfig(
+            episodes=(str(recording),), init=str(base), out=str(tmp_path / "out"), stride=4,
+            held_out=0, scene_views=tuple(str(p) for p in paths), progress=False))
+
+    plain, th = trainer(), trainer(views["ur5e"])
+    raw = np.stack([r[2] for r in SceneViews.load(views["ur5e"]).rows])
+    rows = len(raw)
+    assert plain.scene_rows == 0 and th.scene_rows == rows > 0
+    assert len(th.train_rows) == len(plain.train_rows) + rows
+    assert th.visual.shape[0] == len(th.targets) == len(th.scales) == len(th.train_rows)
+    # the views' targets are the cubes' own, in the checkpoint's units
+    np.testing.assert_allclose(th.targets[:len(plain.targets)], plain.targets)
+    units = np.asarray(th.vlm.cfg.target_units("robot_ur5e"))
+    np.testing.assert_allclose(th.targets[-rows:, :2] * units[2:] + units[:2], raw[:, :2],
+                               atol=1e-5)
+    np.testing.assert_allclose(th.targets[-rows:, 2:], raw[:, 2:], atol=1e-6)
+    for _ in range(20):
+        th.step()
+    assert np.isfinite(th.losses).all()
+    with pytest.raises(TargetHeadError, match="platform 'robot_aloha'"):
+        trainer(views["aloha"])

@@ -133,8 +133,9 @@ class TargetHeadTrainer:
         if not rows:
             raise TargetHeadError("no sample before a first grasp with a recorded target: the "
                                   "recordings need object poses (sim recordings have them)")
-        targets = [self._normalised(ds.episodes[ds.index[i][0]].platform,
-                                    ds.episodes[ds.index[i][0]].target) for i in rows]
+        platforms = [ds.episodes[ds.index[i][0]].platform for i in rows]
+        targets = [self._normalised(p, ds.episodes[ds.index[i][0]].target)
+                   for p, i in zip(platforms, rows)]
         visual = self._visual(rows)
         last = sorted(set(episodes))[-cfg.held_out:] if cfg.held_out else []
         held = np.isin(episodes, last)
@@ -143,12 +144,16 @@ class TargetHeadTrainer:
                                   f"({len(set(episodes))}); train on more recordings")
         self.scene_rows = 0
         if cfg.scene_views:
-            v_vis, v_targets = self._scene_views()
+            v_vis, v_targets, v_platforms = self._scene_views()
             visual = torch.cat([visual, v_vis])
             targets += v_targets
+            platforms += v_platforms
             held = np.concatenate([held, np.zeros(len(v_targets), bool)])
             self.scene_rows = len(v_targets)
         self.targets = np.stack(targets)
+        # per row, the metres of one normalised unit of x and y (scores in cm)
+        self.scales = np.stack([np.asarray(self.vlm.cfg.target_units(p)[2:], np.float64)
+                                for p in platforms])
         self.visual = visual
         self.train_rows, self.test_rows = np.nonzero(~held)[0], np.nonzero(held)[0]
         self.episodes = (len(set(episodes)) - len(last), len(last))
@@ -199,12 +204,12 @@ class TargetHeadTrainer:
                                   0.0)
         except (SceneViewsError, OSError, ValueError) as e:
             raise TargetHeadError(f"scene views: {e}") from None
-        platforms = {e.platform for e in self.tr.ds.episodes}
-        vis, targets = [], []
+        recorded = {e.platform for e in self.tr.ds.episodes}
+        vis, targets, platforms = [], [], []
         for f, (path, v) in enumerate(zip(src.paths, src.views)):
-            if v.platform not in platforms:
+            if v.platform not in recorded:
                 raise TargetHeadError(f"scene views {path}: platform {v.platform!r}, but the "
-                                      f"recordings are {sorted(platforms)}")
+                                      f"recordings are {sorted(recorded)}")
             rows = list(range(len(v.rows)))
             log.info("target head: encoding %d scene views of %s", len(rows), path)
             for j in tqdm(range(0, len(rows), ENCODE_BATCH), desc="scene views", unit="batch",
@@ -214,7 +219,8 @@ class TargetHeadTrainer:
                 with torch.no_grad():
                     vis.append(vlm_features(self.vlm, b.images, b.prompts).visual.half())
                 targets += [self._normalised(v.platform, t) for t in b.target.numpy()]
-        return torch.cat(vis), targets
+                platforms += [v.platform] * len(b.prompts)
+        return torch.cat(vis), targets, platforms
 
     def predict(self, rows: np.ndarray):
         return self.module.named(self.module.pool(self.visual[rows].float()))
@@ -242,7 +248,6 @@ class TargetHeadTrainer:
         import torch
 
         self.module.eval()
-        units = np.asarray(self.vlm.cfg.target_units(self.tr.ds.episodes[0].platform)[2:])
         out = {"step": len(self.losses)}
         for name, rows in (("held_out", self.test_rows), ("train", self.train_rows)):
             if not len(rows):
@@ -252,7 +257,7 @@ class TargetHeadTrainer:
                                     for j in range(0, len(rows), 512)])
             t = self.targets[rows]
             out[f"{name}_position_cm"] = round(100 * float(np.median(
-                np.linalg.norm((p[:, :2] - t[:, :2]) * units, axis=1))), 2)
+                np.linalg.norm((p[:, :2] - t[:, :2]) * self.scales[rows], axis=1))), 2)
             out[f"{name}_yaw_deg"] = round(float(np.median(yaw_error_deg(p[:, 2:], t[:, 2:]))), 1)
             out[f"{name}_yaw_norm"] = round(float(np.median(np.linalg.norm(p[:, 2:], axis=1))), 2)
         return out
