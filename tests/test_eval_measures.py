@@ -157,6 +157,58 @@ def test_progress_records_where_the_gripper_first_closed() -> None:
     assert cols[at + 4] == "other CPU (max)" and vals[at + 4] == "1.24"
 
 
+def test_progress_records_how_far_the_closing_tool_was_turned_off_the_cube_faces() -> None:
+    """At the first close: the tool's yaw turn since the start against the named cube's yaw,
+    modulo a quarter turn (0-45 deg). Real UR5e kinematics: its last joint turns the tool
+    about the vertical, so turning it by the cube's yaw, one way, lines the fingers up."""
+    import math
+
+    from tether_schemas import EpisodeStatus
+    from tether_sim.embodiment import describe_scene
+    from tether_sim.gateway import build_scene
+    from tether_sim.ik import Kinematics
+    from tether_training.evaluate import Cell, EpisodeResult, Progress, format_table
+
+    scene = build_scene("ur5e")
+    kin = Kinematics(describe_scene(scene, width=64, height=64, camera_rate_hz=10,
+                                    control_rate_hz=500))
+    home = scene.home.copy()
+    tool = kin.fk(0, home)[0]
+    arm = kin.arms[0]
+    g, wrist = arm.gripper, arm.joints[-1]
+
+    def off(cube_deg: float, turn_deg: float) -> float:
+        st = EpisodeStatus(instruction="pick up the green cube and place it in the grey bin")
+        o = st.objects.add(name="green_cube")
+        o.pose.translation.x, o.pose.translation.y, o.pose.translation.z = *tool[:2], 0.025
+        a = math.radians(cube_deg)
+        o.pose.rotation.w, o.pose.rotation.z = math.cos(a / 2), math.sin(a / 2)
+        p = Progress(kin, st)
+        p.update(st, home)
+        q = home.copy()
+        q[wrist] += math.radians(turn_deg)
+        p.update(st, q)                       # turned, still open: no close yet
+        assert p.first_close_yaw_off_deg is None
+        q[g] -= 0.5 * (kin.upper[g] - kin.lower[g])
+        p.update(st, q)
+        return p.first_close_yaw_off_deg
+
+    assert off(0, 0) == pytest.approx(0.0, abs=1e-6)
+    assert off(30, 0) == pytest.approx(30.0, abs=1e-6)
+    assert off(80, 0) == pytest.approx(10.0, abs=1e-6)     # a cube's quarter-turn symmetry
+    assert off(-44, 0) == pytest.approx(44.0, abs=1e-6)
+    lined, crossed = sorted((off(30, 30), off(30, -30)))
+    assert lined == pytest.approx(0.0, abs=1e-4) and crossed == pytest.approx(30.0, abs=1e-4)
+    c = Cell("pick_cube", "original", [
+        EpisodeResult("pick_cube", "original", "x", s, False, None, first_close_named_m=0.02,
+                      first_close_yaw_off_deg=d) for s, d in ((1, 5.0), (2, 35.0), (3, None))])
+    assert c.summary()["first_close_yaw_off_deg_median"] == pytest.approx(20.0)
+    header, row = format_table([c]).splitlines()[:2]
+    cols = [h.strip() for h in header.split("  ") if h.strip()]
+    vals = [v.strip() for v in row.split("  ") if v.strip()]
+    assert vals[cols.index("yaw off faces (median)")] == "20 deg"
+
+
 def test_progress_records_which_arms_held_the_target_aloft() -> None:
     """ALOHA's transfer: the reaching arm lifts the cube, the receiving arm lifts it after
     the hand-off. An arm counts once its gripper is closed within HELD_M of the cube raised

@@ -159,6 +159,11 @@ class EpisodeResult:
     # and stops short, one that picks the wrong place misses across (Progress)
     first_close_along_m: float | None = None
     first_close_across_m: float | None = None
+    # that tool's yaw against the named object's faces (0-45 deg, a cube's quarter-turn
+    # symmetry), from its turn since the episode's start: the demonstrator turns the wrist to
+    # within 5 deg of it, and a gripper that closes 30-45 deg off presses on the cube's edges
+    # (session 40: most failed grasps hardly turned the wrist)
+    first_close_yaw_off_deg: float | None = None
     closes: int = 0                               # gripper closes, all arms together
     # closes after each arm's first, summed (Progress.closes_by_arm): a retry makes it 1+.
     # Not `closes - 1`: ALOHA's hand-off closes each arm once, so a clean transfer has 2.
@@ -194,6 +199,11 @@ def target_object(status):
     return named_object(status.instruction, status.objects)
 
 
+def tool_yaw(rot: np.ndarray) -> float:
+    """Yaw (rad) of a tool frame's x axis in the base frame's horizontal plane."""
+    return float(np.arctan2(rot[1, 0], rot[0, 0]))
+
+
 class Progress:
     """Closest gripper-to-target distance, target lift, and where a gripper first closed
     (horizontal distance to the target, nearest cube) over one episode."""
@@ -211,12 +221,15 @@ class Progress:
         self.first_close_speed_m_s: float | None = None
         self.first_close_along_m: float | None = None
         self.first_close_across_m: float | None = None
+        self.first_close_yaw_off_deg: float | None = None
+        self._closing: int | None = None           # the arm of the first close
         self.first_close_t: float | None = None    # the poll's time (update's clock)
         self.closes_by_arm: dict[int, int] = {}
         self._closed: dict[int, bool] = {}
         self.lifted_by: set[int] = set()         # arms that held the target aloft
         self._last: tuple[float, dict[int, np.ndarray]] | None = None  # previous poll's tools
         self.tool0: dict[int, np.ndarray] = {}   # each tool where the episode started
+        self.yaw0: dict[int, float] = {}         # and its yaw (tool_yaw) then
 
     def update(self, status, q, t: float | None = None) -> None:
         """One status poll; `t` is its time in seconds (default: now)."""
@@ -228,13 +241,17 @@ class Progress:
         self.lift = max(self.lift, float(p[2] - self.z0))
         if q is None or self.kin is None:
             return
-        tools = {i: self.kin.fk(i, q)[0] for i in self.kin.arms}
-        for i, xyz in tools.items():
+        poses = {i: self.kin.fk(i, q) for i in self.kin.arms}
+        tools = {i: pose[0] for i, pose in poses.items()}
+        for i, (xyz, rot) in poses.items():
             self.tool0.setdefault(i, xyz)
+            self.yaw0.setdefault(i, tool_yaw(rot))
         d = min(float(np.linalg.norm(t - p)) for t in tools.values())
         self.d_min = d if self.d_min is None else min(self.d_min, d)
         if self.first_close_nearest is None:
             self._first_close(status, q, tools, p, now)
+            if self.first_close_nearest is not None:
+                self._yaw_off(obj, poses)
         self._count_closes(q)
         if p[2] - self.z0 >= LIFTED_M:
             self.lifted_by.update(i for i, xyz in tools.items()
@@ -277,6 +294,17 @@ class Progress:
         self.first_close_along_m = float(miss @ u)
         self.first_close_across_m = float(u[0] * miss[1] - u[1] * miss[0])
 
+    def _yaw_off(self, obj, poses) -> None:
+        """At the first close: the closing tool's yaw turn since the start against the named
+        object's yaw, modulo a quarter turn (`EpisodeResult.first_close_yaw_off_deg`). The
+        start is the zero of the demonstrator's grasp yaw (`demonstrator.grasp_yaw`)."""
+        from tether_sim.demonstrator import grasp_yaw, quat_yaw
+
+        r, i = obj.pose.rotation, self._closing
+        turn = tool_yaw(poses[i][1]) - self.yaw0[i]
+        off = grasp_yaw(turn - quat_yaw(r.w, r.x, r.y, r.z))
+        self.first_close_yaw_off_deg = float(np.degrees(abs(off)))
+
     def _first_close(self, status, q, tools, target, now: float) -> None:
         """At the first poll where some gripper is CLOSED_FRACTION of its range below where
         it started: that tool's horizontal distance to the target, the nearest cube, and the
@@ -292,6 +320,7 @@ class Progress:
                          for o in status.objects if o.name.endswith("_cube")}
                 self.first_close_named_m = float(np.hypot(*(target[:2] - xy)))
                 self.first_close_t = now
+                self._closing = i
                 self.first_close_nearest = min(cubes, key=cubes.get) if cubes else ""
                 self._split_miss(i, xy, target[:2])
                 if self._last is not None and now > self._last[0]:
@@ -318,6 +347,8 @@ class Cell:
         along = [r.first_close_along_m for r in closes if r.first_close_along_m is not None]
         across = [abs(r.first_close_across_m) for r in closes
                   if r.first_close_across_m is not None]
+        yaw_off = [r.first_close_yaw_off_deg for r in closes
+                   if r.first_close_yaw_off_deg is not None]
         return {"task": self.task, "wording": self.kind, "episodes": n, "successes": k,
                 "rate": k / n if n else 0.0, "ci95": [round(lo, 4), round(hi, 4)],
                 "time_to_success_s_median": times[len(times) // 2] if times else None,
@@ -341,6 +372,9 @@ class Cell:
                 if along else None,
                 "first_close_across_abs_m_median": round(statistics.median(across), 4)
                 if across else None,
+                # and how far the closing tool's yaw was from the object's faces (0-45 deg)
+                "first_close_yaw_off_deg_median": round(statistics.median(yaw_off), 1)
+                if yaw_off else None,
                 # episodes that closed a gripper again after opening it (a retry, or a
                 # normal release and a stray close), and how many of those succeeded
                 # the VLM target the expert was served, where logged (traces)
@@ -640,6 +674,8 @@ class EvalStack:
                           first_close_speed_m_s=_round(progress.first_close_speed_m_s),
                           first_close_along_m=_round(progress.first_close_along_m),
                           first_close_across_m=_round(progress.first_close_across_m),
+                          first_close_yaw_off_deg=None if progress.first_close_yaw_off_deg
+                          is None else round(progress.first_close_yaw_off_deg, 1),
                           closes=progress.closes, regrasps=progress.regrasps,
                           target=progress.name,
                           lifted_by=tuple(sorted(progress.lifted_by)),
@@ -750,8 +786,8 @@ def evaluate(cfg: EvalConfig) -> list[Cell]:
 def format_table(cells: list[Cell]) -> str:
     rows = [("task", "wording", "n", "success", "rate", "95% CI", "t_success (median)",
              "lifted", "closest (median)", "1st close: on / nearest named / closed",
-             "1st close miss: along / |across| (median)", "speed at 1st close (median)",
-             "regrasped (succeeded)", "lifted by arm", "chunks/ep", "delay p50 (steps)",
+             "1st close miss: along / |across| (median)", "yaw off faces (median)",
+             "speed at 1st close (median)", "regrasped (succeeded)", "lifted by arm", "chunks/ep", "delay p50 (steps)",
              "stale", "viol", "other CPU (max)")]
     sums = [c.summary() for c in cells]
     for s in sums:
@@ -759,6 +795,7 @@ def format_table(cells: list[Cell]) -> str:
         d = s["min_target_distance_m_median"]
         v = s["first_close_speed_m_s_median"]
         al, ac = s["first_close_along_m_median"], s["first_close_across_abs_m_median"]
+        yo = s["first_close_yaw_off_deg_median"]
         rows.append((s["task"], s["wording"], str(s["episodes"]), str(s["successes"]),
                      f"{s['rate']:.2f}", f"[{s['ci95'][0]:.2f}, {s['ci95'][1]:.2f}]",
                      "-" if t is None else f"{t:.1f} s", str(s["lifted"]),
@@ -766,6 +803,7 @@ def format_table(cells: list[Cell]) -> str:
                      f"{s['first_close_on_named']} / {s['first_close_nearest_named']} / "
                      f"{s['closed']}",
                      "-" if al is None else f"{100 * al:+.1f} / {100 * ac:.1f} cm",
+                     "-" if yo is None else f"{yo:.0f} deg",
                      "-" if v is None else f"{100 * v:.1f} cm/s",
                      f"{s['regrasped']} ({s['regrasped_successes']})",
                      ", ".join(f"{a}: {k}" for a, k in s["lifted_by_arm"].items()) or "-",
