@@ -132,6 +132,10 @@ def test_progress_records_where_the_gripper_first_closed() -> None:
     assert s["served_target_along_m_median"] == pytest.approx(-0.02)
     table = format_table([c])
     assert "served target error / along (median)" in table and "4.0 / -2.0 cm" in table
+    assert "served yaw error (median)" in table and s["served_target_yaw_deg_median"] is None
+    c.results[1].served_target_yaw_deg = 31.0
+    assert c.summary()["served_target_yaw_deg_median"] == pytest.approx(31.0)
+    assert "31 deg" in format_table([c])
     # how the stack ran: chunks per episode, the policy delay, stale chunks, limit violations
     for r, (chunks, delay, stale, viol) in zip(c.results, ((105, 4.0, 0, 0), (48, 9.0, 2, 0),
                                                           (90, None, 1, 3))):
@@ -355,3 +359,8 @@ def test_served_targets_split_the_target_error_from_the_reach(tmp_path) -> None:
     assert summarise(lines, cube, first_close_wall=5.0) is None
     assert summarise(lines, cube).chunks == 4 and summarise(lines, cube).along_median_m is None
     assert read_lines(tmp_path / "missing.jsonl", "r0", 0, 1) == []
+    # The yaw features (every line says yaw 0) against the cube's: 0-45 deg, quarter turns.
+    assert s.yaw_median_deg is None
+    for true_deg, want in ((0, 0.0), (30, 30.0), (80, 10.0), (-45, 45.0)):
+        got = summarise(lines, cube, first_close_wall=15.0, true_yaw=np.radians(true_deg))
+        assert got.yaw_median_deg == pytest.approx(want, abs=1e-6), true_deg

@@ -178,6 +178,7 @@ class EpisodeResult:
     served_target_error_first_m: float | None = None
     served_target_error_m: float | None = None    # median
     served_target_along_m: float | None = None    # median, along the tool's travel
+    served_target_yaw_deg: float | None = None    # median yaw error (0-45 deg)
     # cores' worth of CPU the host spent outside the stack's processes during the episode
     # (host_cpu.OtherCpu): results move with it (Cell.summary), so every episode says it
     other_cpu_cores: float | None = None
@@ -382,6 +383,8 @@ class Cell:
                     [r.served_target_error_m for r in self.results]),
                 "served_target_along_m_median": _median(
                     [r.served_target_along_m for r in self.results]),
+                "served_target_yaw_deg_median": _median(
+                    [r.served_target_yaw_deg for r in self.results]),
                 "regrasped": sum(r.regrasps >= 1 for r in self.results),
                 "regrasped_successes": sum(r.regrasps >= 1 and r.success for r in self.results),
                 # per arm, the episodes in which it held the target aloft
@@ -722,21 +725,26 @@ class EvalStack:
         obj = target_object(st)
         if obj is None:
             return
+        from tether_sim.demonstrator import quat_yaw
+
         true_xy = (obj.pose.translation.x, obj.pose.translation.y)
+        q = obj.pose.rotation
         # along the travel only for one arm (which arm reaches is the policy's choice)
         tool0 = next(iter(progress.tool0.values())) if len(progress.tool0) == 1 else None
         s = served_target.summarise(
             served_target.read_lines(self.target_log, self.cfg.robot_id, w0, w1), true_xy,
-            None if tool0 is None else tool0[:2], first_close_wall)
+            None if tool0 is None else tool0[:2], first_close_wall,
+            quat_yaw(q.w, q.x, q.y, q.z))
         if s is None:
             return
         r.served_target_chunks = s.chunks
         r.served_target_error_first_m = _round(s.error_first_m)
         r.served_target_error_m = _round(s.error_median_m)
         r.served_target_along_m = _round(s.along_median_m)
-        log.info("%s seed %d: served target %.1f cm off at the first chunk, %.1f cm (median) "
-                 "over %d chunks before the first close", r.task, r.seed,
-                 100 * s.error_first_m, 100 * s.error_median_m, s.chunks)
+        r.served_target_yaw_deg = round(s.yaw_median_deg, 1)
+        log.info("%s seed %d: served target %.1f cm off at the first chunk, %.1f cm and yaw "
+                 "%.0f deg (medians) over %d chunks before the first close", r.task, r.seed,
+                 100 * s.error_first_m, 100 * s.error_median_m, s.yaw_median_deg, s.chunks)
 
     def warm_up(self, task: str, chunks: int = 2, timeout_s: float = 90.0) -> EpisodeResult:
         """One uncounted episode (no link) until the policy has answered `chunks` times. The
@@ -814,10 +822,12 @@ def format_table(cells: list[Cell]) -> str:
                      "-" if s["other_cpu_cores_max"] is None
                      else f"{s['other_cpu_cores_max']:.2f}"))
     if any(s["served_target_error_m_median"] is not None for s in sums):
-        rows[0] += ("served target error / along (median)",)
+        rows[0] += ("served target error / along (median)", "served yaw error (median)")
         for i, s in enumerate(sums, 1):
             e, a = s["served_target_error_m_median"], s["served_target_along_m_median"]
+            y = s["served_target_yaw_deg_median"]
             rows[i] += ("-" if e is None else
-                        f"{100 * e:.1f} / {'-' if a is None else f'{100 * a:+.1f}'} cm",)
+                        f"{100 * e:.1f} / {'-' if a is None else f'{100 * a:+.1f}'} cm",
+                        "-" if y is None else f"{y:.0f} deg")
     w = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
     return "\n".join("  ".join(v.ljust(w[i]) for i, v in enumerate(r)) for r in rows)

@@ -26,6 +26,9 @@ class ServedTargets:
     error_first_m: float           # horizontal error of the first chunk's target
     error_median_m: float          # median horizontal error
     along_median_m: float | None   # median error along the tool's travel (< 0: short of it)
+    # median error of the served quarter-turn yaw against the object's (0-45 deg; a guess
+    # scores 22.5), when the true yaw is given
+    yaw_median_deg: float | None = None
 
 
 def read_lines(path: Path, robot: str, t0_wall: float, t1_wall: float) -> list[dict]:
@@ -46,9 +49,13 @@ def read_lines(path: Path, robot: str, t0_wall: float, t1_wall: float) -> list[d
 
 
 def summarise(lines: list[dict], true_xy, travel_from_xy=None,
-              first_close_wall: float | None = None) -> ServedTargets | None:
+              first_close_wall: float | None = None,
+              true_yaw: float | None = None) -> ServedTargets | None:
     """Errors of the lines' (x, y) against `true_xy`; `along` relative to the travel from
-    `travel_from_xy` (the tool's start) to the target. None without lines."""
+    `travel_from_xy` (the tool's start) to the target; the yaw features against `true_yaw`
+    (rad). None without lines."""
+    from tether_training.target_head import yaw_error_deg
+
     if first_close_wall is not None:
         lines = [ln for ln in lines if float(ln["t_wall"]) <= first_close_wall]
     if not lines:
@@ -62,4 +69,9 @@ def summarise(lines: list[dict], true_xy, travel_from_xy=None,
         n = float(np.hypot(*travel))
         if n >= 0.01:
             along = float(statistics.median(d @ (travel / n)))
-    return ServedTargets(len(lines), float(err[0]), float(statistics.median(err)), along)
+    yaw = None
+    if true_yaw is not None:
+        feats = np.array([ln["target"][2:] for ln in lines], float)
+        true = np.tile([np.cos(4 * true_yaw), np.sin(4 * true_yaw)], (len(feats), 1))
+        yaw = float(statistics.median(yaw_error_deg(feats, true)))
+    return ServedTargets(len(lines), float(err[0]), float(statistics.median(err)), along, yaw)
