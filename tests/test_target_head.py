@@ -86,8 +86,8 @@ def test_target_head_refuses_what_it_cannot_train(recording, tmp_path) -> None: 
         cfg(token, steps=0)
 
 
-def test_target_head_trains_on_scene_views_of_the_same_platform_only(recording, tmp_path  # noqa: F811
-                                                                    ) -> None:
+def test_target_head_trains_on_scene_views_of_the_same_platform_only(  # noqa: F811
+        recording, tmp_path) -> None:
     from tether_training.scene_views import SceneViews, SceneViewsConfig, render_scene_views
     from tether_training.target_head import (TargetHeadConfig, TargetHeadError,
                                              TargetHeadTrainer)

@@ -61,7 +61,8 @@ def run(args) -> int:
     try:
         cfg = TargetHeadConfig(
             episodes=tuple(args.episodes), init=args.init, out=args.out,
-            feature_cache=args.feature_cache, scene_views=tuple(args.scene_views), steps=args.steps, batch=args.batch, lr=args.lr,
+            feature_cache=args.feature_cache, scene_views=tuple(args.scene_views),
+            steps=args.steps, batch=args.batch, lr=args.lr,
             yaw_weight=args.yaw_weight, held_out=args.held_out, eval_every=args.eval_every,
             seed=args.seed, stride=args.stride, successful_only=args.successful_only,
             word_noise=args.word_noise, paraphrase_keep=args.paraphrase_keep,
