@@ -328,6 +328,17 @@ def test_episode_trace_records_the_gripper_path_and_plots_it(tmp_path) -> None:
     assert png.read_bytes()[:4] == b"\x89PNG"
 
 
+def test_yaw_error_is_the_quarter_turn_difference() -> None:
+    from tether_training.served_target import yaw_error_deg
+
+    def feats(deg):
+        a = np.radians(np.asarray(deg, float))
+        return np.stack([np.cos(4 * a), np.sin(4 * a)], 1)
+
+    got = yaw_error_deg(feats([10, 44, -44, 30]), feats([0, -44, 44, 120]))
+    assert np.allclose(got, [10, 2, 2, 0], atol=1e-6), got
+
+
 def test_served_targets_split_the_target_error_from_the_reach(tmp_path) -> None:
     """`tether eval --traces`: the expert's --target-log lines of the episode's robot and time
     window, before the first close, against the named object: the first chunk's error, the

@@ -19,17 +19,6 @@ def _base(recording, path, **kw):  # noqa: F811
     return Trainer(_small_cfg(recording, path, steps=1, text_first=True, **kw)).save()
 
 
-def test_yaw_error_is_the_quarter_turn_difference() -> None:
-    from tether_training.target_head import yaw_error_deg
-
-    def feats(deg):
-        a = np.radians(np.asarray(deg, float))
-        return np.stack([np.cos(4 * a), np.sin(4 * a)], 1)
-
-    got = yaw_error_deg(feats([10, 44, -44, 30]), feats([0, -44, 44, 120]))
-    assert np.allclose(got, [10, 2, 2, 0], atol=1e-6), got
-
-
 def test_target_head_trains_only_the_pool_and_named_head(recording, tmp_path) -> None:  # noqa: F811
     from tether_expert.checkpoint import load_checkpoint
     from tether_training.target_head import TargetHeadConfig, train_target_head

@@ -31,6 +31,17 @@ class ServedTargets:
     yaw_median_deg: float | None = None
 
 
+def yaw_error_deg(pred: np.ndarray, true: np.ndarray) -> np.ndarray:
+    """|quarter-turn yaw difference| in degrees (0-45) between rows of (cos 4y, sin 4y): the
+    target's yaw features, which a cube's quarter-turn symmetry leaves defined modulo 90 deg
+    (`demonstrator.grasp_yaw` wraps the same way)."""
+    from tether_sim.demonstrator import grasp_yaw
+
+    a = np.arctan2(pred[:, 1], pred[:, 0]) / 4
+    b = np.arctan2(true[:, 1], true[:, 0]) / 4
+    return np.degrees(np.abs(grasp_yaw(a - b)))
+
+
 def read_lines(path: Path, robot: str, t0_wall: float, t1_wall: float) -> list[dict]:
     """The log's lines for `robot` served between the two wall times; malformed lines are
     skipped (a line cut off by a stopping service)."""
@@ -54,8 +65,6 @@ def summarise(lines: list[dict], true_xy, travel_from_xy=None,
     """Errors of the lines' (x, y) against `true_xy`; `along` relative to the travel from
     `travel_from_xy` (the tool's start) to the target; the yaw features against `true_yaw`
     (rad). None without lines."""
-    from tether_training.target_head import yaw_error_deg
-
     if first_close_wall is not None:
         lines = [ln for ln in lines if float(ln["t_wall"]) <= first_close_wall]
     if not lines:

@@ -35,6 +35,8 @@ from pathlib import Path
 
 import numpy as np
 
+from tether_training.served_target import yaw_error_deg
+
 log = logging.getLogger("tether.training")
 
 ENCODE_BATCH = 16   # samples per VLM forward for those the cache lacks
@@ -87,14 +89,6 @@ class TargetHeadConfig:
                                   f"config.json)")
         if Path(self.out).resolve() == init.resolve():
             raise TargetHeadError(f"out {self.out!r} is the init checkpoint: write a copy")
-
-
-def yaw_error_deg(pred: np.ndarray, true: np.ndarray) -> np.ndarray:
-    """|quarter-turn yaw difference| in degrees (0-45) between rows of (cos 4y, sin 4y)."""
-    a = np.arctan2(pred[:, 1], pred[:, 0]) / 4
-    b = np.arctan2(true[:, 1], true[:, 0]) / 4
-    d = (a - b + math.pi / 4) % (math.pi / 2) - math.pi / 4
-    return np.degrees(np.abs(d))
 
 
 class TargetHeadTrainer:
