@@ -4,8 +4,10 @@ translation is the commanded hand position relative to the target at the hand's 
 the gripper is open, and (with anchor_carry) its base-frame position while it is closed; with
 anchor_height the height is the hand's z in the base frame; otherwise it is unchanged;
 sampling adds exactly that shift back (and aims an RTC prefix under it);
-training subtracts the same shift from the demonstrated chunk; an anchored checkpoint is
-served by the real processes; and the configurations that cannot work are refused."""
+training subtracts the same shift from the demonstrated chunk, and with anchor_yaw turns a
+reaching arm's rotation back by the turn it still needs (the ALOHA side:
+tests/test_anchor_yaw.py); an anchored checkpoint is served by the real processes; and the
+configurations that cannot work are refused."""
 
 from __future__ import annotations
 
@@ -192,8 +194,9 @@ def test_sampling_adds_the_shift_back_and_aims_the_rtc_prefix_under_it(ee_datase
 
 def test_training_subtracts_the_shift_and_serves_anchored(recording, tmp_path,  # noqa: F811
                                                           monkeypatch) -> None:
-    from tether_expert.anchor import anchor_offset
+    from tether_expert.anchor import anchor_offset, turn_chunk, yaw_turns
     from tether_expert.checkpoint import load_checkpoint
+    from tether_expert.model.packing import unpack
     from tether_schemas.tensors import from_tensor
     from tether_training.forward import collate, reaches_target
     from tether_training.train import TrainError, Trainer, initial_policy
@@ -210,15 +213,19 @@ def test_training_subtracts_the_shift_and_serves_anchored(recording, tmp_path,  
     with pytest.raises(TrainError, match="anchor_receiver"):
         _small_cfg(recording, tmp_path / "v", action_mode="ee", anchor_carry=True,
                    anchor_receiver="left")
+    with pytest.raises(TrainError, match="anchor_yaw"):
+        _small_cfg(recording, tmp_path / "t", action_mode="ee", anchor_carry=True,
+                   anchor_yaw=True)
     kw = dict(steps=2, text_first=True, target_token=True, target_input=True, action_mode="ee")
     with pytest.raises(TrainError, match="anchor_receiver 'up'"):
         _small_cfg(recording, tmp_path / "u", anchor_target=True, anchor_receiver="up", **kw)
     # (a single arm is no dual-arm side: anchor_receiver leaves it as it is; the dual-arm
     # case is in tests/test_anchor_receiver.py)
     tr = Trainer(_small_cfg(recording, tmp_path / "a", anchor_target=True, anchor_carry=True,
-                            anchor_height=True, anchor_receiver="left", **kw))
+                            anchor_height=True, anchor_receiver="left", anchor_yaw=True, **kw))
     assert tr.expert.cfg.anchor_target and tr.expert.cfg.anchor_carry and \
-        tr.expert.cfg.anchor_height and tr.expert.cfg.anchor_receiver == "left"
+        tr.expert.cfg.anchor_height and tr.expert.cfg.anchor_receiver == "left" and \
+        tr.expert.cfg.anchor_yaw
     stats = tr.policy.stats["robot_ur5e"]
     # The sinusoid's gripper need not reach either end of its range: every other sample is
     # given a fully open one (the quantile's top), the rest a closed one (its bottom).
@@ -229,20 +236,32 @@ def test_training_subtracts_the_shift_and_serves_anchored(recording, tmp_path,  
     samples = [tr.ds[i] for i in idx]
     b = tr.make_batch(idx, train=False)                  # exact targets, none dropped
     plain = collate(samples, tr.policy.stats, 40, b.prompts, relative_joints=False)
-    opened = 0
+    opened = turned = 0
+    rot = slice(10, 13)                                           # the rotation slots
     for i, s in enumerate(samples):
-        diff = (plain.actions[i] - b.actions[i]).numpy()          # [H, 1, 40]
-        assert np.allclose(diff, diff[0], atol=1e-6), "one shift for the whole chunk"
+        diff = (plain.actions[i] - b.actions[i]).numpy()[:, 0]    # [H, 40]
+        keep = np.r_[0:10, 13:40]                                  # all but the rotation
+        assert np.allclose(diff[:, keep], diff[0, keep], atol=1e-6), "one shift per chunk"
         sn = stats.normalize(np.where(s.state_mask, s.state, 0.0))
         want = anchor_offset(s.state, sn, s.target, s.reference_poses, s.calibrated, s.blocks,
                              *stats.action_range(), carry=True, height=True)
-        np.testing.assert_allclose(diff[0, 0], np.concatenate([want[:29], np.zeros(11)]),
+        np.testing.assert_allclose(diff[0, keep], np.concatenate([want[:29], np.zeros(11)])[keep],
                                    atol=1e-5)
         assert np.abs(want).max() > 0, "every sample is anchored: open at the target, " \
             "closed at the base origin"
         opened += reaches_target(s, tr.policy.stats)
-    print(f"\n{opened} of {len(samples)} samples with the gripper open")
+        # the yaw anchor: a reaching arm's demonstrated rotation turned by -D (anchor.py)
+        (d,) = yaw_turns(s.state, sn, s.target, s.blocks, s.ee_types)
+        y = stats.unnormalize_action(unpack(plain.actions[i], s.blocks).double().numpy())
+        modelled = stats.normalize_action(turn_chunk(y, [d], s.reference_poses, s.calibrated,
+                                                     s.blocks, -1.0), clip=False)
+        np.testing.assert_allclose(b.actions[i].numpy()[:, 0, rot], modelled[:, rot], atol=1e-4)
+        turned += d != 0.0
+        if d == 0.0:
+            np.testing.assert_allclose(diff[:, rot], 0.0, atol=1e-6)
+    print(f"\n{opened} of {len(samples)} samples with the gripper open, {turned} turned")
     assert len(samples) > opened >= len(samples) // 2, opened
+    assert turned == opened, (turned, opened)
     monkeypatch.undo()
     assert np.isfinite(tr.step())
     ck = tr.save()
@@ -257,6 +276,7 @@ def test_training_subtracts_the_shift_and_serves_anchored(recording, tmp_path,  
     cfg["expert"]["anchor_target"] = cfg["expert"]["anchor_carry"] = False
     cfg["expert"]["anchor_height"] = False
     cfg["expert"]["anchor_receiver"] = ""
+    cfg["expert"]["anchor_yaw"] = False
     (bare / "config.json").write_text(json.dumps(cfg))
     assert not load_checkpoint(bare, expert=True).cfg.expert.anchor_target
     pol = initial_policy(str(bare), 0, action_mode="ee", target_token=True, text_first=True,
@@ -269,3 +289,6 @@ def test_training_subtracts_the_shift_and_serves_anchored(recording, tmp_path,  
     pol = initial_policy(str(bare), 0, action_mode="ee", target_token=True, text_first=True,
                          target_input=True, anchor_target=True, anchor_receiver="left")
     assert pol.expert.cfg.anchor_receiver == "left" and not pol.expert.cfg.anchor_carry
+    pol = initial_policy(str(bare), 0, action_mode="ee", target_token=True, text_first=True,
+                         target_input=True, anchor_target=True, anchor_yaw=True)
+    assert pol.expert.cfg.anchor_yaw and not pol.expert.cfg.anchor_receiver

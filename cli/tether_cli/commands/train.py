@@ -75,6 +75,11 @@ def add_arguments(p) -> None:
                         "receives a hand-off and is never anchored at the target, only in the "
                         "carry frame (--anchor-carry): ALOHA's transfer_cube is 'left' (works "
                         "with --init; see docs/training.md)")
+    p.add_argument("--anchor-yaw", action="store_true",
+                   help="with --anchor-target: also model a reaching arm's turn from the one "
+                        "that squares its hand to the target's yaw, so a reach ends with no "
+                        "turn left in every scene and the served yaw enters the chunk exactly "
+                        "(works with --init; see docs/training.md)")
     p.add_argument("--target-noise", type=float, default=0.015, metavar="M",
                    help="std (metres) of the noise on the recorded location the expert reads "
                         "in training with --target-input, about the token's own error "
@@ -154,7 +159,7 @@ def run(args) -> int:
                           target_input=args.target_input,
                           anchor_target=args.anchor_target,
                           anchor_carry=args.anchor_carry, anchor_height=args.anchor_height,
-                          anchor_receiver=args.anchor_receiver,
+                          anchor_receiver=args.anchor_receiver, anchor_yaw=args.anchor_yaw,
                           target_noise=args.target_noise,
                           action_mode=args.action_mode,
                           word_noise=args.word_noise, successful_only=args.successful_only,

@@ -38,6 +38,27 @@ cube's starting point than the right hand at home in some scenes and not in othe
 receiving side is named: that arm is always in the carry frame (with anchor_carry; else
 unshifted), and its wait, its reach to the hand-off point and its carry end at one value in
 every scene. The other arms, and single arms, are anchored as without it.
+
+`ExpertConfig.anchor_yaw` anchors a reaching arm's rotation at the target's yaw, as the
+translation is anchored at its position. An ee action's rotation is the turn from the
+observation-time orientation, in camera axes: r_k = R_c^T rotvec(R_k R_obs^T). A grasp turns
+the hand about the base z axis until its fingers are square to the cube's faces, so a reach
+ends at a turn by D, the turn still needed at the observation, a different one in every scene.
+Session 40 found the expert's wrists hardly turned (9 of 15 first closes within 9 deg of home),
+and with the true yaw served (an oracle) still 22 deg off the faces: it had not learned to turn
+by what its target input says. Anchored, the modelled rotation is Rz(-D) R_k R_obs^T (in camera
+axes): the same at a reach's end in every scene, and the served yaw enters the chunk exactly.
+
+D = wrap(psi_t - psi_hand): psi_t = atan2(sin 4psi, cos 4psi) / 4 from the target's yaw
+features, psi_hand the twist of the hand's orientation about the base z axis (`hand_yaw`),
+wrapped to the least turn (the cube's faces repeat every quarter turn; as the demonstrator's
+`grasp_yaw`). The twist is exact under any tilt: ALOHA's hand goes from pointing forward at
+home to pointing down at the grasp, and its x axis, the first thing one would measure, is
+vertical there. It is a composition, not a shift (rotation vectors do not add), so it is
+applied to the unnormalised chunk (`turn_chunk`): training turns the demonstrated chunk by -D,
+sampling turns the sampled one by +D and an RTC prefix by -D. It assumes the hand grasps at
+psi_hand a multiple of a quarter turn from the cube's faces at yaw 0, as ALOHA's and UR5e's
+demonstrators do (tests/test_anchor_yaw.py).
 """
 
 from __future__ import annotations
@@ -47,6 +68,9 @@ import numpy as np
 from tether_expert.model.packing import ARM_DIMS, GRIPPER_DIMS
 
 EE_POS = slice(7, 10)   # codec.layout.EE_POS (the codec loads Pinocchio; sampling must not)
+EE_ROTVEC = slice(10, 13)  # codec.layout.EE_ROTVEC: an action's turn (rotation vector)
+EE_ROT6D = slice(10, 16)   # codec.layout.EE_ROT6D: the state's R, x column then y column
+QUARTER = np.pi / 2
 # An arm counts as open when its normalised gripper state (quantiles [q01, q99] -> [-1, 1]) is at
 # least this: the top eighth of its range. UR5e (0 .. 0.04 m per finger): >= 0.035, where a 5 cm
 # cube holds the fingers at about 0.025. Both sides use the same rule on the same state.
@@ -86,6 +110,59 @@ def anchor_roles(state_norm: np.ndarray, target: np.ndarray | None, blocks, ee_t
         else:
             roles.append(CARRY if carry else None)
     return roles
+
+
+def target_yaw(target: np.ndarray) -> float:
+    """The yaw (rad, within an eighth turn of 0) that a target's (cos 4psi, sin 4psi) features
+    say; 0 where both are 0."""
+    t = np.asarray(target, np.float64).reshape(-1)
+    return float(np.arctan2(t[3], t[2]) / 4.0)
+
+
+def hand_yaw(state_block: np.ndarray) -> float:
+    """The hand's turn about the base z axis (rad) from its canonical state block [ARM_DIMS]:
+    the twist of R about z, atan2(R10 - R01, R00 + R11), the angle of Rz in R = Rz(a) S with
+    S about a horizontal axis. Turning the hand by Rz(d) adds d, whatever its tilt."""
+    r6 = np.asarray(state_block, np.float64)[EE_ROT6D]
+    x, y = r6[:3], r6[3:]
+    return float(np.arctan2(x[1] - y[0], x[0] + y[1]))
+
+
+def yaw_turn(state_block: np.ndarray, target: np.ndarray) -> float:
+    """The least turn (rad) about the base z axis that squares a hand to the target's faces,
+    in [-pi/4, pi/4)."""
+    return float((target_yaw(target) - hand_yaw(state_block) + QUARTER / 2) % QUARTER
+                 - QUARTER / 2)
+
+
+def yaw_turns(state: np.ndarray, state_norm: np.ndarray, target: np.ndarray | None, blocks,
+              ee_types=(), *, receiver: str = "") -> list[float]:
+    """Per arm block in `blocks`: the turn D that anchor_yaw models a REACH arm's rotation
+    from (`yaw_turn`), 0 for the others."""
+    state = np.asarray(state, np.float64).reshape(-1)
+    roles = anchor_roles(state_norm, target, blocks, ee_types, receiver=receiver)
+    return [yaw_turn(state[b * ARM_DIMS:(b + 1) * ARM_DIMS], target) if role == REACH else 0.0
+            for b, role in zip(blocks, roles)]
+
+
+def turn_chunk(chunk: np.ndarray, turns, reference_poses: np.ndarray, calibrated: bool, blocks,
+               sign: float) -> np.ndarray:
+    """A canonical chunk [H, 80] with each block's rotation slots turned by Rz(sign * D) in
+    the base frame, D from `turns` (per block; 0 leaves it): r' = R_c^T rotvec(Rz(sign D)
+    exp(R_c r)). sign -1 is the modelled frame (training, an RTC prefix), +1 back."""
+    from scipy.spatial.transform import Rotation
+
+    out = np.array(chunk, np.float64, copy=True)
+    refs = np.asarray(reference_poses, np.float64)
+    for i, (b, d) in enumerate(zip(blocks, turns)):
+        if d == 0.0:
+            continue
+        rv = slice(b * ARM_DIMS + EE_ROTVEC.start, b * ARM_DIMS + EE_ROTVEC.stop)
+        rot = refs[i][:3, :3] if calibrated else np.eye(3)
+        turned = Rotation.from_rotvec([0.0, 0.0, sign * d]) * Rotation.from_rotvec(
+            out[:, rv] @ rot.T)
+        out[:, rv] = turned.as_rotvec() @ rot
+    return out
 
 
 def anchor_offset(state: np.ndarray, state_norm: np.ndarray, target: np.ndarray | None,

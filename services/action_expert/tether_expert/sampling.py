@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from tether_expert.anchor import anchor_offset
+from tether_expert.anchor import anchor_offset, turn_chunk, yaw_turns
 from tether_expert.model.dit import ActionExpert, ExpertContext
 from tether_expert.model.packing import CANONICAL_DIM, arm_blocks, pack, unpack
 from tether_expert.normalize import NormStats, clip_normalized, relative_dims
@@ -163,6 +163,21 @@ def build_context(inp: PolicyInputs, stats: NormStats, token_dim: int,
     return ctx, blocks, offset
 
 
+def anchor_turns(inp: PolicyInputs, stats: NormStats, blocks: list[int], receiver: str
+                 ) -> list[float] | None:
+    """Per arm block, the turn ExpertConfig.anchor_yaw models a reaching arm's rotation from
+    (`tether_expert.anchor.yaw_turns`); None where no arm is turned. `inp` is checked by
+    build_context first."""
+    if inp.target is None:
+        return None
+    state = np.asarray(inp.state, np.float64).reshape(-1)
+    smask = np.asarray(inp.mask if inp.state_mask is None else inp.state_mask, bool).reshape(-1)
+    state_n = np.where(smask, stats.normalize(np.where(smask, state, 0.0)), 0.0)
+    turns = yaw_turns(state, state_n, np.asarray(inp.target, np.float64), blocks,
+                      inp.ee_types, receiver=receiver)
+    return turns if any(turns) else None
+
+
 def valid_noise_scale(scale: float) -> bool:
     """A sampling temperature `sample` accepts: finite and >= 0."""
     return math.isfinite(scale) and scale >= 0
@@ -188,6 +203,7 @@ def sample(model: ActionExpert, inp: PolicyInputs, stats: NormStats, *, num_step
                                         anchor=cfg.anchor_target, carry=cfg.anchor_carry,
                                         height=cfg.anchor_height,
                                         receiver=cfg.anchor_receiver)
+    turns = anchor_turns(inp, stats, blocks, cfg.anchor_receiver) if cfg.anchor_yaw else None
     mask80 = np.asarray(inp.mask, bool)
     if noise is None:
         g = torch.Generator().manual_seed(seed) if seed is not None else None
@@ -200,6 +216,8 @@ def sample(model: ActionExpert, inp: PolicyInputs, stats: NormStats, *, num_step
     y = w_idx = None
     if rtc is not None:
         y80 = align_prefix(rtc.prefix, rtc.prefix_start_step, chunk_step, h)
+        if turns is not None:       # the prefix in the frame the chunk is modelled in
+            y80 = turn_chunk(y80, turns, inp.reference_poses, bool(inp.calibrated), blocks, -1.0)
         y_n = np.where(mask80, stats.normalize_action(np.where(mask80, y80, 0.0)), 0.0)
         if offset is not None:
             y_n = y_n - offset
@@ -238,4 +256,6 @@ def sample(model: ActionExpert, inp: PolicyInputs, stats: NormStats, *, num_step
     if offset is not None:
         out_n = out_n + offset
     out = stats.unnormalize_action(clip_normalized(out_n))
+    if turns is not None:
+        out = turn_chunk(out, turns, inp.reference_poses, bool(inp.calibrated), blocks, 1.0)
     return np.where(mask80, out, 0.0).astype(np.float32)

@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from tether_expert.model.dit import ExpertContext
-from tether_expert.model.packing import CANONICAL_DIM, GRIPPER_DIMS, pack
+from tether_expert.model.packing import CANONICAL_DIM, GRIPPER_DIMS, pack, unpack
 from tether_expert.normalize import NormStats, relative_dims
 from tether_vlm.images import to_patches
 from tether_vlm.prompt import Prompt, prompt_text
@@ -223,17 +223,19 @@ def reaches_target(s, stats: dict[str, NormStats], *, receiver: str = "") -> boo
 
 
 def anchor_actions(batch: Batch, samples, stats: dict[str, NormStats], *, reach: bool = True,
-                   carry: bool = False, height: bool = False, receiver: str = ""
-                   ) -> torch.Tensor:
+                   carry: bool = False, height: bool = False, receiver: str = "",
+                   yaw: bool = False) -> torch.Tensor:
     """The batch's modelled actions under ExpertConfig.anchor_target (`reach`),
-    anchor_carry (`carry`), anchor_height (`height`) and anchor_receiver (`receiver`): each
-    sample's chunk minus its anchor shift (`tether_expert.anchor`), computed from the clean
-    state and the target the expert reads (`batch.target_in`, noise and dropout included),
-    exactly as sampling adds it back from the served state and target."""
-    from tether_expert.anchor import anchor_offset
+    anchor_carry (`carry`), anchor_height (`height`), anchor_receiver (`receiver`) and
+    anchor_yaw (`yaw`): each sample's chunk minus its anchor shift, its reaching arms' rotation
+    turned back by the turn still needed (`tether_expert.anchor`), both computed from the
+    clean state and the target the expert reads (`batch.target_in`, noise and dropout
+    included), exactly as sampling adds them back from the served state and target."""
+    from tether_expert.anchor import anchor_offset, turn_chunk, yaw_turns
 
     if reach and batch.target_in is None:
         raise ValueError("anchor_actions needs the batch's target input (target_in)")
+    blocks = list(samples[0].blocks)
     shifts = []
     for i, s in enumerate(samples):
         n = stats[s.prompt.embodiment]
@@ -243,10 +245,21 @@ def anchor_actions(batch: Batch, samples, stats: dict[str, NormStats], *, reach:
         shift = anchor_offset(s.state, state_n, target, s.reference_poses, s.calibrated,
                               s.blocks, *n.action_range(), reach=reach, carry=carry,
                               height=height, ee_types=s.ee_types, receiver=receiver)
-        shifts.append(np.where(s.action_mask, shift, 0.0))
-    packed = pack(torch.as_tensor(np.stack(shifts), dtype=batch.actions.dtype),
-                  list(samples[0].blocks), batch.actions.shape[-1])
-    return batch.actions - packed[:, None]
+        shift = np.broadcast_to(np.where(s.action_mask, shift, 0.0),
+                                (batch.actions.shape[1], len(shift)))
+        turns = yaw_turns(s.state, state_n, target, s.blocks, s.ee_types,
+                          receiver=receiver) if yaw and target is not None else []
+        if any(turns):
+            # the turn is a composition, so on the unnormalised chunk (rotation slots only)
+            y_n = unpack(batch.actions[i], blocks).double().numpy()
+            y = n.unnormalize_action(y_n)
+            turned = turn_chunk(y, turns, s.reference_poses, s.calibrated, s.blocks, -1.0)
+            delta = n.normalize_action(y, clip=False) - n.normalize_action(turned, clip=False)
+            shift = shift + np.where(s.action_mask, delta, 0.0)
+        shifts.append(shift)
+    packed = pack(torch.as_tensor(np.stack(shifts), dtype=batch.actions.dtype), blocks,
+                  batch.actions.shape[-1])
+    return batch.actions - packed
 
 
 def expert_context(batch: Batch, feats: Features) -> ExpertContext:

@@ -97,6 +97,7 @@ class TrainConfig:
     anchor_carry: bool = False     # ExpertConfig.anchor_carry
     anchor_height: bool = False    # ExpertConfig.anchor_height
     anchor_receiver: str = ""      # ExpertConfig.anchor_receiver
+    anchor_yaw: bool = False       # ExpertConfig.anchor_yaw
     target_noise: float = 0.015
     target_dropout: float = 0.15
     scene_views: tuple[str, ...] = ()  # scene_views.py files: localisation-only samples
@@ -165,6 +166,9 @@ class TrainConfig:
         if self.anchor_receiver and not self.anchor_target:
             raise TrainError("anchor_receiver keeps one arm out of anchor_target's anchoring: "
                              "it needs anchor_target (--anchor-target)")
+        if self.anchor_yaw and not self.anchor_target:
+            raise TrainError("anchor_yaw turns a reaching arm by the target's yaw: it needs "
+                             "anchor_target (--anchor-target)")
         if not (0 <= self.target_noise < 1 and 0 <= self.target_dropout <= 1):
             raise TrainError(f"target_noise {self.target_noise} (metres) in [0, 1), "
                              f"target_dropout {self.target_dropout} in [0, 1]")
@@ -284,14 +288,14 @@ def initial_policy(init: str, seed: int, image_size: int = 0, relative_joints: b
                    target_token: bool = False, action_mode: str = "joint",
                    target_input: bool = False, anchor_target: bool = False,
                    anchor_carry: bool = False, anchor_height: bool = False,
-                   anchor_receiver: str = ""):
+                   anchor_receiver: str = "", anchor_yaw: bool = False):
     """A preset name builds an untrained policy from `seed` (at `image_size` when > 0, with
     relative joint targets if asked); a directory loads a checkpoint (whose image size, target
     parameterisation and action mode its weights fix). `target_token` on a text-first
     checkpoint without one adds a fresh one (`with_target_token`), and `target_input` on an
     expert without it a fresh input MLP (`with_target_input`); `anchor_target`,
-    `anchor_carry`, `anchor_height` and `anchor_receiver` have no weights, so they can be
-    turned on for a loaded checkpoint."""
+    `anchor_carry`, `anchor_height`, `anchor_receiver` and `anchor_yaw` have no weights, so
+    they can be turned on for a loaded checkpoint."""
     from tether_expert.checkpoint import POLICY_PRESETS, build_policy, load_checkpoint, policy_preset
 
     if init in POLICY_PRESETS:
@@ -308,7 +312,7 @@ def initial_policy(init: str, seed: int, image_size: int = 0, relative_joints: b
             expert = replace(expert, relative_joints=relative_joints, state_input=state_input,
                              target_input=target_input, anchor_target=anchor_target,
                              anchor_carry=anchor_carry, anchor_height=anchor_height,
-                             anchor_receiver=anchor_receiver)
+                             anchor_receiver=anchor_receiver, anchor_yaw=anchor_yaw)
         return build_policy(replace(pc, action_mode=action_mode, expert=expert), seed=seed)
     path = Path(init)
     if not (path / "config.json").exists():
@@ -350,7 +354,8 @@ def initial_policy(init: str, seed: int, image_size: int = 0, relative_joints: b
     ecfg = replace(e, anchor_target=anchor_target or e.anchor_target,
                    anchor_carry=anchor_carry or e.anchor_carry,
                    anchor_height=anchor_height or e.anchor_height,
-                   anchor_receiver=anchor_receiver or e.anchor_receiver)
+                   anchor_receiver=anchor_receiver or e.anchor_receiver,
+                   anchor_yaw=anchor_yaw or e.anchor_yaw)
     if ecfg != e:   # turned on here: no weights to add, only the frame the chunk is modelled in
         pol.expert.cfg, pol.cfg = ecfg, replace(pol.cfg, expert=ecfg)
     return pol
@@ -371,7 +376,8 @@ class Trainer:
         self.policy = initial_policy(cfg.init, cfg.seed, cfg.image_size, cfg.relative_joints,
                                      cfg.state_input, cfg.text_first, cfg.target_token,
                                      cfg.action_mode, cfg.target_input, cfg.anchor_target,
-                                     cfg.anchor_carry, cfg.anchor_height, cfg.anchor_receiver)
+                                     cfg.anchor_carry, cfg.anchor_height, cfg.anchor_receiver,
+                                     cfg.anchor_yaw)
         pc = self.policy.cfg
         self.ds = EpisodeDataset(list(cfg.episodes), DatasetConfig(
             chunk_len=pc.chunk_len, image_size=pc.vlm.image_size, stride=cfg.stride,
@@ -486,7 +492,7 @@ class Trainer:
         if ecfg.anchor_target or ecfg.anchor_carry:
             b.actions = anchor_actions(b, samples, self.policy.stats, reach=ecfg.anchor_target,
                                        carry=ecfg.anchor_carry, height=ecfg.anchor_height,
-                                       receiver=ecfg.anchor_receiver)
+                                       receiver=ecfg.anchor_receiver, yaw=ecfg.anchor_yaw)
         if train:
             b.images = self.aug.images(b.images)
             if b.history is not None:

@@ -56,6 +56,10 @@ class ExpertConfig:
     # never anchored at the target: it works in the carry frame (tether_expert.anchor). ALOHA's
     # transfer: "left". "" = every open arm reaches.
     anchor_receiver: str = ""
+    # A reaching arm's rotation is also modelled from the turn that squares its hand to the
+    # target's yaw (tether_expert.anchor): a reach ends at no turn left in every scene, and the
+    # served yaw enters the chunk exactly. Needs anchor_target.
+    anchor_yaw: bool = False
 
     def __post_init__(self) -> None:
         if self.anchor_target and not self.target_input:
@@ -70,6 +74,9 @@ class ExpertConfig:
         if self.anchor_receiver and not self.anchor_target:
             raise ConfigError("anchor_receiver keeps one arm out of anchor_target's anchoring: "
                               "it needs anchor_target")
+        if self.anchor_yaw and not self.anchor_target:
+            raise ConfigError("anchor_yaw turns a reaching arm by the target's yaw: it needs "
+                              "anchor_target")
         if self.heads * self.head_dim != self.hidden:
             raise ConfigError(f"heads*head_dim = {self.heads * self.head_dim} != hidden {self.hidden}")
         rope = self.head_dim - self.cape_dims
