@@ -90,7 +90,7 @@ def test_the_turn_left_is_the_grasp_yaw_at_home_and_none_at_the_grasp(rig) -> No
         right = ep.states[:, RIGHT * 29:(RIGHT + 1) * 29]
         home, grasp = yaw_turn(right[0], ep.target), yaw_turn(right[ep.grasp], ep.target)
         # home's hand is turned 180 deg, a multiple of the quarter turn; at the grasp it
-        # points down, tilted 90 deg from home, and the twist still reads its turn
+        # points down (its x axis vertical), and its y axis still reads the turn
         assert home == pytest.approx(grasp_yaw(ep.yaw), abs=1e-3), deg
         assert abs(grasp) <= DEMO_YAW_NOISE + 0.01, (deg, math.degrees(grasp))
         assert _turns(rig, ep, 0) == [0.0, pytest.approx(home)], "the receiver is not turned"
@@ -128,6 +128,37 @@ def test_a_reach_ends_at_one_modelled_turn_in_every_scene(rig) -> None:
           f"anchored, {np.degrees(plain_spread):.1f} deg plain")
     assert spread <= DEMO_YAW_NOISE, np.degrees(spread)
     assert plain_spread > 0.5, np.degrees(plain_spread)
+
+
+def test_ur5e_reads_its_turn_at_home_where_a_twist_would_not() -> None:
+    """UR5e's home hand points straight down, half a turn about the base x axis from the
+    base frame's orientation: a twist about z is undefined there; the hand's axes read 0, and
+    a turn about base z by d reads d, at home and tilted."""
+    from scipy.spatial.transform import Rotation
+
+    from tether_expert.anchor import hand_yaw
+    from tether_sim.embodiment import describe_scene
+    from tether_sim.gateway import build_scene
+    from tether_sim.ik import Kinematics
+
+    scene = build_scene("ur5e")
+    kin = Kinematics(describe_scene(scene, width=64, height=64, camera_rate_hz=10,
+                                    control_rate_hz=500))
+    _, r = kin.fk(0, scene.home)
+    assert abs(r[0, 0] + r[1, 1]) < 0.01 and abs(r[1, 0] - r[0, 1]) < 0.01, "a twist: 0/0"
+    for tilt in (np.eye(3), Rotation.from_euler("xy", [0.3, -0.4]).as_matrix()):
+        for d in (-0.7, -0.2, 0.0, 0.3, 0.75):
+            turned = Rotation.from_euler("z", d).as_matrix() @ r @ tilt
+            got = (hand_yaw(_block(turned)) - hand_yaw(_block(r @ tilt)) + np.pi / 4) \
+                % (np.pi / 2) - np.pi / 4
+            assert got == pytest.approx((d + np.pi / 4) % (np.pi / 2) - np.pi / 4, abs=1e-9)
+    assert hand_yaw(_block(r)) == pytest.approx(0.0, abs=0.01)
+
+
+def _block(r: np.ndarray) -> np.ndarray:
+    block = np.zeros(29)
+    block[10:16] = np.concatenate([r[:, 0], r[:, 1]])
+    return block
 
 
 def test_sampling_adds_the_yaw_shift_back(rig) -> None:

@@ -50,15 +50,19 @@ by what its target input says. Anchored, the modelled rotation is Rz(-D) R_k R_o
 axes): the same at a reach's end in every scene, and the served yaw enters the chunk exactly.
 
 D = wrap(psi_t - psi_hand): psi_t = atan2(sin 4psi, cos 4psi) / 4 from the target's yaw
-features, psi_hand the twist of the hand's orientation about the base z axis (`hand_yaw`),
-wrapped to the least turn (the cube's faces repeat every quarter turn; as the demonstrator's
-`grasp_yaw`). The twist is exact under any tilt: ALOHA's hand goes from pointing forward at
-home to pointing down at the grasp, and its x axis, the first thing one would measure, is
-vertical there. It is a composition, not a shift (rotation vectors do not add), so it is
-applied to the unnormalised chunk (`turn_chunk`): training turns the demonstrated chunk by -D,
-sampling turns the sampled one by +D and an RTC prefix by -D. It assumes the hand grasps at
-psi_hand a multiple of a quarter turn from the cube's faces at yaw 0, as ALOHA's and UR5e's
-demonstrators do (tests/test_anchor_yaw.py).
+features, psi_hand the yaw of the hand's horizontal axes (`hand_yaw`), wrapped to the least
+turn (the cube's faces repeat every quarter turn; as the demonstrator's `grasp_yaw`). A hand
+that grasps from above has its approach axis vertical and the two others horizontal, so at
+least one of its x and y axes reads the turn (ALOHA's x axis points forward at home and down at
+the grasp; UR5e's z axis points down throughout). The twist about z, atan2(R10 - R01,
+R00 + R11), needs no axis but is undefined for a hand turned half a turn about a horizontal
+axis: UR5e's home.
+
+It is a composition, not a shift (rotation vectors do not add), so it is applied to the
+unnormalised chunk (`turn_chunk`): training turns the demonstrated chunk by -D, sampling turns
+the sampled one by +D and an RTC prefix by -D. It assumes the hand grasps a cube at yaw 0 with
+psi_hand a multiple of a quarter turn, as ALOHA's and UR5e's demonstrators do
+(tests/test_anchor_yaw.py).
 """
 
 from __future__ import annotations
@@ -120,12 +124,17 @@ def target_yaw(target: np.ndarray) -> float:
 
 
 def hand_yaw(state_block: np.ndarray) -> float:
-    """The hand's turn about the base z axis (rad) from its canonical state block [ARM_DIMS]:
-    the twist of R about z, atan2(R10 - R01, R00 + R11), the angle of Rz in R = Rz(a) S with
-    S about a horizontal axis. Turning the hand by Rz(d) adds d, whatever its tilt."""
+    """The hand's turn about the base z axis (rad, modulo a quarter turn, in [-pi/4, pi/4))
+    from its canonical state block [ARM_DIMS]: the yaws of its x and y axes in the base
+    frame's horizontal plane, averaged modulo a quarter turn (as 4x angles) with weights their
+    horizontal length squared, so an axis that points up or down counts for nothing. Turning
+    the hand by Rz(d) adds d to both, whatever its tilt."""
     r6 = np.asarray(state_block, np.float64)[EE_ROT6D]
-    x, y = r6[:3], r6[3:]
-    return float(np.arctan2(x[1] - y[0], x[0] + y[1]))
+    c = s = 0.0
+    for v in (r6[:3], r6[3:]):
+        w, a = v[0] ** 2 + v[1] ** 2, np.arctan2(v[1], v[0])
+        c, s = c + w * np.cos(4 * a), s + w * np.sin(4 * a)
+    return float(np.arctan2(s, c) / 4.0)
 
 
 def yaw_turn(state_block: np.ndarray, target: np.ndarray) -> float:
