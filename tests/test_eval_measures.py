@@ -328,6 +328,37 @@ def test_episode_trace_records_the_gripper_path_and_plots_it(tmp_path) -> None:
     assert png.read_bytes()[:4] == b"\x89PNG"
 
 
+def test_a_demonstrated_aloha_grasp_reads_square_to_the_faces() -> None:
+    """ALOHA's hand points forward at home and straight down at a grasp (its x axis vertical):
+    the demonstrator's transfer plans, for cubes turned -38 to +62 deg, close within its grasp
+    jitter (0.08 rad) of square to the faces, and Progress reads that, not the 29-39 deg that
+    the x axis's yaw alone read."""
+    import math
+
+    from test_anchor_yaw import _status
+    from tether_sim.demonstrator import plan_aloha_transfer
+    from tether_sim.embodiment import describe_scene
+    from tether_sim.gateway import build_scene
+    from tether_sim.ik import Kinematics
+    from tether_training.evaluate import Progress
+
+    scene = build_scene("aloha")
+    desc = describe_scene(scene, width=64, height=64, camera_rate_hz=10, control_rate_hz=500)
+    kin = Kinematics(desc)
+    for deg in (-38.0, -12.0, 7.0, 30.0, 62.0):
+        st = _status(math.radians(deg))
+        plan = plan_aloha_transfer(desc, kin, st, scene.home.copy(), np.random.default_rng(0))
+        p = Progress(kin, st)
+        closed = None
+        for q in plan.waypoints:
+            p.update(st, q)
+            if p.first_close_yaw_off_deg is not None:
+                closed = p.first_close_yaw_off_deg
+                break
+        assert closed is not None, deg
+        assert closed <= math.degrees(0.08) + 0.5, (deg, closed)
+
+
 def test_yaw_error_is_the_quarter_turn_difference() -> None:
     from tether_training.served_target import yaw_error_deg
 

@@ -123,18 +123,24 @@ def target_yaw(target: np.ndarray) -> float:
     return float(np.arctan2(t[3], t[2]) / 4.0)
 
 
-def hand_yaw(state_block: np.ndarray) -> float:
-    """The hand's turn about the base z axis (rad, modulo a quarter turn, in [-pi/4, pi/4))
-    from its canonical state block [ARM_DIMS]: the yaws of its x and y axes in the base
-    frame's horizontal plane, averaged modulo a quarter turn (as 4x angles) with weights their
-    horizontal length squared, so an axis that points up or down counts for nothing. Turning
-    the hand by Rz(d) adds d to both, whatever its tilt."""
-    r6 = np.asarray(state_block, np.float64)[EE_ROT6D]
+def axes_yaw(x_axis: np.ndarray, y_axis: np.ndarray) -> float:
+    """A frame's turn about the base z axis (rad, modulo a quarter turn, in [-pi/4, pi/4))
+    from its x and y axes in the base frame: their yaws in the horizontal plane, averaged
+    modulo a quarter turn (as 4x angles) with weights their horizontal length squared, so an
+    axis that points up or down counts for nothing. Turning the frame by Rz(d) adds d to both,
+    whatever its tilt."""
     c = s = 0.0
-    for v in (r6[:3], r6[3:]):
+    for v in (np.asarray(x_axis, np.float64), np.asarray(y_axis, np.float64)):
         w, a = v[0] ** 2 + v[1] ** 2, np.arctan2(v[1], v[0])
         c, s = c + w * np.cos(4 * a), s + w * np.sin(4 * a)
     return float(np.arctan2(s, c) / 4.0)
+
+
+def hand_yaw(state_block: np.ndarray) -> float:
+    """`axes_yaw` of a hand from its canonical state block [ARM_DIMS] (rot6D: R's x column,
+    then its y column)."""
+    r6 = np.asarray(state_block, np.float64)[EE_ROT6D]
+    return axes_yaw(r6[:3], r6[3:])
 
 
 def yaw_turn(state_block: np.ndarray, target: np.ndarray) -> float:

@@ -202,8 +202,13 @@ def target_object(status):
 
 
 def tool_yaw(rot: np.ndarray) -> float:
-    """Yaw (rad) of a tool frame's x axis in the base frame's horizontal plane."""
-    return float(np.arctan2(rot[1, 0], rot[0, 0]))
+    """Yaw (rad) of a tool frame about the base z axis, modulo a quarter turn
+    (`tether_expert.anchor.axes_yaw`). Not its x axis alone: ALOHA's points straight down at
+    a grasp, and its yaw there read a demonstrated grasp as 29-39 deg off the faces (sessions
+    40-41's measure until this)."""
+    from tether_expert.anchor import axes_yaw
+
+    return axes_yaw(rot[:, 0], rot[:, 1])
 
 
 class Progress:
