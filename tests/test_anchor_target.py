@@ -5,9 +5,9 @@ the gripper is open, and (with anchor_carry) its base-frame position while it is
 anchor_height the height is the hand's z in the base frame; otherwise it is unchanged;
 sampling adds exactly that shift back (and aims an RTC prefix under it);
 training subtracts the same shift from the demonstrated chunk, and with anchor_yaw turns a
-reaching arm's rotation back by the turn it still needs (the ALOHA side:
-tests/test_anchor_yaw.py); an anchored checkpoint is served by the real processes; and the
-configurations that cannot work are refused."""
+reaching arm's rotation back by its turn to the target's yaw, a carrying arm's by its turn to
+yaw 0 (the ALOHA side: tests/test_anchor_yaw.py); an anchored checkpoint is served by the real
+processes; and the configurations that cannot work are refused."""
 
 from __future__ import annotations
 
@@ -250,18 +250,17 @@ def test_training_subtracts_the_shift_and_serves_anchored(recording, tmp_path,  
         assert np.abs(want).max() > 0, "every sample is anchored: open at the target, " \
             "closed at the base origin"
         opened += reaches_target(s, tr.policy.stats)
-        # the yaw anchor: a reaching arm's demonstrated rotation turned by -D (anchor.py)
-        (d,) = yaw_turns(s.state, sn, s.target, s.blocks, s.ee_types)
+        # the yaw anchor: the demonstrated rotation turned by -D (anchor.py), D the turn to
+        # the target's yaw while reaching, to yaw 0 while carrying
+        (d,) = yaw_turns(s.state, sn, s.target, s.blocks, s.ee_types, carry=True)
         y = stats.unnormalize_action(unpack(plain.actions[i], s.blocks).double().numpy())
         modelled = stats.normalize_action(turn_chunk(y, [d], s.reference_poses, s.calibrated,
                                                      s.blocks, -1.0), clip=False)
         np.testing.assert_allclose(b.actions[i].numpy()[:, 0, rot], modelled[:, rot], atol=1e-4)
         turned += d != 0.0
-        if d == 0.0:
-            np.testing.assert_allclose(diff[:, rot], 0.0, atol=1e-6)
     print(f"\n{opened} of {len(samples)} samples with the gripper open, {turned} turned")
     assert len(samples) > opened >= len(samples) // 2, opened
-    assert turned == opened, (turned, opened)
+    assert turned == len(samples), turned       # reaching or carrying, every one is turned
     monkeypatch.undo()
     assert np.isfinite(tr.step())
     ck = tr.save()

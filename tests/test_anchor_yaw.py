@@ -2,9 +2,11 @@
 demonstrator's ALOHA transfer plans and the real codec, the right arm's turn still needed at
 home is the cube's grasp yaw, and at the end of its descent none is left; so a chunk from home
 to the grasp, modelled under the anchor, ends at the same rotation for cubes turned
-differently, where unanchored it ends at each cube's own; the receiving (left) arm is never
-turned; sampling turns the sampled chunk back exactly; and anchor_yaw without anchor_target
-is refused. (Training's side, on the UR5e recording: tests/test_anchor_target.py.)"""
+differently, where unanchored it ends at each cube's own; so does the carry that turns the
+cube square to the base again; the receiving (left) arm, at home, is not turned; sampling
+turns the sampled chunk back exactly; UR5e's straight-down hand reads its turn; and
+anchor_yaw without anchor_target is refused. (Training's side, on the UR5e recording:
+tests/test_anchor_target.py.)"""
 
 from __future__ import annotations
 
@@ -65,7 +67,10 @@ def _episode(rig, yaw_deg: float) -> SimpleNamespace:
                       and i < names.index("close"))
     states = np.stack([rig.codec.encode_state(q) for q in plan.waypoints]).astype(np.float64)
     q01, q99 = np.quantile(states, 0.01, axis=0), np.quantile(states, 0.99, axis=0)
+    close_end = max(i for i, n in enumerate(names) if n == "close" and i < names.index("lift"))
+    carry_end = max(i for i, n in enumerate(names) if n == "carry" and i < names.index("lower"))
     return SimpleNamespace(q=np.asarray(plan.waypoints), states=states, grasp=descend_end,
+                           closed=close_end, carried=carry_end,
                            target=np.array([*CUBE_XY, math.cos(4 * yaw), math.sin(4 * yaw)]),
                            stats=NormStats(q01, np.maximum(q99, q01 + 1e-6)), yaw=yaw)
 
@@ -74,7 +79,7 @@ def _turns(rig, ep, i: int) -> list[float]:
     from tether_expert.anchor import yaw_turns
 
     return yaw_turns(ep.states[i], ep.stats.normalize(ep.states[i]), ep.target, [LEFT, RIGHT],
-                     rig.codec.ee_types, receiver="left")
+                     rig.codec.ee_types, carry=True, receiver="left")
 
 
 def _rot(block: int) -> slice:
@@ -93,7 +98,8 @@ def test_the_turn_left_is_the_grasp_yaw_at_home_and_none_at_the_grasp(rig) -> No
         # points down (its x axis vertical), and its y axis still reads the turn
         assert home == pytest.approx(grasp_yaw(ep.yaw), abs=1e-3), deg
         assert abs(grasp) <= DEMO_YAW_NOISE + 0.01, (deg, math.degrees(grasp))
-        assert _turns(rig, ep, 0) == [0.0, pytest.approx(home)], "the receiver is not turned"
+        # the receiver, in the carry frame, is turned to yaw 0, where its home already is
+        assert _turns(rig, ep, 0) == [pytest.approx(0.0, abs=1e-6), pytest.approx(home)]
         print(f"\ncube {deg:+.0f} deg: {math.degrees(home):+.1f} deg to turn at home, "
               f"{math.degrees(grasp):+.1f} deg left at the grasp")
 
@@ -159,6 +165,37 @@ def _block(r: np.ndarray) -> np.ndarray:
     block = np.zeros(29)
     block[10:16] = np.concatenate([r[:, 0], r[:, 1]])
     return block
+
+
+def test_a_carry_ends_at_one_modelled_turn_in_every_scene(rig) -> None:
+    """Observed as the right hand has closed on the cube (turned to its grasp yaw), the chunk
+    to the end of the carry, where the demonstrator has turned it square to the base again to
+    set the cube down for the left arm: turned back by the yaw anchor's carry turn, the same
+    for every cube; unturned, each cube's own turn back."""
+    from tether_expert.anchor import CARRY, anchor_roles, turn_chunk, yaw_turn
+
+    ends, plain = [], []
+    for deg in YAWS_DEG:
+        ep = _episode(rig, deg)
+        i = ep.closed
+        roles = anchor_roles(ep.stats.normalize(ep.states[i]), ep.target, [LEFT, RIGHT],
+                             rig.codec.ee_types, carry=True, receiver="left")
+        assert roles[RIGHT] == CARRY, roles
+        right = ep.states[ep.carried, RIGHT * 29:(RIGHT + 1) * 29]
+        assert abs(yaw_turn(right, np.array([0.0, 0.0, 1.0, 0.0]))) < 0.01, "square at the end"
+        refs = np.stack(rig.codec.reference_camera_poses(ep.q[i]))
+        chunk = rig.codec.encode_actions(ep.q[i:ep.carried + 1], ep.q[i], mode="ee",
+                                         cam_poses=rig.codec.camera_poses(ep.q[i]))
+        modelled = turn_chunk(chunk, _turns(rig, ep, i), refs, True, [LEFT, RIGHT], -1.0)
+        ends.append(modelled[-1, _rot(RIGHT)])
+        plain.append(np.asarray(chunk[-1, _rot(RIGHT)], np.float64))
+    ends, plain = np.array(ends), np.array(plain)
+    spread = np.linalg.norm(ends - ends.mean(0), axis=1).max()
+    plain_spread = np.linalg.norm(plain - plain.mean(0), axis=1).max()
+    print(f"\nmodelled rotation at the carry's end: {np.degrees(spread):.1f} deg from the mean "
+          f"anchored, {np.degrees(plain_spread):.1f} deg plain")
+    assert spread <= 0.02, np.degrees(spread)
+    assert plain_spread > 0.5, np.degrees(plain_spread)
 
 
 def test_sampling_adds_the_yaw_shift_back(rig) -> None:

@@ -78,7 +78,8 @@ def add_arguments(p) -> None:
     p.add_argument("--anchor-yaw", action="store_true",
                    help="with --anchor-target: also model a reaching arm's turn from the one "
                         "that squares its hand to the target's yaw, so a reach ends with no "
-                        "turn left in every scene and the served yaw enters the chunk exactly "
+                        "turn left in every scene and the served yaw enters the chunk exactly; "
+                        "with --anchor-carry a carrying arm's from the turn back to yaw 0 "
                         "(works with --init; see docs/training.md)")
     p.add_argument("--target-noise", type=float, default=0.015, metavar="M",
                    help="std (metres) of the noise on the recorded location the expert reads "

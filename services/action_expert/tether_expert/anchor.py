@@ -49,6 +49,13 @@ and with the true yaw served (an oracle) still 22 deg off the faces: it had not 
 by what its target input says. Anchored, the modelled rotation is Rz(-D) R_k R_obs^T (in camera
 axes): the same at a reach's end in every scene, and the served yaw enters the chunk exactly.
 
+A carrying arm (closed, under `ExpertConfig.anchor_carry`) is turned the same way towards yaw 0
+of the base frame: the demonstrators carry a cube, and ALOHA's right arm sets it down for the
+left one, with its faces square to the base, so a carry ends at one modelled rotation in every
+scene too, not at the turn back from the yaw the cube was picked at (session 41: with only the
+reach anchored, 11 of 16 lifts and 6 successes; the left arm then grasps the cube where it was
+set down, at its own home yaw).
+
 D = wrap(psi_t - psi_hand): psi_t = atan2(sin 4psi, cos 4psi) / 4 from the target's yaw
 features, psi_hand the yaw of the hand's horizontal axes (`hand_yaw`), wrapped to the least
 turn (the cube's faces repeat every quarter turn; as the demonstrator's `grasp_yaw`). A hand
@@ -151,13 +158,22 @@ def yaw_turn(state_block: np.ndarray, target: np.ndarray) -> float:
 
 
 def yaw_turns(state: np.ndarray, state_norm: np.ndarray, target: np.ndarray | None, blocks,
-              ee_types=(), *, receiver: str = "") -> list[float]:
-    """Per arm block in `blocks`: the turn D that anchor_yaw models a REACH arm's rotation
-    from (`yaw_turn`), 0 for the others."""
+              ee_types=(), *, carry: bool = False, receiver: str = "") -> list[float]:
+    """Per arm block in `blocks`: the turn D that anchor_yaw models its rotation from. A REACH
+    arm: the turn that squares the hand to the target (`yaw_turn`). A CARRY arm (`carry`,
+    ExpertConfig.anchor_carry): the turn that squares it to the base frame (yaw 0), where the
+    demonstrator carries and sets a cube down, faces square to the base, whatever yaw it was
+    picked at. Others: 0."""
     state = np.asarray(state, np.float64).reshape(-1)
-    roles = anchor_roles(state_norm, target, blocks, ee_types, receiver=receiver)
-    return [yaw_turn(state[b * ARM_DIMS:(b + 1) * ARM_DIMS], target) if role == REACH else 0.0
-            for b, role in zip(blocks, roles)]
+    roles = anchor_roles(state_norm, target, blocks, ee_types, carry=carry, receiver=receiver)
+    base = np.zeros(4)
+    base[2] = 1.0                                   # yaw features of yaw 0
+    out = []
+    for b, role in zip(blocks, roles):
+        block = state[b * ARM_DIMS:(b + 1) * ARM_DIMS]
+        out.append(yaw_turn(block, target) if role == REACH
+                   else yaw_turn(block, base) if role == CARRY else 0.0)
+    return out
 
 
 def turn_chunk(chunk: np.ndarray, turns, reference_poses: np.ndarray, calibrated: bool, blocks,

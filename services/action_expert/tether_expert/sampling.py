@@ -163,18 +163,17 @@ def build_context(inp: PolicyInputs, stats: NormStats, token_dim: int,
     return ctx, blocks, offset
 
 
-def anchor_turns(inp: PolicyInputs, stats: NormStats, blocks: list[int], receiver: str
-                 ) -> list[float] | None:
+def anchor_turns(inp: PolicyInputs, stats: NormStats, blocks: list[int], receiver: str,
+                 carry: bool = False) -> list[float] | None:
     """Per arm block, the turn ExpertConfig.anchor_yaw models a reaching arm's rotation from
-    (`tether_expert.anchor.yaw_turns`); None where no arm is turned. `inp` is checked by
-    build_context first."""
-    if inp.target is None:
-        return None
+    (`tether_expert.anchor.yaw_turns`; `carry`: ExpertConfig.anchor_carry); None where no arm
+    is turned. `inp` is checked by build_context first."""
     state = np.asarray(inp.state, np.float64).reshape(-1)
     smask = np.asarray(inp.mask if inp.state_mask is None else inp.state_mask, bool).reshape(-1)
     state_n = np.where(smask, stats.normalize(np.where(smask, state, 0.0)), 0.0)
-    turns = yaw_turns(state, state_n, np.asarray(inp.target, np.float64), blocks,
-                      inp.ee_types, receiver=receiver)
+    target = None if inp.target is None else np.asarray(inp.target, np.float64)
+    turns = yaw_turns(state, state_n, target, blocks, inp.ee_types, carry=carry,
+                      receiver=receiver)
     return turns if any(turns) else None
 
 
@@ -203,7 +202,8 @@ def sample(model: ActionExpert, inp: PolicyInputs, stats: NormStats, *, num_step
                                         anchor=cfg.anchor_target, carry=cfg.anchor_carry,
                                         height=cfg.anchor_height,
                                         receiver=cfg.anchor_receiver)
-    turns = anchor_turns(inp, stats, blocks, cfg.anchor_receiver) if cfg.anchor_yaw else None
+    turns = anchor_turns(inp, stats, blocks, cfg.anchor_receiver, cfg.anchor_carry) \
+        if cfg.anchor_yaw else None
     mask80 = np.asarray(inp.mask, bool)
     if noise is None:
         g = torch.Generator().manual_seed(seed) if seed is not None else None

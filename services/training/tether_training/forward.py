@@ -247,8 +247,8 @@ def anchor_actions(batch: Batch, samples, stats: dict[str, NormStats], *, reach:
                               height=height, ee_types=s.ee_types, receiver=receiver)
         shift = np.broadcast_to(np.where(s.action_mask, shift, 0.0),
                                 (batch.actions.shape[1], len(shift)))
-        turns = yaw_turns(s.state, state_n, target, s.blocks, s.ee_types,
-                          receiver=receiver) if yaw and target is not None else []
+        turns = yaw_turns(s.state, state_n, target, s.blocks, s.ee_types, carry=carry,
+                          receiver=receiver) if yaw else []
         if any(turns):
             # the turn is a composition, so on the unnormalised chunk (rotation slots only)
             y_n = unpack(batch.actions[i], blocks).double().numpy()

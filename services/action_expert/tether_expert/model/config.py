@@ -58,7 +58,8 @@ class ExpertConfig:
     anchor_receiver: str = ""
     # A reaching arm's rotation is also modelled from the turn that squares its hand to the
     # target's yaw (tether_expert.anchor): a reach ends at no turn left in every scene, and the
-    # served yaw enters the chunk exactly. Needs anchor_target.
+    # served yaw enters the chunk exactly. With anchor_carry, a carrying arm's from the turn
+    # back to yaw 0. Needs anchor_target.
     anchor_yaw: bool = False
 
     def __post_init__(self) -> None:
