@@ -44,17 +44,16 @@ translation is anchored at its position. An ee action's rotation is the turn fro
 observation-time orientation, in camera axes: r_k = R_c^T rotvec(R_k R_obs^T). A grasp turns
 the hand about the base z axis until its fingers are square to the cube's faces, so a reach
 ends at a turn by D, the turn still needed at the observation, a different one in every scene.
-Session 40 found the expert's wrists hardly turned (9 of 15 first closes within 9 deg of home),
-and with the true yaw served (an oracle) still 22 deg off the faces: it had not learned to turn
-by what its target input says. Anchored, the modelled rotation is Rz(-D) R_k R_obs^T (in camera
+The shipped ALOHA expert's first closes were a median 31 deg off the cube's faces in its
+failures and 8 in its successes (session 41, seeds 1016-1031): a learned copy of a
+scene-dependent turn shrinks towards the average one, as the translation's did. Anchored, the modelled rotation is Rz(-D) R_k R_obs^T (in camera
 axes): the same at a reach's end in every scene, and the served yaw enters the chunk exactly.
 
 A carrying arm (closed, under `ExpertConfig.anchor_carry`) is turned the same way towards yaw 0
 of the base frame: the demonstrators carry a cube, and ALOHA's right arm sets it down for the
 left one, with its faces square to the base, so a carry ends at one modelled rotation in every
-scene too, not at the turn back from the yaw the cube was picked at (session 41: with only the
-reach anchored, 11 of 16 lifts and 6 successes; the left arm then grasps the cube where it was
-set down, at its own home yaw).
+scene too, not at the turn back from the yaw the cube was picked at (the left arm then grasps
+the cube where it was set down, at its own home yaw).
 
 D = wrap(psi_t - psi_hand): psi_t = atan2(sin 4psi, cos 4psi) / 4 from the target's yaw
 features, psi_hand the yaw of the hand's horizontal axes (`hand_yaw`), wrapped to the least

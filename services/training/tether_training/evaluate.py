@@ -163,7 +163,7 @@ class EpisodeResult:
     # that tool's yaw against the named object's faces (0-45 deg, a cube's quarter-turn
     # symmetry), from its turn since the episode's start: the demonstrator turns the wrist to
     # within 5 deg of it, and a gripper that closes 30-45 deg off presses on the cube's edges
-    # (session 40: most failed grasps hardly turned the wrist)
+    # (session 41: the shipped ALOHA policy's failed first closes a median 31 deg off)
     first_close_yaw_off_deg: float | None = None
     closes: int = 0                               # gripper closes, all arms together
     # closes after each arm's first, summed (Progress.closes_by_arm): a retry makes it 1+.
