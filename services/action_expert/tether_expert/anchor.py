@@ -46,8 +46,9 @@ the hand about the base z axis until its fingers are square to the cube's faces,
 ends at a turn by D, the turn still needed at the observation, a different one in every scene.
 The shipped ALOHA expert's first closes were a median 31 deg off the cube's faces in its
 failures and 8 in its successes (session 41, seeds 1016-1031): a learned copy of a
-scene-dependent turn shrinks towards the average one, as the translation's did. Anchored, the modelled rotation is Rz(-D) R_k R_obs^T (in camera
-axes): the same at a reach's end in every scene, and the served yaw enters the chunk exactly.
+scene-dependent turn shrinks towards the average one, as the translation's did. Anchored, the
+modelled rotation is Rz(-D) R_k R_obs^T (in camera axes): the same at a reach's end in every
+scene, and the served yaw enters the chunk exactly.
 
 A carrying arm (closed, under `ExpertConfig.anchor_carry`) is turned the same way towards yaw 0
 of the base frame: the demonstrators carry a cube, and ALOHA's right arm sets it down for the

@@ -165,9 +165,10 @@ def build_context(inp: PolicyInputs, stats: NormStats, token_dim: int,
 
 def anchor_turns(inp: PolicyInputs, stats: NormStats, blocks: list[int], receiver: str,
                  carry: bool = False) -> list[float] | None:
-    """Per arm block, the turn ExpertConfig.anchor_yaw models a reaching arm's rotation from
-    (`tether_expert.anchor.yaw_turns`; `carry`: ExpertConfig.anchor_carry); None where no arm
-    is turned. `inp` is checked by build_context first."""
+    """Per arm block, the turn ExpertConfig.anchor_yaw models that arm's rotation from
+    (`tether_expert.anchor.yaw_turns`: reaching arms to the target's yaw, with `carry`,
+    ExpertConfig.anchor_carry, carrying arms to yaw 0); None where no arm is turned. `inp` is
+    checked by build_context first."""
     state = np.asarray(inp.state, np.float64).reshape(-1)
     smask = np.asarray(inp.mask if inp.state_mask is None else inp.state_mask, bool).reshape(-1)
     state_n = np.where(smask, stats.normalize(np.where(smask, state, 0.0)), 0.0)

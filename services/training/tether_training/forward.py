@@ -227,10 +227,11 @@ def anchor_actions(batch: Batch, samples, stats: dict[str, NormStats], *, reach:
                    yaw: bool = False) -> torch.Tensor:
     """The batch's modelled actions under ExpertConfig.anchor_target (`reach`),
     anchor_carry (`carry`), anchor_height (`height`), anchor_receiver (`receiver`) and
-    anchor_yaw (`yaw`): each sample's chunk minus its anchor shift, its reaching arms' rotation
-    turned back by the turn still needed (`tether_expert.anchor`), both computed from the
-    clean state and the target the expert reads (`batch.target_in`, noise and dropout
-    included), exactly as sampling adds them back from the served state and target."""
+    anchor_yaw (`yaw`): each sample's chunk minus its anchor shift, its reaching (and with
+    `carry` carrying) arms' rotation turned back by their turn (`tether_expert.anchor`), both
+    computed from the clean state and the target the expert reads (`batch.target_in`, noise
+    and dropout included), exactly as sampling adds them back from the served state and
+    target."""
     from tether_expert.anchor import anchor_offset, turn_chunk, yaw_turns
 
     if reach and batch.target_in is None:
