@@ -17,25 +17,14 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
+from test_anchor_receiver import rig  # noqa: F401 (the ALOHA scene, codec and kinematics)
+
 LEFT, RIGHT = 0, 1
 UNIT = (-np.ones(80), np.ones(80))     # action quantiles for which normalised == metres/rad
 CUBE_XY = (0.1, 0.5)
 # cube yaws (deg): both signs, near and far from square, one past the 45 deg wrap
 YAWS_DEG = (-38.0, -12.0, 7.0, 30.0, 62.0)
 DEMO_YAW_NOISE = 0.08                  # rad, demonstrator.pick_place_segments' grasp jitter
-
-
-@pytest.fixture(scope="module")
-def rig():
-    from tether_expert.codec import EmbodimentCodec
-    from tether_sim.embodiment import describe_scene
-    from tether_sim.gateway import build_scene
-    from tether_sim.ik import Kinematics
-
-    scene = build_scene("aloha")
-    desc = describe_scene(scene, width=64, height=64, camera_rate_hz=10, control_rate_hz=500)
-    return SimpleNamespace(scene=scene, desc=desc, kin=Kinematics(desc),
-                           codec=EmbodimentCodec(desc))
 
 
 def _status(yaw: float):
@@ -86,7 +75,7 @@ def _rot(block: int) -> slice:
     return slice(block * 29 + 10, block * 29 + 13)
 
 
-def test_the_turn_left_is_the_grasp_yaw_at_home_and_none_at_the_grasp(rig) -> None:
+def test_the_turn_left_is_the_grasp_yaw_at_home_and_none_at_the_grasp(rig) -> None:  # noqa: F811
     from tether_expert.anchor import yaw_turn
     from tether_sim.demonstrator import grasp_yaw
 
@@ -104,7 +93,7 @@ def test_the_turn_left_is_the_grasp_yaw_at_home_and_none_at_the_grasp(rig) -> No
               f"{math.degrees(grasp):+.1f} deg left at the grasp")
 
 
-def test_a_reach_ends_at_one_modelled_turn_in_every_scene(rig) -> None:
+def test_a_reach_ends_at_one_modelled_turn_in_every_scene(rig) -> None:  # noqa: F811
     """The chunk observed at home, encoded by the real codec: its row at the end of the descent
     holds the right hand's whole turn, tilt and yaw (unanchored: different per cube), and
     turned back by the yaw anchor, the same for every cube up to the demonstrator's jitter.
@@ -167,7 +156,7 @@ def _block(r: np.ndarray) -> np.ndarray:
     return block
 
 
-def test_a_carry_ends_at_one_modelled_turn_in_every_scene(rig) -> None:
+def test_a_carry_ends_at_one_modelled_turn_in_every_scene(rig) -> None:  # noqa: F811
     """Observed as the right hand has closed on the cube (turned to its grasp yaw), the chunk
     to the end of the carry, where the demonstrator has turned it square to the base again to
     set the cube down for the left arm: turned back by the yaw anchor's carry turn, the same
@@ -198,7 +187,7 @@ def test_a_carry_ends_at_one_modelled_turn_in_every_scene(rig) -> None:
     assert plain_spread > 0.5, np.degrees(plain_spread)
 
 
-def test_sampling_adds_the_yaw_shift_back(rig) -> None:
+def test_sampling_adds_the_yaw_shift_back(rig) -> None:  # noqa: F811
     import torch
 
     from tether_expert.anchor import turn_chunk
