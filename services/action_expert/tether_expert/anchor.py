@@ -82,6 +82,7 @@ EE_POS = slice(7, 10)   # codec.layout.EE_POS (the codec loads Pinocchio; sampli
 EE_ROTVEC = slice(10, 13)  # codec.layout.EE_ROTVEC: an action's turn (rotation vector)
 EE_ROT6D = slice(10, 16)   # codec.layout.EE_ROT6D: the state's R, x column then y column
 QUARTER = np.pi / 2
+SQUARE_TO_BASE = np.array([0.0, 0.0, 1.0, 0.0])   # a target's features at yaw 0 (carry's turn)
 # An arm counts as open when its normalised gripper state (quantiles [q01, q99] -> [-1, 1]) is at
 # least this: the top eighth of its range. UR5e (0 .. 0.04 m per finger): >= 0.035, where a 5 cm
 # cube holds the fingers at about 0.025. Both sides use the same rule on the same state.
@@ -166,13 +167,11 @@ def yaw_turns(state: np.ndarray, state_norm: np.ndarray, target: np.ndarray | No
     picked at. Others: 0."""
     state = np.asarray(state, np.float64).reshape(-1)
     roles = anchor_roles(state_norm, target, blocks, ee_types, carry=carry, receiver=receiver)
-    base = np.zeros(4)
-    base[2] = 1.0                                   # yaw features of yaw 0
     out = []
     for b, role in zip(blocks, roles):
         block = state[b * ARM_DIMS:(b + 1) * ARM_DIMS]
         out.append(yaw_turn(block, target) if role == REACH
-                   else yaw_turn(block, base) if role == CARRY else 0.0)
+                   else yaw_turn(block, SQUARE_TO_BASE) if role == CARRY else 0.0)
     return out
 
 

@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from tether_expert.anchor import axes_yaw
 
 from tether_training.demos import embodiment_for
 from tether_training.eval_table import format_table  # noqa: F401 (the CLI's import)
@@ -206,8 +207,6 @@ def tool_yaw(rot: np.ndarray) -> float:
     (`tether_expert.anchor.axes_yaw`). Not its x axis alone: ALOHA's points straight down at
     a grasp, and its yaw there read a demonstrated grasp as 29-39 deg off the faces (sessions
     40-41's measure until this)."""
-    from tether_expert.anchor import axes_yaw
-
     return axes_yaw(rot[:, 0], rot[:, 1])
 
 
