@@ -32,6 +32,8 @@ COMMANDS: list[tuple[str, str, str]] = [
     ("train", "train", "train the tiny policy on recorded episodes (checkpoint + loss curve)"),
     ("train-target", "train_target",
      "fine-tune a checkpoint's VLM target head (where and how turned the named object is)"),
+    ("train-yaw-reader", "train_yaw_reader",
+     "add a yaw reader to a checkpoint's VLM (the named object's yaw from the pixels)"),
     ("eval", "eval", "closed-loop success rate of a checkpoint through the distributed stack"),
     ("eval-offline", "eval_offline",
      "offline fit of a checkpoint: served chunks vs recorded demonstrations, in seconds"),

@@ -295,7 +295,10 @@ class PolicyService:
 
     def _features(self, req: InferenceRequest, frames, history, deadline: float | None
                   ) -> VlmFeatures:
-        enc = VlmEncodeRequest(images=frames, prompt=req.prompt, history=history)
+        # the frames are in the description's camera order (`_images`), and so are these:
+        # a VLM with a yaw reader projects into its camera with them
+        enc = VlmEncodeRequest(images=frames, prompt=req.prompt, history=history,
+                               cameras=req.embodiment.cameras)
         enc.header.trace_id = req.header.trace_id
         enc.header.robot_id = req.header.robot_id
         timeout = self.cfg.vlm_timeout_s

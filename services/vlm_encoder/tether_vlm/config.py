@@ -6,6 +6,7 @@ import math
 from dataclasses import dataclass
 
 from tether_vlm.configs import ConfigError, preset
+from tether_vlm.yaw_reader import YawReaderConfig
 
 
 @dataclass(frozen=True)
@@ -58,6 +59,10 @@ class VlmConfig:
     # them the encoder also returns the target in metres (VlmFeatures.target), for an expert
     # that reads it (ExpertConfig.target_input). Empty in every checkpoint before it.
     target_norms: tuple[tuple, ...] = ()
+    # The named object's yaw read from the pixels around where the target head locates it
+    # (tether_vlm.yaw_reader), in place of the head's own yaw. None in every checkpoint
+    # before it; `tether train-yaw-reader` adds it.
+    yaw_reader: YawReaderConfig | None = None
 
     def __post_init__(self) -> None:
         if self.target_token and not self.text_first:
@@ -72,6 +77,9 @@ class VlmConfig:
                                   "y offset, x scale > 0, y scale > 0] (finite numbers)")
         if self.target_norms and not self.target_token:
             raise ConfigError("target_norms without target_token: there is no target to scale")
+        if self.yaw_reader is not None and not self.target_norms:
+            raise ConfigError("yaw_reader needs target_norms: it places its crop at the "
+                              "target's (x, y) in metres")
         if self.image_size % (self.patch_size * self.spatial_merge):
             raise ConfigError(f"image_size {self.image_size} must be a multiple of "
                               f"patch_size*spatial_merge = {self.patch_size * self.spatial_merge}")

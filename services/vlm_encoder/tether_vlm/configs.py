@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import types
 import typing
 from typing import Any, TypeVar
 
@@ -34,6 +35,10 @@ def from_dict(cls: type[C], data: dict[str, Any], *, where: str = "") -> C:
         if key not in fields:
             raise ConfigError(f"{where or cls.__name__}: unknown key {key!r}{_suggest(key, fields)}")
         hint = hints[key]
+        # `Config | None`: the dataclass inside the Optional
+        inner = [a for a in typing.get_args(hint) if a is not type(None)]
+        if typing.get_origin(hint) in (typing.Union, types.UnionType) and len(inner) == 1:
+            hint = inner[0]
         if dataclasses.is_dataclass(hint) and isinstance(value, dict):
             value = from_dict(hint, value, where=f"{where or cls.__name__}.{key}")
         elif typing.get_origin(hint) is tuple and isinstance(value, list):

@@ -22,6 +22,8 @@ from tether_vlm.prompt import Prompt, prompt_text
 from tether_vlm.sequence import request_sequence
 from tether_vlm.target import TargetToken
 from tether_vlm.tokenizer import Tokenizer
+from tether_vlm.yaw_reader import Camera, YawReader, YawReaderError, crop_at, find_camera, \
+    unit_features
 
 log = logging.getLogger("tether.vlm")
 
@@ -129,6 +131,7 @@ class VlmEncoder(nn.Module):
         linear_patch_embed(self.backbone.visual.patch_embed)
         self.history = HistoryTokens(cfg) if cfg.context_chunks > 0 else None
         self.target = TargetToken(cfg.hidden) if cfg.target_token else None
+        self.yaw_reader = YawReader(cfg.yaw_reader) if cfg.yaw_reader is not None else None
         self._coords = patch_coords(cfg.image_size, cfg.patch_size, cfg.spatial_merge)
 
     # -- weights --------------------------------------------------------------------------
@@ -182,9 +185,33 @@ class VlmEncoder(nn.Module):
             a = np.concatenate([a, np.repeat(a[-1:], k - len(a), 0)], 0)
         return a
 
+    def read_yaw(self, images: list[np.ndarray], cameras: list[Camera] | None,
+                 xy: np.ndarray) -> np.ndarray:
+        """Unit (cos 4 yaw, sin 4 yaw) of the object at base-frame `xy` (m), read by the yaw
+        reader from the crop around it in its camera's view. YawReaderError when the request
+        did not say where that camera is."""
+        r = self.cfg.yaw_reader
+        if not cameras:
+            raise YawReaderError(f"the checkpoint's yaw reader needs camera {r.camera!r}'s "
+                                 f"calibration, and the request has none "
+                                 f"(VlmEncodeRequest.cameras)")
+        i = find_camera(cameras, r.camera)
+        if i >= len(images):
+            raise YawReaderError(f"camera {r.camera!r} is cameras[{i}], and the request has "
+                                 f"{len(images)} images")
+        uv = cameras[i].pixel(np.array([xy[0], xy[1], r.rest_height]))
+        crop = crop_at(images[i], uv, r.crop)
+        device = next(self.parameters()).device
+        with torch.inference_mode():
+            raw = self.yaw_reader(torch.from_numpy(crop[None]).to(device))
+        return unit_features(raw.float().cpu().numpy())[0]
+
     @torch.inference_mode()
     def encode(self, images: list[np.ndarray], prompt: Prompt,
-               history: list[History] | None = None) -> VlmOutput:
+               history: list[History] | None = None,
+               cameras: list[Camera] | None = None) -> VlmOutput:
+        """`cameras`: the current views' calibration, in their order (needed by a yaw
+        reader only)."""
         cfg = self.cfg
         if not images:
             raise ValueError("at least one camera view is needed")
@@ -221,12 +248,18 @@ class VlmEncoder(nn.Module):
         target = None
         if self.target is not None:
             pred, tok = self.target(vis[None])
-            lang = torch.cat([lang, tok], 0)
             units = cfg.target_units(prompt.embodiment)
             if units is not None:
                 target = pred[0].float().cpu().numpy().astype(np.float32)
                 target[:2] = target[:2] * np.array(units[2:], np.float32) + \
                     np.array(units[:2], np.float32)
+                if self.yaw_reader is not None:
+                    # the yaw features are in the same (raw) units in both
+                    target[2:] = self.read_yaw(images, cameras, target[:2])
+                    pred = pred.clone()
+                    pred[0, 2:] = torch.from_numpy(target[2:]).to(pred)
+                    tok = self.target.token(pred)
+            lang = torch.cat([lang, tok], 0)
         n_views = len(images)
         return VlmOutput(
             visual_tokens=vis.cpu().numpy(),

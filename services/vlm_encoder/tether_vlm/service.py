@@ -17,6 +17,7 @@ from tether_schemas.v1.policy_pb2 import VlmEncodeRequest, VlmFeatures
 from tether_vlm.images import ImageDecodeError, decode_image
 from tether_vlm.model import CANONICAL_DIM, History, VlmEncoder
 from tether_vlm.prompt import Prompt
+from tether_vlm.yaw_reader import Camera, YawReaderError
 
 log = logging.getLogger("tether.vlm")
 INVALID = ErrorCode.ERROR_CODE_INVALID_ARGUMENT
@@ -64,9 +65,17 @@ class VlmService:
         except ImageDecodeError as e:
             raise ReplyError(INVALID, str(e)) from None
         history = parse_history(req)
+        cameras = [Camera.from_proto(c) for c in req.cameras]
+        if cameras and len(cameras) != len(images):
+            raise ReplyError(INVALID, f"VlmEncodeRequest: {len(cameras)} cameras for "
+                                      f"{len(images)} images (one each, in order, or none)")
         t0 = time.perf_counter()
-        with self._lock:
-            out = self.encoder.encode(images, Prompt.from_proto(req.prompt), history)
+        try:
+            with self._lock:
+                out = self.encoder.encode(images, Prompt.from_proto(req.prompt), history,
+                                          cameras=cameras)
+        except YawReaderError as e:
+            raise ReplyError(INVALID, f"yaw reader: {e}") from None
         ms = (time.perf_counter() - t0) * 1e3
         self.served += 1
         log.debug("encoded %d views + %d history in %.1f ms", len(images), len(history), ms)

@@ -63,4 +63,9 @@ class TargetToken(nn.Module):
 
     def forward(self, visual: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         target = self.named(self.pool(visual))
-        return target, self.embed(target.detach())
+        return target, self.token(target)
+
+    def token(self, target: torch.Tensor) -> torch.Tensor:
+        """The token of a (normalised) target [B, 4]: what the encoder serves, once a yaw
+        reader has replaced the head's yaw features (tether_vlm.yaw_reader)."""
+        return self.embed(target.detach())

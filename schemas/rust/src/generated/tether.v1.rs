@@ -950,6 +950,11 @@ pub struct VlmEncodeRequest {
     pub prompt: ::core::option::Option<PromptFields>,
     #[prost(message, repeated, tag = "4")]
     pub history: ::prost::alloc::vec::Vec<HistoryEntry>,
+    /// The current views' cameras (intrinsics and mount), in the order of `images`; may be empty.
+    /// An encoder with a yaw reader (VlmConfig.yaw_reader) needs its camera's: it projects the
+    /// located object into that view to read the object's yaw from the pixels around it.
+    #[prost(message, repeated, tag = "5")]
+    pub cameras: ::prost::alloc::vec::Vec<CameraInfo>,
 }
 impl ::prost::Name for VlmEncodeRequest {
     const NAME: &'static str = "VlmEncodeRequest";

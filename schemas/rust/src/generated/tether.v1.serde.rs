@@ -5732,6 +5732,9 @@ impl serde::Serialize for VlmEncodeRequest {
         if !self.history.is_empty() {
             len += 1;
         }
+        if !self.cameras.is_empty() {
+            len += 1;
+        }
         let mut struct_ser = serializer.serialize_struct("tether.v1.VlmEncodeRequest", len)?;
         if let Some(v) = self.header.as_ref() {
             struct_ser.serialize_field("header", v)?;
@@ -5744,6 +5747,9 @@ impl serde::Serialize for VlmEncodeRequest {
         }
         if !self.history.is_empty() {
             struct_ser.serialize_field("history", &self.history)?;
+        }
+        if !self.cameras.is_empty() {
+            struct_ser.serialize_field("cameras", &self.cameras)?;
         }
         struct_ser.end()
     }
@@ -5759,6 +5765,7 @@ impl<'de> serde::Deserialize<'de> for VlmEncodeRequest {
             "images",
             "prompt",
             "history",
+            "cameras",
         ];
 
         #[allow(clippy::enum_variant_names)]
@@ -5767,6 +5774,7 @@ impl<'de> serde::Deserialize<'de> for VlmEncodeRequest {
             Images,
             Prompt,
             History,
+            Cameras,
         }
         impl<'de> serde::Deserialize<'de> for GeneratedField {
             fn deserialize<D>(deserializer: D) -> std::result::Result<GeneratedField, D::Error>
@@ -5792,6 +5800,7 @@ impl<'de> serde::Deserialize<'de> for VlmEncodeRequest {
                             "images" => Ok(GeneratedField::Images),
                             "prompt" => Ok(GeneratedField::Prompt),
                             "history" => Ok(GeneratedField::History),
+                            "cameras" => Ok(GeneratedField::Cameras),
                             _ => Err(serde::de::Error::unknown_field(value, FIELDS)),
                         }
                     }
@@ -5815,6 +5824,7 @@ impl<'de> serde::Deserialize<'de> for VlmEncodeRequest {
                 let mut images__ = None;
                 let mut prompt__ = None;
                 let mut history__ = None;
+                let mut cameras__ = None;
                 while let Some(k) = map_.next_key()? {
                     match k {
                         GeneratedField::Header => {
@@ -5841,6 +5851,12 @@ impl<'de> serde::Deserialize<'de> for VlmEncodeRequest {
                             }
                             history__ = Some(map_.next_value()?);
                         }
+                        GeneratedField::Cameras => {
+                            if cameras__.is_some() {
+                                return Err(serde::de::Error::duplicate_field("cameras"));
+                            }
+                            cameras__ = Some(map_.next_value()?);
+                        }
                     }
                 }
                 Ok(VlmEncodeRequest {
@@ -5848,6 +5864,7 @@ impl<'de> serde::Deserialize<'de> for VlmEncodeRequest {
                     images: images__.unwrap_or_default(),
                     prompt: prompt__,
                     history: history__.unwrap_or_default(),
+                    cameras: cameras__.unwrap_or_default(),
                 })
             }
         }

@@ -1,0 +1,262 @@
+"""The yaw reader (`tether_vlm.yaw_reader`, `tether train-yaw-reader`): trained on real
+rendered ALOHA scene views, it reads the cube's yaw from the pixels where a guess scores
+22.5 deg; the saved checkpoint serves that yaw through the real vlm_encoder process, in the
+target and the target token; requests without the camera's calibration are refused with a
+message and the process keeps serving."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ALOHA = Path(__file__).resolve().parents[1] / "checkpoints" / "aloha"
+
+
+@pytest.fixture(scope="module")
+def views(tmp_path_factory) -> Path:
+    from tether_training.scene_views import SceneViewsConfig, render_scene_views
+
+    path = tmp_path_factory.mktemp("views") / "aloha.npz"
+    render_scene_views(SceneViewsConfig(embodiment="aloha", scenes=400, hand_near=0.3,
+                                        hand_near_yaw=0.785), progress=False).save(path)
+    return path
+
+
+@pytest.fixture(scope="module")
+def reader(views, tmp_path_factory):
+    """A reader trained briefly on the views: (trainer, checkpoint directory)."""
+    from tether_training.yaw_reader import YawReaderTrainConfig, train_yaw_reader
+
+    out = tmp_path_factory.mktemp("ckpt") / "reader"
+    tr = train_yaw_reader(YawReaderTrainConfig(
+        init=str(ALOHA), scene_views=(str(views),), out=str(out), steps=400, batch=64,
+        crop=24, channels=16, eval_every=400, seed=0, progress=False))
+    return tr, out
+
+
+def test_the_reader_learns_the_yaw_that_a_guess_misses(reader) -> None:
+    tr, out = reader
+    first, last = tr.log[0], tr.log[-1]
+    assert first["val_centred_deg"] > 15.0, first      # untrained: about a guess's 22.5
+    assert last["val_centred_deg"] < 8.0, last
+    assert last["val_jittered_deg"] < 10.0, last
+    assert np.mean(tr.losses[-50:]) < 0.5 * np.mean(tr.losses[:50])
+    summary = json.loads((out / "yaw_reader.json").read_text())
+    assert summary["scores"][-1] == last and (out / "yaw_reader.png").stat().st_size > 0
+
+
+def test_the_checkpoint_is_the_init_plus_the_reader(reader) -> None:
+    from safetensors.torch import load_file
+
+    _, out = reader
+    init_cfg = json.loads((ALOHA / "config.json").read_text())
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["vlm"].pop("yaw_reader") == {"camera": "top", "crop": 24,
+                                            "rest_height": pytest.approx(0.02, abs=1e-3),
+                                            "channels": 16}
+    assert cfg == init_cfg
+    assert (out / "expert.safetensors").read_bytes() == (ALOHA / "expert.safetensors").read_bytes()
+    old, new = load_file(str(ALOHA / "vlm.safetensors")), load_file(str(out / "vlm.safetensors"))
+    added = sorted(set(new) - set(old))
+    assert added and all(k.startswith("yaw_reader.") for k in added)
+    assert all(np.array_equal(old[k].numpy(), new[k].numpy()) for k in old)
+
+
+def _scene(seed: int):
+    """A rendered ALOHA top view (JPEG as the gateway sends it), the description's cameras
+    and the red cube's true (cos 4 yaw, sin 4 yaw)."""
+    from tether_training.scene_views import SceneViewsConfig, render_scene_views
+
+    v = render_scene_views(SceneViewsConfig(embodiment="aloha", scenes=1, seed=seed),
+                           progress=False)
+    return v.jpeg[0], v.rows[0][2]
+
+
+def test_the_encoder_serves_the_readers_yaw_in_target_and_token(reader) -> None:
+    from tether_sim.embodiment import describe_scene
+    from tether_sim.gateway import build_scene
+    from tether_training.served_target import yaw_error_deg
+    from tether_vlm.images import decode_image
+    from tether_vlm.model import load_encoder_weights, vlm_config_from_checkpoint
+    from tether_vlm.prompt import Prompt
+    from tether_vlm.yaw_reader import Camera, YawReaderError, crop_at, unit_features
+    import torch
+    from tether_schemas.v1.robot_pb2 import Image, ImageEncoding
+
+    _, out = reader
+    desc = describe_scene(build_scene("aloha"), width=224, height=224, camera_rate_hz=30.0,
+                          control_rate_hz=500.0)
+    cams = [Camera.from_proto(c) for c in desc.cameras]
+    with_reader = load_encoder_weights(out, vlm_config_from_checkpoint(out))
+    without = load_encoder_weights(ALOHA, vlm_config_from_checkpoint(ALOHA))
+    prompt = Prompt(instruction="transfer the red cube to the green square on the left side "
+                                "of the table", embodiment="robot_aloha")
+    errs_reader, errs_head = [], []
+    for seed in (900_001, 900_002, 900_003, 900_004):
+        jpeg, truth = _scene(seed)
+        images = [decode_image(Image(encoding=ImageEncoding.IMAGE_ENCODING_JPEG, data=b))
+                  for b in jpeg]
+        a = with_reader.encode(images, prompt, cameras=cams)
+        b = without.encode(images, prompt)
+        # the position is the head's in both; the yaw is the reader's, unit-norm
+        np.testing.assert_allclose(a.target[:2], b.target[:2], atol=1e-5)
+        assert abs(np.linalg.norm(a.target[2:]) - 1.0) < 1e-5
+        uv = cams[0].pixel(np.array([a.target[0], a.target[1], 0.02]))
+        with torch.no_grad():
+            raw = with_reader.yaw_reader(torch.from_numpy(crop_at(images[0], uv, 24)[None]))
+        np.testing.assert_allclose(a.target[2:], unit_features(raw.numpy())[0], atol=1e-3)
+        # the token is the embedding of the served target, not of the head's
+        assert not np.allclose(a.language_tokens[-1], b.language_tokens[-1], atol=1e-4)
+        np.testing.assert_allclose(a.language_tokens[:-1], b.language_tokens[:-1], atol=1e-4)
+        errs_reader.append(float(yaw_error_deg(a.target[None, 2:], truth[None, 2:])[0]))
+        errs_head.append(float(yaw_error_deg(b.target[None, 2:], truth[None, 2:])[0]))
+    assert np.median(errs_reader) < 10.0, (errs_reader, errs_head)
+    with pytest.raises(YawReaderError, match="calibration"):
+        with_reader.encode(images, prompt)
+    with pytest.raises(YawReaderError, match="'top'"):
+        with_reader.encode(images, prompt, cameras=cams[1:])
+
+
+def test_the_service_refuses_a_request_without_the_camera_and_keeps_serving(
+        reader, launch, free_port) -> None:
+    from conftest import close_bus, open_bus
+    from tether_bus import RemoteError
+    from tether_schemas import ErrorCode
+    from tether_schemas.tensors import from_tensor
+    from tether_schemas.v1.policy_pb2 import VlmEncodeRequest, VlmFeatures
+    from tether_schemas.v1.robot_pb2 import Image, ImageEncoding
+    from tether_sim.embodiment import describe_scene
+    from tether_sim.gateway import build_scene
+
+    _, out = reader
+    desc = describe_scene(build_scene("aloha"), width=224, height=224, camera_rate_hz=30.0,
+                          control_rate_hz=500.0)
+    jpeg, _ = _scene(900_005)
+    ep = f"tcp/127.0.0.1:{free_port}"
+    proc = launch.python_module("vlm", "tether_vlm", "--model", "aloha", "--checkpoint",
+                                str(out), "--listen", ep, env={"HF_HUB_OFFLINE": "1"})
+    assert proc.wait_for_log("ready", 90), proc.log_text()
+    bus = open_bus(ep)
+    try:
+        req = VlmEncodeRequest(images=[
+            Image(camera=c.name, encoding=ImageEncoding.IMAGE_ENCODING_JPEG, data=b,
+                  width=224, height=224) for c, b in zip(desc.cameras, jpeg)],
+            cameras=desc.cameras)
+        req.prompt.instruction = "transfer the red cube to the green square on the left side"
+        req.prompt.embodiment = "robot_aloha"
+        feats = None
+        for _ in range(20):  # the queryable may need a moment to be routed
+            try:
+                feats = bus.query("encode", req, VlmFeatures, timeout_s=10, model="aloha")
+                break
+            except Exception:  # QueryTimeout while routes settle
+                time.sleep(0.2)
+        assert feats is not None, proc.log_text()
+        target = from_tensor(feats.target)
+        assert abs(np.linalg.norm(target[2:]) - 1.0) < 1e-4
+        bare = VlmEncodeRequest(images=req.images, prompt=req.prompt)
+        with pytest.raises(RemoteError, match="calibration") as e:
+            bus.query("encode", bare, VlmFeatures, timeout_s=10, model="aloha")
+        assert e.value.error.code == ErrorCode.ERROR_CODE_INVALID_ARGUMENT
+        short = VlmEncodeRequest(images=req.images, prompt=req.prompt,
+                                 cameras=desc.cameras[:1])
+        with pytest.raises(RemoteError, match="1 cameras for 3 images"):
+            bus.query("encode", short, VlmFeatures, timeout_s=10, model="aloha")
+        again = from_tensor(bus.query("encode", req, VlmFeatures, timeout_s=10,
+                                      model="aloha").target)
+        np.testing.assert_allclose(again, target, atol=1e-5)
+    finally:
+        close_bus(bus)
+    assert proc.stop(timeout_s=10) == 0, proc.log_text()
+
+
+def test_bad_configs_and_inputs_are_refused(tmp_path, views) -> None:
+    from tether_training.yaw_reader import YawReaderTrainConfig, YawReaderTrainError
+    from tether_vlm.configs import ConfigError, from_dict
+    from tether_vlm.config import VlmConfig
+    from tether_vlm.yaw_reader import Camera, YawReaderConfig, YawReaderError, pose_matrix
+
+    with pytest.raises(YawReaderTrainError, match="is the init"):
+        YawReaderTrainConfig(init=str(ALOHA), scene_views=(str(views),), out=str(ALOHA))
+    with pytest.raises(YawReaderTrainError, match="at least one"):
+        YawReaderTrainConfig(init=str(ALOHA), scene_views=(), out=str(tmp_path / "x"))
+    with pytest.raises(ConfigError, match="multiple of 4"):
+        YawReaderConfig(crop=30)
+    data = json.loads((ALOHA / "config.json").read_text())["vlm"]
+    with pytest.raises(ConfigError, match="did you mean 'crop'"):
+        from_dict(VlmConfig, {**data, "yaw_reader": {"camera": "top", "crops": 24}})
+    cfg = from_dict(VlmConfig, {**data, "yaw_reader": {"camera": "top", "crop": 24}})
+    assert cfg.yaw_reader == YawReaderConfig(camera="top", crop=24)
+    no_norms = {k: v for k, v in data.items() if k != "target_norms"}
+    with pytest.raises(ConfigError, match="needs target_norms"):
+        from_dict(VlmConfig, {**no_norms, "yaw_reader": {}})
+    wrist = Camera(name="wrist", width=224, height=224, fx=200, fy=200, cx=112, cy=112,
+                   t_base_cam=None)
+    with pytest.raises(YawReaderError, match="not fixed"):
+        wrist.pixel(np.zeros(3))
+    up = Camera(name="up", width=224, height=224, fx=200, fy=200, cx=112, cy=112,
+                t_base_cam=pose_matrix((1, 0, 0, 0), (0, 0, 1.0)))   # looks along +z
+    with pytest.raises(YawReaderError, match="behind"):
+        up.pixel(np.zeros(3))
+    with pytest.raises(YawReaderError, match="not a pose"):
+        pose_matrix((0, 0, 0, 0), (0, 0, 0))
+
+
+def test_the_expert_sends_the_cameras_and_samples_with_the_readers_yaw(reader, tmp_path) -> None:
+    """Through the real action expert and VLM encoder processes: the expert's request carries
+    the description's cameras (without them the encoder would refuse), and the chunk is
+    sampled with the reader's unit-norm yaw (the expert's --target-log)."""
+    from tether_bus import Bus, TransportConfig, open_session
+    from tether_schemas.tensors import from_tensor
+    from tether_schemas.v1.policy_pb2 import ActionChunk, InferenceRequest
+    from tether_schemas.v1.robot_pb2 import Image, ImageEncoding
+    from tether_sim.embodiment import describe_scene
+    from tether_sim.gateway import build_scene
+    from tether_training.procs import Stack, loopback
+
+    _, out = reader
+    scene = build_scene("aloha")
+    desc = describe_scene(scene, width=224, height=224, camera_rate_hz=30.0,
+                          control_rate_hz=500.0)
+    jpeg, _ = _scene(900_006)
+    req = InferenceRequest(embodiment=desc, step=0, timeout_ms=20000)
+    req.observation.state.position.extend(np.asarray(scene.home, float).tolist())
+    for c, b in zip(desc.cameras, jpeg):
+        req.observation.images.append(Image(camera=c.name, width=224, height=224, data=b,
+                                            encoding=ImageEncoding.IMAGE_ENCODING_JPEG))
+    req.prompt.embodiment = desc.platform
+    req.prompt.instruction = "transfer the red cube to the green square on the left side"
+    req.prompt.fps = 30
+    served = tmp_path / "served.jsonl"
+    vlm_ep, pol_ep = loopback(), loopback()
+    with Stack(tmp_path / "logs") as stack:
+        env = {"HF_HUB_OFFLINE": "1"}
+        vlm = stack.python("vlm", "tether_vlm", "--model", "aloha", "--checkpoint", str(out),
+                           "--listen", vlm_ep, env=env)
+        stack.need(vlm, "ready", 90)
+        exp = stack.python("expert", "tether_expert", "--model", "aloha", "--checkpoint",
+                           str(out), "--vlm-model", "aloha", "--connect", vlm_ep, "--listen",
+                           pol_ep, "--target-log", str(served), env=env)
+        stack.need(exp, "ready", 90)
+        session = open_session(TransportConfig(mode="peer", connect=(pol_ep, vlm_ep)))
+        bus = Bus(session, name="test")
+        try:
+            reply, last = None, None
+            for _ in range(20):   # a fresh queryable's route may need a moment
+                try:
+                    reply = bus.query("infer", req, ActionChunk, timeout_s=30.0, model="aloha")
+                    break
+                except Exception as e:  # QueryTimeout while routes settle
+                    last = e
+                    time.sleep(0.3)
+            assert reply is not None, last
+        finally:
+            bus.close()
+            session.close()
+    assert np.isfinite(from_tensor(reply.waypoints)).all()
+    target = json.loads(served.read_text().splitlines()[-1])["target"]
+    assert abs(np.hypot(target[2], target[3]) - 1.0) < 1e-3, target
