@@ -16,14 +16,32 @@ import pytest
 ALOHA = Path(__file__).resolve().parents[1] / "checkpoints" / "aloha"
 
 
+def _render(out: Path, scenes: int, seed: int, *extra: str) -> Path:
+    """`tether scene-views` in its own process (rendering with EGL in the test process, then
+    building an optimiser, crashed torch's triton import)."""
+    import subprocess
+    import sys
+
+    subprocess.run([sys.executable, "-m", "tether_cli", "scene-views", "--embodiment", "aloha",
+                    "--scenes", str(scenes), "--seed", str(seed), "--out", str(out),
+                    "--no-progress", *extra], check=True, capture_output=True, timeout=300)
+    return out
+
+
 @pytest.fixture(scope="module")
 def views(tmp_path_factory) -> Path:
-    from tether_training.scene_views import SceneViewsConfig, render_scene_views
+    return _render(tmp_path_factory.mktemp("views") / "aloha.npz", 400, 100_000,
+                   "--hand-near", "0.3", "--hand-near-yaw", "0.785")
 
-    path = tmp_path_factory.mktemp("views") / "aloha.npz"
-    render_scene_views(SceneViewsConfig(embodiment="aloha", scenes=400, hand_near=0.3,
-                                        hand_near_yaw=0.785), progress=False).save(path)
-    return path
+
+@pytest.fixture(scope="module")
+def scenes(tmp_path_factory):
+    """Six more rendered scenes (seeds 900,000+): their JPEG views (as the gateway sends
+    them) and the red cube's true (x, y, cos 4 yaw, sin 4 yaw)."""
+    from tether_training.scene_views import SceneViews
+
+    v = SceneViews.load(_render(tmp_path_factory.mktemp("scenes") / "aloha.npz", 6, 900_000))
+    return [(v.jpeg[r[0]], r[2]) for r in v.rows]
 
 
 @pytest.fixture(scope="module")
@@ -66,17 +84,7 @@ def test_the_checkpoint_is_the_init_plus_the_reader(reader) -> None:
     assert all(np.array_equal(old[k].numpy(), new[k].numpy()) for k in old)
 
 
-def _scene(seed: int):
-    """A rendered ALOHA top view (JPEG as the gateway sends it), the description's cameras
-    and the red cube's true (cos 4 yaw, sin 4 yaw)."""
-    from tether_training.scene_views import SceneViewsConfig, render_scene_views
-
-    v = render_scene_views(SceneViewsConfig(embodiment="aloha", scenes=1, seed=seed),
-                           progress=False)
-    return v.jpeg[0], v.rows[0][2]
-
-
-def test_the_encoder_serves_the_readers_yaw_in_target_and_token(reader) -> None:
+def test_the_encoder_serves_the_readers_yaw_in_target_and_token(reader, scenes) -> None:
     from tether_sim.embodiment import describe_scene
     from tether_sim.gateway import build_scene
     from tether_training.served_target import yaw_error_deg
@@ -96,8 +104,7 @@ def test_the_encoder_serves_the_readers_yaw_in_target_and_token(reader) -> None:
     prompt = Prompt(instruction="transfer the red cube to the green square on the left side "
                                 "of the table", embodiment="robot_aloha")
     errs_reader, errs_head = [], []
-    for seed in (900_001, 900_002, 900_003, 900_004):
-        jpeg, truth = _scene(seed)
+    for jpeg, truth in scenes[:4]:
         images = [decode_image(Image(encoding=ImageEncoding.IMAGE_ENCODING_JPEG, data=b))
                   for b in jpeg]
         a = with_reader.encode(images, prompt, cameras=cams)
@@ -122,7 +129,7 @@ def test_the_encoder_serves_the_readers_yaw_in_target_and_token(reader) -> None:
 
 
 def test_the_service_refuses_a_request_without_the_camera_and_keeps_serving(
-        reader, launch, free_port) -> None:
+        reader, scenes, launch, free_port) -> None:
     from conftest import close_bus, open_bus
     from tether_bus import RemoteError
     from tether_schemas import ErrorCode
@@ -135,7 +142,7 @@ def test_the_service_refuses_a_request_without_the_camera_and_keeps_serving(
     _, out = reader
     desc = describe_scene(build_scene("aloha"), width=224, height=224, camera_rate_hz=30.0,
                           control_rate_hz=500.0)
-    jpeg, _ = _scene(900_005)
+    jpeg, _ = scenes[4]
     ep = f"tcp/127.0.0.1:{free_port}"
     proc = launch.python_module("vlm", "tether_vlm", "--model", "aloha", "--checkpoint",
                                 str(out), "--listen", ep, env={"HF_HUB_OFFLINE": "1"})
@@ -206,7 +213,8 @@ def test_bad_configs_and_inputs_are_refused(tmp_path, views) -> None:
         pose_matrix((0, 0, 0, 0), (0, 0, 0))
 
 
-def test_the_expert_sends_the_cameras_and_samples_with_the_readers_yaw(reader, tmp_path) -> None:
+def test_the_expert_sends_the_cameras_and_samples_with_the_readers_yaw(reader, scenes,
+                                                                     tmp_path) -> None:
     """Through the real action expert and VLM encoder processes: the expert's request carries
     the description's cameras (without them the encoder would refuse), and the chunk is
     sampled with the reader's unit-norm yaw (the expert's --target-log)."""
@@ -222,7 +230,7 @@ def test_the_expert_sends_the_cameras_and_samples_with_the_readers_yaw(reader, t
     scene = build_scene("aloha")
     desc = describe_scene(scene, width=224, height=224, camera_rate_hz=30.0,
                           control_rate_hz=500.0)
-    jpeg, _ = _scene(900_006)
+    jpeg, _ = scenes[5]
     req = InferenceRequest(embodiment=desc, step=0, timeout_ms=20000)
     req.observation.state.position.extend(np.asarray(scene.home, float).tolist())
     for c, b in zip(desc.cameras, jpeg):
