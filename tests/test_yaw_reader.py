@@ -173,6 +173,10 @@ def test_the_service_refuses_a_request_without_the_camera_and_keeps_serving(
                                  cameras=desc.cameras[:1])
         with pytest.raises(RemoteError, match="1 cameras for 3 images"):
             bus.query("encode", short, VlmFeatures, timeout_s=10, model="aloha")
+        swapped = VlmEncodeRequest(images=req.images, prompt=req.prompt,
+                                   cameras=[desc.cameras[1], desc.cameras[0], desc.cameras[2]])
+        with pytest.raises(RemoteError, match="images\\[0\\] is camera 'top'"):
+            bus.query("encode", swapped, VlmFeatures, timeout_s=10, model="aloha")
         again = from_tensor(bus.query("encode", req, VlmFeatures, timeout_s=10,
                                       model="aloha").target)
         np.testing.assert_allclose(again, target, atol=1e-5)
@@ -209,6 +213,8 @@ def test_bad_configs_and_inputs_are_refused(tmp_path, views) -> None:
                 t_base_cam=pose_matrix((1, 0, 0, 0), (0, 0, 1.0)))   # looks along +z
     with pytest.raises(YawReaderError, match="behind"):
         up.pixel(np.zeros(3))
+    with pytest.raises(YawReaderError, match="not finite"):
+        up.pixel(np.array([np.nan, 0.0, 0.0]))
     with pytest.raises(YawReaderError, match="not a pose"):
         pose_matrix((0, 0, 0, 0), (0, 0, 0))
 

@@ -65,12 +65,16 @@ class VlmService:
         except ImageDecodeError as e:
             raise ReplyError(INVALID, str(e)) from None
         history = parse_history(req)
-        cameras = [Camera.from_proto(c) for c in req.cameras]
-        if cameras and len(cameras) != len(images):
-            raise ReplyError(INVALID, f"VlmEncodeRequest: {len(cameras)} cameras for "
+        if req.cameras and len(req.cameras) != len(images):
+            raise ReplyError(INVALID, f"VlmEncodeRequest: {len(req.cameras)} cameras for "
                                       f"{len(images)} images (one each, in order, or none)")
+        for i, (im, cam) in enumerate(zip(req.images, req.cameras)):
+            if im.camera and im.camera != cam.name:
+                raise ReplyError(INVALID, f"VlmEncodeRequest: images[{i}] is camera "
+                                          f"{im.camera!r}, cameras[{i}] is {cam.name!r}")
         t0 = time.perf_counter()
         try:
+            cameras = [Camera.from_proto(c) for c in req.cameras]
             with self._lock:
                 out = self.encoder.encode(images, Prompt.from_proto(req.prompt), history,
                                           cameras=cameras)

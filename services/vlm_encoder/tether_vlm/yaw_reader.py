@@ -84,6 +84,8 @@ class Camera:
         if self.width <= 0 or self.height <= 0 or self.fx <= 0 or self.fy <= 0:
             raise YawReaderError(f"camera {self.name!r}: intrinsics {self.width}x{self.height} "
                                  f"fx={self.fx} fy={self.fy} are not a calibration")
+        if not np.isfinite(point).all():
+            raise YawReaderError(f"the object's position {list(point)} is not finite")
         r, t = self.t_base_cam[:3, :3], self.t_base_cam[:3, 3]
         x, y, z = r.T @ (np.asarray(point, np.float64) - t)
         if z <= 1e-3:
