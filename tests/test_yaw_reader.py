@@ -7,6 +7,7 @@ message and the process keeps serving."""
 from __future__ import annotations
 
 import json
+import shutil
 import time
 from pathlib import Path
 
@@ -45,13 +46,29 @@ def scenes(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def reader(views, tmp_path_factory):
+def plain(tmp_path_factory) -> Path:
+    """The shipped ALOHA checkpoint without a yaw reader (its own, if it has one, removed)."""
+    from safetensors.torch import load_file, save_file
+
+    out = tmp_path_factory.mktemp("plain") / "aloha"
+    shutil.copytree(ALOHA, out)
+    cfg = json.loads((out / "config.json").read_text())
+    cfg["vlm"].pop("yaw_reader", None)
+    (out / "config.json").write_text(json.dumps(cfg, indent=1))
+    w = load_file(str(out / "vlm.safetensors"))
+    save_file({k: v for k, v in w.items() if not k.startswith("yaw_reader.")},
+              str(out / "vlm.safetensors"))
+    return out
+
+
+@pytest.fixture(scope="module")
+def reader(views, plain, tmp_path_factory):
     """A reader trained briefly on the views: (trainer, checkpoint directory)."""
     from tether_training.yaw_reader import YawReaderTrainConfig, train_yaw_reader
 
     out = tmp_path_factory.mktemp("ckpt") / "reader"
     tr = train_yaw_reader(YawReaderTrainConfig(
-        init=str(ALOHA), scene_views=(str(views),), out=str(out), steps=400, batch=64,
+        init=str(plain), scene_views=(str(views),), out=str(out), steps=400, batch=64,
         crop=24, channels=16, eval_every=400, seed=0, progress=False))
     return tr, out
 
@@ -67,24 +84,24 @@ def test_the_reader_learns_the_yaw_that_a_guess_misses(reader) -> None:
     assert summary["scores"][-1] == last and (out / "yaw_reader.png").stat().st_size > 0
 
 
-def test_the_checkpoint_is_the_init_plus_the_reader(reader) -> None:
+def test_the_checkpoint_is_the_init_plus_the_reader(reader, plain) -> None:
     from safetensors.torch import load_file
 
     _, out = reader
-    init_cfg = json.loads((ALOHA / "config.json").read_text())
+    init_cfg = json.loads((plain / "config.json").read_text())
     cfg = json.loads((out / "config.json").read_text())
     assert cfg["vlm"].pop("yaw_reader") == {"camera": "top", "crop": 24,
                                             "rest_height": pytest.approx(0.02, abs=1e-3),
                                             "channels": 16}
     assert cfg == init_cfg
-    assert (out / "expert.safetensors").read_bytes() == (ALOHA / "expert.safetensors").read_bytes()
-    old, new = load_file(str(ALOHA / "vlm.safetensors")), load_file(str(out / "vlm.safetensors"))
+    assert (out / "expert.safetensors").read_bytes() == (plain / "expert.safetensors").read_bytes()
+    old, new = load_file(str(plain / "vlm.safetensors")), load_file(str(out / "vlm.safetensors"))
     added = sorted(set(new) - set(old))
     assert added and all(k.startswith("yaw_reader.") for k in added)
     assert all(np.array_equal(old[k].numpy(), new[k].numpy()) for k in old)
 
 
-def test_the_encoder_serves_the_readers_yaw_in_target_and_token(reader, scenes) -> None:
+def test_the_encoder_serves_the_readers_yaw_in_target_and_token(reader, plain, scenes) -> None:
     from tether_sim.embodiment import describe_scene
     from tether_sim.gateway import build_scene
     from tether_training.served_target import yaw_error_deg
@@ -100,7 +117,7 @@ def test_the_encoder_serves_the_readers_yaw_in_target_and_token(reader, scenes) 
                           control_rate_hz=500.0)
     cams = [Camera.from_proto(c) for c in desc.cameras]
     with_reader = load_encoder_weights(out, vlm_config_from_checkpoint(out))
-    without = load_encoder_weights(ALOHA, vlm_config_from_checkpoint(ALOHA))
+    without = load_encoder_weights(plain, vlm_config_from_checkpoint(plain))
     prompt = Prompt(instruction="transfer the red cube to the green square on the left side "
                                 "of the table", embodiment="robot_aloha")
     errs_reader, errs_head = [], []
