@@ -256,10 +256,11 @@ def write_yaw_reader_plot(scores: list[dict], path: Path) -> None:
     plt.close(fig)
 
 
-def load_views(cfg: YawReaderTrainConfig):
-    """(platform, images [N, S, S, 3] of the first camera, xy [N, 2], yaw features [N, 2],
-    scene index [N]) of every named row of the scene-views files (scenes numbered across
-    the files, so validation takes whole scenes of the last file)."""
+def load_views(cfg: YawReaderTrainConfig, size: int):
+    """(platform, images [N, size, size, 3] of the first camera, decoded at the size the
+    encoder is served at, xy [N, 2], yaw features [N, 2], scene index [N]) of every named
+    row of the scene-views files (scenes numbered across the files, so validation takes
+    whole scenes of the last file)."""
     from tether_training.scene_views import SceneViews, SceneViewsError
 
     platform, images, xy, yaw, scenes = None, [], [], [], []
@@ -276,7 +277,7 @@ def load_views(cfg: YawReaderTrainConfig):
         decoded: dict[int, np.ndarray] = {}
         for scene, _, target, _ in v.rows:
             if scene not in decoded:
-                decoded[scene] = v.images(scene, 224)[0]
+                decoded[scene] = v.images(scene, size)[0]
             images.append(decoded[scene])
             xy.append(target[:2])
             yaw.append(target[2:])
@@ -295,7 +296,7 @@ def train_yaw_reader(cfg: YawReaderTrainConfig) -> YawReaderTrainer:
     except (FileNotFoundError, ValueError) as e:
         raise YawReaderTrainError(f"init {cfg.init}: {e}") from None
     t0 = time.perf_counter()
-    platform, images, xy, yaw, scenes = load_views(cfg)
+    platform, images, xy, yaw, scenes = load_views(cfg, vcfg.image_size)
     if vcfg.target_units(platform) is None:
         raise YawReaderTrainError(f"init {cfg.init}: its VLM serves no target for {platform!r} "
                                   f"(target_norms), so there is nowhere to read the yaw")
