@@ -214,6 +214,9 @@ def test_bad_configs_and_inputs_are_refused(tmp_path, views) -> None:
         YawReaderTrainConfig(init=str(ALOHA), scene_views=(), out=str(tmp_path / "x"))
     with pytest.raises(ConfigError, match="multiple of 4"):
         YawReaderConfig(crop=30)
+    with pytest.raises(YawReaderTrainError, match="multiple of 4"):
+        YawReaderTrainConfig(init=str(ALOHA), scene_views=(str(views),), out=str(tmp_path / "x"),
+                             crop=30)
     data = json.loads((ALOHA / "config.json").read_text())["vlm"]
     with pytest.raises(ConfigError, match="did you mean 'crop'"):
         from_dict(VlmConfig, {**data, "yaw_reader": {"camera": "top", "crops": 24}})

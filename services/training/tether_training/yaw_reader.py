@@ -73,6 +73,9 @@ class YawReaderTrainConfig:
             raise YawReaderTrainError(f"lr {self.lr}: a positive number")
         if not (self.jitter_px >= 0 and math.isfinite(self.jitter_px)):
             raise YawReaderTrainError(f"jitter_px {self.jitter_px}: >= 0")
+        if self.crop < 8 or self.crop % 4 or self.channels < 1:
+            raise YawReaderTrainError(f"crop {self.crop}, channels {self.channels}: the crop a "
+                                      f"multiple of 4 px, at least 8; at least 1 channel")
 
 
 def scene_camera(platform: str):
