@@ -36,6 +36,15 @@ def untrained_checkpoint(out: Path, seed: int = 0) -> Path:
     return out
 
 
+def render_scene_views(out: Path, scenes: int, seed: int, *extra: str) -> Path:
+    """`tether scene-views --embodiment aloha` in its own process (rendering with EGL in the
+    test process, then building an optimiser, crashed torch's triton import)."""
+    subprocess.run([PYTHON, "-m", "tether_cli", "scene-views", "--embodiment", "aloha",
+                    "--scenes", str(scenes), "--seed", str(seed), "--out", str(out),
+                    "--no-progress", *extra], check=True, capture_output=True, timeout=300)
+    return out
+
+
 def loopback_endpoint(port: int | None = None) -> str:
     return f"tcp/127.0.0.1:{port or find_free_port()}"
 

@@ -13,26 +13,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import render_scene_views
 
 ALOHA = Path(__file__).resolve().parents[1] / "checkpoints" / "aloha"
 
 
-def _render(out: Path, scenes: int, seed: int, *extra: str) -> Path:
-    """`tether scene-views` in its own process (rendering with EGL in the test process, then
-    building an optimiser, crashed torch's triton import)."""
-    import subprocess
-    import sys
-
-    subprocess.run([sys.executable, "-m", "tether_cli", "scene-views", "--embodiment", "aloha",
-                    "--scenes", str(scenes), "--seed", str(seed), "--out", str(out),
-                    "--no-progress", *extra], check=True, capture_output=True, timeout=300)
-    return out
-
-
 @pytest.fixture(scope="module")
 def views(tmp_path_factory) -> Path:
-    return _render(tmp_path_factory.mktemp("views") / "aloha.npz", 400, 100_000,
-                   "--hand-near", "0.3", "--hand-near-yaw", "0.785")
+    return render_scene_views(tmp_path_factory.mktemp("views") / "aloha.npz", 400, 100_000,
+                              "--hand-near", "0.3", "--hand-near-yaw", "0.785")
 
 
 @pytest.fixture(scope="module")
@@ -41,7 +30,8 @@ def scenes(tmp_path_factory):
     them) and the red cube's true (x, y, cos 4 yaw, sin 4 yaw)."""
     from tether_training.scene_views import SceneViews
 
-    v = SceneViews.load(_render(tmp_path_factory.mktemp("scenes") / "aloha.npz", 6, 900_000))
+    v = SceneViews.load(render_scene_views(tmp_path_factory.mktemp("scenes") / "aloha.npz", 6,
+                                           900_000))
     return [(v.jpeg[r[0]], r[2]) for r in v.rows]
 
 

@@ -34,6 +34,10 @@ def add_arguments(p) -> None:
                    help="how the action expert decodes chunks: joint slots, or IK from the "
                         "ee deltas (a policy trained with --action-mode ee); default: the "
                         "checkpoint's")
+    p.add_argument("--target-hold-chunks", type=int, default=3, metavar="N",
+                   help="the action expert's --target-hold-chunks: per episode, serve the "
+                        "median of the VLM's first N target estimates for the rest of it "
+                        "(0: every chunk gets the VLM's own estimate)")
     p.add_argument("--traces", action="store_true",
                    help="per episode, the gripper path and object heights as LOG_DIR/"
                         "<task>-<wording>-<seed>.png (and -trace.json); for a policy with a "
@@ -54,7 +58,8 @@ def run(args) -> int:
                          link_profile=args.link, link_rtt_ms=args.link_rtt,
                          method=args.method, model_id=args.model,
                          log_dir=Path(args.log_dir), traces=args.traces,
-                         noise_scale=args.noise_scale, action_mode=args.action_mode)
+                         noise_scale=args.noise_scale, action_mode=args.action_mode,
+                         target_hold_chunks=args.target_hold_chunks)
         cells = evaluate(cfg)
     except (ValueError, FileNotFoundError, RuntimeError) as e:
         logging.getLogger("tether.training.eval").error("%s", e)
@@ -67,7 +72,7 @@ def run(args) -> int:
     noise = pc.noise_scale if args.noise_scale is None else args.noise_scale
     mode = args.action_mode or pc.action_mode
     print(json.dumps({"checkpoint": args.checkpoint, "noise_scale": noise, "action_mode": mode,
-                      "method": args.method, "link": args.link or None,
+                      "target_hold_chunks": args.target_hold_chunks, "method": args.method, "link": args.link or None,
                       "link_rtt_ms": args.link_rtt, "results": [c.summary() for c in cells],
                       "episodes": [vars(r) for c in cells for r in c.results]}))
     return 0

@@ -40,6 +40,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--target-log", default=None, metavar="PATH",
                     help="append one JSON line per chunk with the VLM target it was sampled "
                          "with (a checkpoint with a target input; diagnostics)")
+    ap.add_argument("--target-hold-chunks", type=int, default=3, metavar="N",
+                    help="per robot and episode, serve the median of the VLM's first N target "
+                         "estimates for the rest of the episode, before a hand near the "
+                         "object can pull them (tether_expert.target_hold; 0: every chunk "
+                         "gets the VLM's own estimate)")
     ap.add_argument("--hard-mask-jacobian", choices=["vjp", "identity"], default="vjp")
     ap.add_argument("--threads", type=int, default=2, help="torch CPU threads")
     ap.add_argument("--device", default="cpu")
@@ -66,7 +71,8 @@ def main(argv: list[str] | None = None) -> int:
         cfg = ServiceConfig(model_id=args.model, vlm_model=args.vlm_model or args.model,
                             vlm_timeout_s=args.vlm_timeout, action_mode=args.action_mode,
                             hard_mask_jacobian=args.hard_mask_jacobian, num_steps=args.steps,
-                            noise_scale=args.noise_scale, target_log=args.target_log)
+                            noise_scale=args.noise_scale, target_log=args.target_log,
+                            target_hold_chunks=args.target_hold_chunks)
         service = PolicyService(policy, cfg)  # refuses ee decoding of a joint-trained policy
     except (ConfigError, FileNotFoundError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)

@@ -31,6 +31,7 @@ from tether_expert.normalize import NormStats
 from tether_expert.sampling import (
     PolicyInputs, RtcConfig, SamplingError, sample, valid_noise_scale,
 )
+from tether_expert.target_hold import TargetHold
 from tether_vlm.images import ImageDecodeError, decode_image, resize_rgb, rgb8_message
 
 log = logging.getLogger("tether.expert")
@@ -53,6 +54,8 @@ class ServiceConfig:
     codec_cache: int = 16
     target_log: str | None = None      # JSONL path: per chunk the VLM target it was sampled
                                        # with (diagnostics: `tether eval --traces`)
+    target_hold_chunks: int = 3        # serve the median of an episode's first N VLM targets
+                                       # for the rest of it (tether_expert.target_hold); 0: off
 
     def __post_init__(self) -> None:
         if self.action_mode not in (None, "joint", "ee"):
@@ -61,6 +64,9 @@ class ServiceConfig:
             raise ValueError("hard_mask_jacobian must be vjp or identity")
         if self.noise_scale is not None and not valid_noise_scale(self.noise_scale):
             raise ValueError(f"noise_scale {self.noise_scale}: must be finite and >= 0")
+        if self.target_hold_chunks < 0:
+            raise ValueError(f"target_hold_chunks {self.target_hold_chunks}: must be >= 0 "
+                             f"(0 = off)")
 
 
 class PolicyService:
@@ -80,6 +86,7 @@ class PolicyService:
         self._lock = threading.Lock()  # one sampling at a time
         self._bus: Bus | None = None
         self._target_log = None        # opened by start() when cfg.target_log is set
+        self.target_hold = TargetHold(cfg.target_hold_chunks)
         self.served = 0
 
     # -- lifecycle ------------------------------------------------------------------------
@@ -293,12 +300,14 @@ class PolicyService:
         out[:, dims] = ee[:, dims]
         return out
 
-    def _features(self, req: InferenceRequest, frames, history, deadline: float | None
-                  ) -> VlmFeatures:
+    def _features(self, req: InferenceRequest, frames, history, deadline: float | None,
+                  held: np.ndarray | None = None) -> VlmFeatures:
         # the frames are in the description's camera order (`_images`), and so are these:
         # a VLM with a yaw reader projects into its camera with them
         enc = VlmEncodeRequest(images=frames, prompt=req.prompt, history=history,
                                cameras=req.embodiment.cameras)
+        if held is not None:
+            enc.held_target.CopyFrom(to_tensor(np.asarray(held, np.float32)))
         enc.header.trace_id = req.header.trace_id
         enc.header.robot_id = req.header.robot_id
         timeout = self.cfg.vlm_timeout_s
@@ -351,7 +360,16 @@ class PolicyService:
         history = self._history(req, stats)
         t1 = time.perf_counter()
 
-        feats = self._features(req, frames, history, deadline)
+        robot = req.header.robot_id
+        held = self.target_hold.target_for(
+            robot, int(req.step), req.prompt.SerializeToString(deterministic=True)
+            + desc.platform.encode())
+        feats = self._features(req, frames, history, deadline, held)
+        if held is None and feats.HasField("target"):
+            try:
+                self.target_hold.observe(robot, from_tensor(feats.target, field="target"))
+            except TensorError as e:
+                raise ReplyError(E.ERROR_CODE_INTERNAL, f"VLM features: {e}") from None
         t2 = time.perf_counter()
 
         codec = self.codec_for(desc)

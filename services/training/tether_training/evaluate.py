@@ -81,6 +81,7 @@ class EvalConfig:
     traces: bool = False            # per episode <name>-trace.json and <name>.png in log_dir
     noise_scale: float | None = None  # the action expert's --noise-scale (None: checkpoint's)
     action_mode: str | None = None    # the action expert's --action-mode (None: checkpoint's)
+    target_hold_chunks: int = 3       # the action expert's --target-hold-chunks (0: off)
 
     def __post_init__(self) -> None:
         for t in self.tasks:
@@ -101,6 +102,9 @@ class EvalConfig:
             raise ValueError(f"link_rtt_ms {self.link_rtt_ms}: a round trip >= 0 ms")
         if self.action_mode not in (None, "joint", "ee"):
             raise ValueError(f"action_mode {self.action_mode!r}: expected joint or ee")
+        if self.target_hold_chunks < 0:
+            raise ValueError(f"target_hold_chunks {self.target_hold_chunks}: must be >= 0 "
+                             f"(0 = off)")
         if self.noise_scale is not None:
             from tether_expert.sampling import valid_noise_scale
 
@@ -520,6 +524,7 @@ class EvalStack:
                          if cfg.noise_scale is not None else []),
                        *(["--action-mode", cfg.action_mode] if cfg.action_mode else []),
                        *(["--target-log", str(self.target_log)] if self.target_log else []),
+                       "--target-hold-chunks", str(cfg.target_hold_chunks),
                        "--connect", vlm_ep, "--listen", self.policy_ep)
         self.stack.need(exp, "ready", 120)
 

@@ -30,6 +30,11 @@ log = logging.getLogger("tether.vlm")
 CANONICAL_DIM = 80
 
 
+class HeldTargetError(ValueError):
+    """A request's held target that this encoder cannot serve (no target token, no units for
+    the platform) or that is not 4 finite values."""
+
+
 @dataclass(frozen=True)
 class History:
     """One executed context chunk h = (o_h, s_h, a_h), state/actions in normalised units."""
@@ -206,12 +211,33 @@ class VlmEncoder(nn.Module):
             raw = self.yaw_reader(torch.from_numpy(crop[None]).to(device))
         return unit_features(raw.float().cpu().numpy())[0]
 
+    def _held(self, held: np.ndarray, prompt: Prompt) -> tuple[np.ndarray, torch.Tensor]:
+        """A held target [4] in served units and its token [1, D]: the head's output space is
+        the served one with (x, y) normalised by the platform's target_norms."""
+        units = self.cfg.target_units(prompt.embodiment) if self.target is not None else None
+        if units is None:
+            why = ("has no target token" if self.target is None else
+                   f"has no target units for platform {prompt.embodiment!r}")
+            raise HeldTargetError(f"held_target: this encoder {why}, so it cannot serve one")
+        target = np.asarray(held, np.float32).reshape(-1)
+        if target.shape != (4,) or not np.isfinite(target).all():
+            raise HeldTargetError(f"held_target: expected 4 finite values (x, y, cos 4 yaw, "
+                             f"sin 4 yaw), got {np.asarray(held).tolist()}")
+        norm = target.copy()
+        norm[:2] = (target[:2] - np.array(units[:2], np.float32)) / np.array(units[2:],
+                                                                             np.float32)
+        w = next(self.target.parameters())
+        return target, self.target.token(torch.from_numpy(norm[None]).to(w))
+
     @torch.inference_mode()
     def encode(self, images: list[np.ndarray], prompt: Prompt,
                history: list[History] | None = None,
-               cameras: list[Camera] | None = None) -> VlmOutput:
+               cameras: list[Camera] | None = None,
+               held_target: np.ndarray | None = None) -> VlmOutput:
         """`cameras`: the current views' calibration, in their order (needed by a yaw
-        reader only)."""
+        reader only). `held_target` [4] (x, y m; cos, sin 4 yaw): served, and embedded as the
+        target token, in place of the head's estimate (VlmEncodeRequest.held_target);
+        HeldTargetError when this encoder serves no target."""
         cfg = self.cfg
         if not images:
             raise ValueError("at least one camera view is needed")
@@ -246,7 +272,10 @@ class VlmEncoder(nn.Module):
         lang = h[~is_img]
         vis = h[cur]
         target = None
-        if self.target is not None:
+        if held_target is not None:
+            target, tok = self._held(held_target, prompt)
+            lang = torch.cat([lang, tok], 0)
+        elif self.target is not None:
             pred, tok = self.target(vis[None])
             units = cfg.target_units(prompt.embodiment)
             if units is not None:

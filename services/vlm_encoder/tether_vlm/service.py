@@ -15,7 +15,7 @@ from tether_schemas.tensors import TensorError, from_tensor, to_tensor
 from tether_schemas.v1.policy_pb2 import VlmEncodeRequest, VlmFeatures
 
 from tether_vlm.images import ImageDecodeError, decode_image
-from tether_vlm.model import CANONICAL_DIM, History, VlmEncoder
+from tether_vlm.model import CANONICAL_DIM, HeldTargetError, History, VlmEncoder
 from tether_vlm.prompt import Prompt
 from tether_vlm.yaw_reader import Camera, YawReaderError
 
@@ -72,14 +72,22 @@ class VlmService:
             if im.camera and im.camera != cam.name:
                 raise ReplyError(INVALID, f"VlmEncodeRequest: images[{i}] is camera "
                                           f"{im.camera!r}, cameras[{i}] is {cam.name!r}")
+        held = None
+        if req.HasField("held_target"):
+            try:
+                held = from_tensor(req.held_target, field="held_target")
+            except TensorError as e:
+                raise ReplyError(INVALID, str(e)) from None
         t0 = time.perf_counter()
         try:
             cameras = [Camera.from_proto(c) for c in req.cameras]
             with self._lock:
                 out = self.encoder.encode(images, Prompt.from_proto(req.prompt), history,
-                                          cameras=cameras)
+                                          cameras=cameras, held_target=held)
         except YawReaderError as e:
             raise ReplyError(INVALID, f"yaw reader: {e}") from None
+        except HeldTargetError as e:
+            raise ReplyError(INVALID, f"VlmEncodeRequest.{e}") from None
         ms = (time.perf_counter() - t0) * 1e3
         self.served += 1
         log.debug("encoded %d views + %d history in %.1f ms", len(images), len(history), ms)

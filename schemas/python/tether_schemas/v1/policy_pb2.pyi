@@ -154,18 +154,20 @@ class ActionChunk(_message.Message):
     def __init__(self, header: _Optional[_Union[_common_pb2.Header, _Mapping]] = ..., step: _Optional[int] = ..., dt: _Optional[float] = ..., canonical: _Optional[_Union[_common_pb2.Tensor, _Mapping]] = ..., mask: _Optional[_Union[_common_pb2.Tensor, _Mapping]] = ..., waypoints: _Optional[_Union[_common_pb2.Tensor, _Mapping]] = ..., timings: _Optional[_Union[StageTimings, _Mapping]] = ..., mode: _Optional[_Union[ActionMode, str]] = ..., model_id: _Optional[str] = ..., rtc_method: _Optional[_Union[RtcMethod, str]] = ...) -> None: ...
 
 class VlmEncodeRequest(_message.Message):
-    __slots__ = ("header", "images", "prompt", "history", "cameras")
+    __slots__ = ("header", "images", "prompt", "history", "cameras", "held_target")
     HEADER_FIELD_NUMBER: _ClassVar[int]
     IMAGES_FIELD_NUMBER: _ClassVar[int]
     PROMPT_FIELD_NUMBER: _ClassVar[int]
     HISTORY_FIELD_NUMBER: _ClassVar[int]
     CAMERAS_FIELD_NUMBER: _ClassVar[int]
+    HELD_TARGET_FIELD_NUMBER: _ClassVar[int]
     header: _common_pb2.Header
     images: _containers.RepeatedCompositeFieldContainer[_robot_pb2.Image]
     prompt: PromptFields
     history: _containers.RepeatedCompositeFieldContainer[HistoryEntry]
     cameras: _containers.RepeatedCompositeFieldContainer[_robot_pb2.CameraInfo]
-    def __init__(self, header: _Optional[_Union[_common_pb2.Header, _Mapping]] = ..., images: _Optional[_Iterable[_Union[_robot_pb2.Image, _Mapping]]] = ..., prompt: _Optional[_Union[PromptFields, _Mapping]] = ..., history: _Optional[_Iterable[_Union[HistoryEntry, _Mapping]]] = ..., cameras: _Optional[_Iterable[_Union[_robot_pb2.CameraInfo, _Mapping]]] = ...) -> None: ...
+    held_target: _common_pb2.Tensor
+    def __init__(self, header: _Optional[_Union[_common_pb2.Header, _Mapping]] = ..., images: _Optional[_Iterable[_Union[_robot_pb2.Image, _Mapping]]] = ..., prompt: _Optional[_Union[PromptFields, _Mapping]] = ..., history: _Optional[_Iterable[_Union[HistoryEntry, _Mapping]]] = ..., cameras: _Optional[_Iterable[_Union[_robot_pb2.CameraInfo, _Mapping]]] = ..., held_target: _Optional[_Union[_common_pb2.Tensor, _Mapping]] = ...) -> None: ...
 
 class VlmFeatures(_message.Message):
     __slots__ = ("header", "visual_tokens", "visual_camera_index", "visual_patch_coords", "language_tokens", "model_id", "encode_ms", "target")

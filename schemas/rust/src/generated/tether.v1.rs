@@ -955,6 +955,12 @@ pub struct VlmEncodeRequest {
     /// located object into that view to read the object's yaw from the pixels around it.
     #[prost(message, repeated, tag = "5")]
     pub cameras: ::prost::alloc::vec::Vec<CameraInfo>,
+    /// float32 \[4\]: a target (x, y in metres in the robot base frame; cos 4 yaw, sin 4 yaw) that
+    /// an encoder with a target token serves, and appends the token of, in place of its own
+    /// estimate. The action expert sends it to hold the target it located before the hands came
+    /// near the object (tether_expert.target_hold). Unset: the encoder's own estimate.
+    #[prost(message, optional, tag = "6")]
+    pub held_target: ::core::option::Option<Tensor>,
 }
 impl ::prost::Name for VlmEncodeRequest {
     const NAME: &'static str = "VlmEncodeRequest";

@@ -5735,6 +5735,9 @@ impl serde::Serialize for VlmEncodeRequest {
         if !self.cameras.is_empty() {
             len += 1;
         }
+        if self.held_target.is_some() {
+            len += 1;
+        }
         let mut struct_ser = serializer.serialize_struct("tether.v1.VlmEncodeRequest", len)?;
         if let Some(v) = self.header.as_ref() {
             struct_ser.serialize_field("header", v)?;
@@ -5751,6 +5754,9 @@ impl serde::Serialize for VlmEncodeRequest {
         if !self.cameras.is_empty() {
             struct_ser.serialize_field("cameras", &self.cameras)?;
         }
+        if let Some(v) = self.held_target.as_ref() {
+            struct_ser.serialize_field("heldTarget", v)?;
+        }
         struct_ser.end()
     }
 }
@@ -5766,6 +5772,8 @@ impl<'de> serde::Deserialize<'de> for VlmEncodeRequest {
             "prompt",
             "history",
             "cameras",
+            "held_target",
+            "heldTarget",
         ];
 
         #[allow(clippy::enum_variant_names)]
@@ -5775,6 +5783,7 @@ impl<'de> serde::Deserialize<'de> for VlmEncodeRequest {
             Prompt,
             History,
             Cameras,
+            HeldTarget,
         }
         impl<'de> serde::Deserialize<'de> for GeneratedField {
             fn deserialize<D>(deserializer: D) -> std::result::Result<GeneratedField, D::Error>
@@ -5801,6 +5810,7 @@ impl<'de> serde::Deserialize<'de> for VlmEncodeRequest {
                             "prompt" => Ok(GeneratedField::Prompt),
                             "history" => Ok(GeneratedField::History),
                             "cameras" => Ok(GeneratedField::Cameras),
+                            "heldTarget" | "held_target" => Ok(GeneratedField::HeldTarget),
                             _ => Err(serde::de::Error::unknown_field(value, FIELDS)),
                         }
                     }
@@ -5825,6 +5835,7 @@ impl<'de> serde::Deserialize<'de> for VlmEncodeRequest {
                 let mut prompt__ = None;
                 let mut history__ = None;
                 let mut cameras__ = None;
+                let mut held_target__ = None;
                 while let Some(k) = map_.next_key()? {
                     match k {
                         GeneratedField::Header => {
@@ -5857,6 +5868,12 @@ impl<'de> serde::Deserialize<'de> for VlmEncodeRequest {
                             }
                             cameras__ = Some(map_.next_value()?);
                         }
+                        GeneratedField::HeldTarget => {
+                            if held_target__.is_some() {
+                                return Err(serde::de::Error::duplicate_field("heldTarget"));
+                            }
+                            held_target__ = map_.next_value()?;
+                        }
                     }
                 }
                 Ok(VlmEncodeRequest {
@@ -5865,6 +5882,7 @@ impl<'de> serde::Deserialize<'de> for VlmEncodeRequest {
                     prompt: prompt__,
                     history: history__.unwrap_or_default(),
                     cameras: cameras__.unwrap_or_default(),
+                    held_target: held_target__,
                 })
             }
         }
