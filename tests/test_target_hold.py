@@ -114,11 +114,11 @@ def test_the_encoder_serves_and_embeds_a_held_target(scenes) -> None:
         plain.encode(images, prompt, held_target=held)
 
 
-def _request(desc, scene, jpeg, step: int):
+def _request(desc, scene, jpeg, step: int, episode: int = 0):
     from tether_schemas.v1.policy_pb2 import InferenceRequest
     from tether_schemas.v1.robot_pb2 import Image, ImageEncoding
 
-    req = InferenceRequest(embodiment=desc, step=step, timeout_ms=20000)
+    req = InferenceRequest(embodiment=desc, step=step, timeout_ms=20000, episode=episode)
     req.header.robot_id = "hold0"
     req.observation.state.position.extend(np.asarray(scene.home, float).tolist())
     for c, b in zip(desc.cameras, jpeg):
@@ -132,9 +132,10 @@ def _request(desc, scene, jpeg, step: int):
 
 def test_the_expert_holds_the_target_through_the_real_processes(scenes, tmp_path) -> None:
     """Requests at steps 0, 10, 20 with three scenes, then 30 with a fourth: the fourth chunk
-    is sampled with the median of the first three targets, not the fourth view's. Step 0 again
-    starts a new episode, which gets the fourth view's own target. The encoder refuses a held
-    target of 3 values (INVALID_ARGUMENT) and keeps serving."""
+    is sampled with the median of the first three targets, not the fourth view's. The next
+    episode (InferenceRequest.episode 1, as the smoother sends after a reset; the step goes on)
+    gets the fourth view's own target. The encoder refuses a held target of 3 values
+    (INVALID_ARGUMENT) and keeps serving."""
     from tether_bus import Bus, RemoteError, TransportConfig, open_session
     from tether_schemas import ErrorCode
     from tether_schemas.tensors import from_tensor, to_tensor
@@ -160,8 +161,8 @@ def test_the_expert_holds_the_target_through_the_real_processes(scenes, tmp_path
         session = open_session(TransportConfig(mode="peer", connect=(pol_ep, vlm_ep)))
         bus = Bus(session, name="test")
         try:
-            def infer(k: int, step: int) -> ActionChunk:
-                req, last = _request(desc, scene, scenes[k][0], step), None
+            def infer(k: int, step: int, episode: int) -> ActionChunk:
+                req, last = _request(desc, scene, scenes[k][0], step, episode), None
                 for _ in range(20):   # a fresh queryable's route may need a moment
                     try:
                         return bus.query("infer", req, ActionChunk, timeout_s=30.0,
@@ -171,8 +172,8 @@ def test_the_expert_holds_the_target_through_the_real_processes(scenes, tmp_path
                         time.sleep(0.3)
                 raise AssertionError(f"no chunk: {last}")
 
-            for k, step in ((0, 0), (1, 10), (2, 20), (3, 30), (3, 0)):
-                assert np.isfinite(from_tensor(infer(k, step).waypoints)).all()
+            for k, step, episode in ((0, 0, 0), (1, 10, 0), (2, 20, 0), (3, 30, 0), (3, 40, 1)):
+                assert np.isfinite(from_tensor(infer(k, step, episode).waypoints)).all()
             enc = VlmEncodeRequest(images=_request(desc, scene, scenes[3][0], 0)
                                    .observation.images, cameras=desc.cameras)
             enc.prompt.embodiment, enc.prompt.instruction = desc.platform, INSTRUCTION

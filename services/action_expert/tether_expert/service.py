@@ -362,8 +362,8 @@ class PolicyService:
 
         robot = req.header.robot_id
         held = self.target_hold.target_for(
-            robot, int(req.step), req.prompt.SerializeToString(deterministic=True)
-            + desc.platform.encode())
+            robot, int(req.step), b"%d|%s|" % (req.episode, desc.platform.encode())
+            + req.prompt.SerializeToString(deterministic=True))
         feats = self._features(req, frames, history, deadline, held)
         if held is None and feats.HasField("target"):
             try:

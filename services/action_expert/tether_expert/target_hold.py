@@ -14,7 +14,9 @@ down). A yaw read from a crop the hand covers degrades the same way. Holding the
 estimates breaks the loop and gives the expert what it was trained on.
 
 An episode, for one robot (`header.robot_id`), starts with its first request, when its policy
-step goes back (a new smoother session) or when its prompt or platform changes. The first
+step goes back (a new smoother session), when its episode counter changes
+(`InferenceRequest.episode`: the smoother counts the episode resets it re-anchors at, across
+which the step goes on) or when its prompt or platform changes. The first
 `chunks` requests of an episode get the encoder's own estimate; from then on the encoder is
 sent their per-component median (`VlmEncodeRequest.held_target`), which it serves and embeds
 as the target token. The cost: an object that is moved during an episode, by hand or by a
@@ -32,7 +34,7 @@ import numpy as np
 
 @dataclass
 class _Episode:
-    key: bytes                     # the prompt and platform it was started with
+    key: bytes                     # the episode counter, platform and prompt it started with
     step: int                      # its latest request's policy step
     estimates: list[np.ndarray] = field(default_factory=list)
     held: np.ndarray | None = None
@@ -53,7 +55,8 @@ class TargetHold:
 
     def target_for(self, robot: str, step: int, key: bytes) -> np.ndarray | None:
         """The target [4] to send with this request, or None: the encoder's own estimate is
-        wanted (hand it to `observe`). `key`: the request's prompt and platform, serialised."""
+        wanted (hand it to `observe`). `key`: the request's episode counter, platform and
+        prompt, serialised: a different one starts a new episode."""
         if self.chunks == 0:
             return None
         with self._lock:

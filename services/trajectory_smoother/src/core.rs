@@ -250,7 +250,7 @@ impl Core {
             self.stopped = true;
         }
         let req = (want_requests && !self.stopping && self.sched.due(t, &self.store))
-            .then(|| self.sched.make_request(t, &self.store));
+            .then(|| RequestSpec { episode: self.reanchors, ..self.sched.make_request(t, &self.store) });
         self.clock.advance();
         req
     }

@@ -108,5 +108,6 @@ pub fn build_request(
         history: vec![],
         rtc: Some(rtc),
         timeout_ms: cfg.policy_timeout_ms,
+        episode: spec.episode,
     }
 }

@@ -17,6 +17,9 @@ pub struct RequestSpec {
     pub prefix_start_step: u64,
     pub delay_steps: u32,
     pub execution_horizon: u32,
+    /// Episode resets re-anchored at before it (becomes InferenceRequest.episode; set by the
+    /// core, which counts them).
+    pub episode: u64,
 }
 
 #[derive(Debug)]
@@ -81,6 +84,7 @@ impl Scheduler {
             prefix_start_step: start,
             delay_steps: self.delay.estimate(),
             execution_horizon: self.s as u32,
+            episode: 0,
         }
     }
 

@@ -205,6 +205,7 @@ fn policy_schedule_switches_by_elapsed_steps_and_drops_stale() {
 fn reanchor_after_a_reset_continues_from_the_measured_state() {
     let mut c = core(&["--execution-horizon", "5", "--d-init", "2", "--method", "rtc_identity"]);
     let first = c.tick(true).expect("bootstrap request");
+    assert_eq!(first.episode, 0, "the first episode");
     // Run a chunk towards (0.8, 2.0, 0.04) until the arm is well on its way and a second
     // request is in flight.
     let far = vec![vec![0.8, 2.0, 0.04]; 40];
@@ -231,6 +232,7 @@ fn reanchor_after_a_reset_continues_from_the_measured_state() {
     // The next request goes out at once, with nothing of the old chunk as its prefix.
     let r = c.tick(true).expect("a fresh request right after the re-anchor");
     assert_eq!(r.prefix_rows, 0, "remainder of the old episode's chunk sent");
+    assert!(r.step > pending.step && r.episode == 1, "the step goes on, the episode is the next: {r:?}");
     for _ in 0..200 {
         c.tick(true);
         for j in 0..3 {

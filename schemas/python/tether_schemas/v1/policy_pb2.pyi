@@ -94,7 +94,7 @@ class RtcFields(_message.Message):
     def __init__(self, method: _Optional[_Union[RtcMethod, str]] = ..., schedule: _Optional[_Union[RtcSchedule, str]] = ..., prefix: _Optional[_Union[_common_pb2.Tensor, _Mapping]] = ..., prefix_start_step: _Optional[int] = ..., delay_steps: _Optional[int] = ..., execution_horizon: _Optional[int] = ..., beta: _Optional[float] = ...) -> None: ...
 
 class InferenceRequest(_message.Message):
-    __slots__ = ("header", "embodiment", "observation", "step", "prompt", "history", "rtc", "timeout_ms")
+    __slots__ = ("header", "embodiment", "observation", "step", "prompt", "history", "rtc", "timeout_ms", "episode")
     HEADER_FIELD_NUMBER: _ClassVar[int]
     EMBODIMENT_FIELD_NUMBER: _ClassVar[int]
     OBSERVATION_FIELD_NUMBER: _ClassVar[int]
@@ -103,6 +103,7 @@ class InferenceRequest(_message.Message):
     HISTORY_FIELD_NUMBER: _ClassVar[int]
     RTC_FIELD_NUMBER: _ClassVar[int]
     TIMEOUT_MS_FIELD_NUMBER: _ClassVar[int]
+    EPISODE_FIELD_NUMBER: _ClassVar[int]
     header: _common_pb2.Header
     embodiment: _robot_pb2.EmbodimentDescription
     observation: Observation
@@ -111,7 +112,8 @@ class InferenceRequest(_message.Message):
     history: _containers.RepeatedCompositeFieldContainer[HistoryEntry]
     rtc: RtcFields
     timeout_ms: int
-    def __init__(self, header: _Optional[_Union[_common_pb2.Header, _Mapping]] = ..., embodiment: _Optional[_Union[_robot_pb2.EmbodimentDescription, _Mapping]] = ..., observation: _Optional[_Union[Observation, _Mapping]] = ..., step: _Optional[int] = ..., prompt: _Optional[_Union[PromptFields, _Mapping]] = ..., history: _Optional[_Iterable[_Union[HistoryEntry, _Mapping]]] = ..., rtc: _Optional[_Union[RtcFields, _Mapping]] = ..., timeout_ms: _Optional[int] = ...) -> None: ...
+    episode: int
+    def __init__(self, header: _Optional[_Union[_common_pb2.Header, _Mapping]] = ..., embodiment: _Optional[_Union[_robot_pb2.EmbodimentDescription, _Mapping]] = ..., observation: _Optional[_Union[Observation, _Mapping]] = ..., step: _Optional[int] = ..., prompt: _Optional[_Union[PromptFields, _Mapping]] = ..., history: _Optional[_Iterable[_Union[HistoryEntry, _Mapping]]] = ..., rtc: _Optional[_Union[RtcFields, _Mapping]] = ..., timeout_ms: _Optional[int] = ..., episode: _Optional[int] = ...) -> None: ...
 
 class StageTimings(_message.Message):
     __slots__ = ("decode_ms", "encode_ms", "sample_ms", "codec_ms", "serialize_ms", "total_ms")

@@ -855,6 +855,12 @@ pub struct InferenceRequest {
     /// cannot finish in time. 0 = no deadline.
     #[prost(uint32, tag = "8")]
     pub timeout_ms: u32,
+    /// The requester's episode: 0 for its first, one more at each episode reset it re-anchors
+    /// at (the smoother's re-anchor count). With `step`, which goes on across resets and starts
+    /// again with a new smoother, it tells the action expert where an episode starts (its
+    /// target hold, tether_expert.target_hold).
+    #[prost(uint64, tag = "9")]
+    pub episode: u64,
 }
 impl ::prost::Name for InferenceRequest {
     const NAME: &'static str = "InferenceRequest";

@@ -2552,6 +2552,9 @@ impl serde::Serialize for InferenceRequest {
         if self.timeout_ms != 0 {
             len += 1;
         }
+        if self.episode != 0 {
+            len += 1;
+        }
         let mut struct_ser = serializer.serialize_struct("tether.v1.InferenceRequest", len)?;
         if let Some(v) = self.header.as_ref() {
             struct_ser.serialize_field("header", v)?;
@@ -2579,6 +2582,11 @@ impl serde::Serialize for InferenceRequest {
         if self.timeout_ms != 0 {
             struct_ser.serialize_field("timeoutMs", &self.timeout_ms)?;
         }
+        if self.episode != 0 {
+            #[allow(clippy::needless_borrow)]
+            #[allow(clippy::needless_borrows_for_generic_args)]
+            struct_ser.serialize_field("episode", ToString::to_string(&self.episode).as_str())?;
+        }
         struct_ser.end()
     }
 }
@@ -2598,6 +2606,7 @@ impl<'de> serde::Deserialize<'de> for InferenceRequest {
             "rtc",
             "timeout_ms",
             "timeoutMs",
+            "episode",
         ];
 
         #[allow(clippy::enum_variant_names)]
@@ -2610,6 +2619,7 @@ impl<'de> serde::Deserialize<'de> for InferenceRequest {
             History,
             Rtc,
             TimeoutMs,
+            Episode,
         }
         impl<'de> serde::Deserialize<'de> for GeneratedField {
             fn deserialize<D>(deserializer: D) -> std::result::Result<GeneratedField, D::Error>
@@ -2639,6 +2649,7 @@ impl<'de> serde::Deserialize<'de> for InferenceRequest {
                             "history" => Ok(GeneratedField::History),
                             "rtc" => Ok(GeneratedField::Rtc),
                             "timeoutMs" | "timeout_ms" => Ok(GeneratedField::TimeoutMs),
+                            "episode" => Ok(GeneratedField::Episode),
                             _ => Err(serde::de::Error::unknown_field(value, FIELDS)),
                         }
                     }
@@ -2666,6 +2677,7 @@ impl<'de> serde::Deserialize<'de> for InferenceRequest {
                 let mut history__ = None;
                 let mut rtc__ = None;
                 let mut timeout_ms__ = None;
+                let mut episode__ = None;
                 while let Some(k) = map_.next_key()? {
                     match k {
                         GeneratedField::Header => {
@@ -2720,6 +2732,14 @@ impl<'de> serde::Deserialize<'de> for InferenceRequest {
                                 Some(map_.next_value::<::pbjson::private::NumberDeserialize<_>>()?.0)
                             ;
                         }
+                        GeneratedField::Episode => {
+                            if episode__.is_some() {
+                                return Err(serde::de::Error::duplicate_field("episode"));
+                            }
+                            episode__ = 
+                                Some(map_.next_value::<::pbjson::private::NumberDeserialize<_>>()?.0)
+                            ;
+                        }
                     }
                 }
                 Ok(InferenceRequest {
@@ -2731,6 +2751,7 @@ impl<'de> serde::Deserialize<'de> for InferenceRequest {
                     history: history__.unwrap_or_default(),
                     rtc: rtc__,
                     timeout_ms: timeout_ms__.unwrap_or_default(),
+                    episode: episode__.unwrap_or_default(),
                 })
             }
         }
