@@ -45,6 +45,24 @@ def render_scene_views(out: Path, scenes: int, seed: int, *extra: str) -> Path:
     return out
 
 
+def start_vlm_and_expert(stack, checkpoint: Path, target_log: Path) -> tuple[str, str]:
+    """The real vlm_encoder and action_expert processes (model id `aloha`) on `checkpoint`,
+    started in a `tether_training.procs.Stack` and ready, the expert appending the targets it
+    samples with to `target_log`. Returns their endpoints (vlm, policy)."""
+    from tether_training.procs import loopback
+
+    vlm_ep, pol_ep = loopback(), loopback()
+    env = {"HF_HUB_OFFLINE": "1"}
+    vlm = stack.python("vlm", "tether_vlm", "--model", "aloha", "--checkpoint", str(checkpoint),
+                       "--listen", vlm_ep, env=env)
+    stack.need(vlm, "ready", 90)
+    exp = stack.python("expert", "tether_expert", "--model", "aloha", "--checkpoint",
+                       str(checkpoint), "--vlm-model", "aloha", "--connect", vlm_ep, "--listen",
+                       pol_ep, "--target-log", str(target_log), env=env)
+    stack.need(exp, "ready", 90)
+    return vlm_ep, pol_ep
+
+
 def loopback_endpoint(port: int | None = None) -> str:
     return f"tcp/127.0.0.1:{port or find_free_port()}"
 

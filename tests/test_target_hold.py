@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import render_scene_views
+from conftest import render_scene_views, start_vlm_and_expert
 
 ALOHA = Path(__file__).resolve().parents[1] / "checkpoints" / "aloha"
 INSTRUCTION = "transfer the red cube to the green square on the left side of the table"
@@ -142,22 +142,14 @@ def test_the_expert_holds_the_target_through_the_real_processes(scenes, tmp_path
     from tether_schemas.v1.policy_pb2 import ActionChunk, VlmEncodeRequest, VlmFeatures
     from tether_sim.embodiment import describe_scene
     from tether_sim.gateway import build_scene
-    from tether_training.procs import Stack, loopback
+    from tether_training.procs import Stack
 
     scene = build_scene("aloha")
     desc = describe_scene(scene, width=224, height=224, camera_rate_hz=30.0,
                           control_rate_hz=500.0)
     served = tmp_path / "served.jsonl"
-    vlm_ep, pol_ep = loopback(), loopback()
     with Stack(tmp_path / "logs") as stack:
-        env = {"HF_HUB_OFFLINE": "1"}
-        vlm = stack.python("vlm", "tether_vlm", "--model", "aloha", "--checkpoint", str(ALOHA),
-                           "--listen", vlm_ep, env=env)
-        stack.need(vlm, "ready", 90)
-        exp = stack.python("expert", "tether_expert", "--model", "aloha", "--checkpoint",
-                           str(ALOHA), "--vlm-model", "aloha", "--connect", vlm_ep, "--listen",
-                           pol_ep, "--target-log", str(served), env=env)
-        stack.need(exp, "ready", 90)
+        vlm_ep, pol_ep = start_vlm_and_expert(stack, ALOHA, served)
         session = open_session(TransportConfig(mode="peer", connect=(pol_ep, vlm_ep)))
         bus = Bus(session, name="test")
         try:

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import render_scene_views
+from conftest import render_scene_views, start_vlm_and_expert
 
 ALOHA = Path(__file__).resolve().parents[1] / "checkpoints" / "aloha"
 
@@ -240,7 +240,7 @@ def test_the_expert_sends_the_cameras_and_samples_with_the_readers_yaw(reader, s
     from tether_schemas.v1.robot_pb2 import Image, ImageEncoding
     from tether_sim.embodiment import describe_scene
     from tether_sim.gateway import build_scene
-    from tether_training.procs import Stack, loopback
+    from tether_training.procs import Stack
 
     _, out = reader
     scene = build_scene("aloha")
@@ -256,16 +256,8 @@ def test_the_expert_sends_the_cameras_and_samples_with_the_readers_yaw(reader, s
     req.prompt.instruction = "transfer the red cube to the green square on the left side"
     req.prompt.fps = 30
     served = tmp_path / "served.jsonl"
-    vlm_ep, pol_ep = loopback(), loopback()
     with Stack(tmp_path / "logs") as stack:
-        env = {"HF_HUB_OFFLINE": "1"}
-        vlm = stack.python("vlm", "tether_vlm", "--model", "aloha", "--checkpoint", str(out),
-                           "--listen", vlm_ep, env=env)
-        stack.need(vlm, "ready", 90)
-        exp = stack.python("expert", "tether_expert", "--model", "aloha", "--checkpoint",
-                           str(out), "--vlm-model", "aloha", "--connect", vlm_ep, "--listen",
-                           pol_ep, "--target-log", str(served), env=env)
-        stack.need(exp, "ready", 90)
+        vlm_ep, pol_ep = start_vlm_and_expert(stack, out, served)
         session = open_session(TransportConfig(mode="peer", connect=(pol_ep, vlm_ep)))
         bus = Bus(session, name="test")
         try:

@@ -57,8 +57,10 @@ services:
   action_expert:
     kind: action_expert
     host: local
+    # --target-hold-chunks: tether_expert.target_hold (0 turns it off, for comparisons)
     args: [--model, tiny, --checkpoint, "${TETHER_CHECKPOINT:-checkpoints/tiny}",
-           --vlm-model, tiny, --threads, "${TETHER_DEMO_TORCH_THREADS:-1}"]
+           --vlm-model, tiny, --threads, "${TETHER_DEMO_TORCH_THREADS:-1}",
+           --target-hold-chunks, "${TETHER_DEMO_TARGET_HOLD_CHUNKS:-3}"]
     zenoh: { connect: [tcp/127.0.0.1:${TETHER_DEMO_GPU_PORT:-7453}] }
     depends_on: [vlm_encoder]
     ready: { liveliness: action_expert, timeout_s: 180 }

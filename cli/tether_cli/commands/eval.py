@@ -72,7 +72,8 @@ def run(args) -> int:
     noise = pc.noise_scale if args.noise_scale is None else args.noise_scale
     mode = args.action_mode or pc.action_mode
     print(json.dumps({"checkpoint": args.checkpoint, "noise_scale": noise, "action_mode": mode,
-                      "target_hold_chunks": args.target_hold_chunks, "method": args.method, "link": args.link or None,
+                      "target_hold_chunks": args.target_hold_chunks, "method": args.method,
+                      "link": args.link or None,
                       "link_rtt_ms": args.link_rtt, "results": [c.summary() for c in cells],
                       "episodes": [vars(r) for c in cells for r in c.results]}))
     return 0

@@ -25,11 +25,14 @@ knock, is not followed until the next episode starts.
 
 from __future__ import annotations
 
+import logging
 import threading
 from collections import OrderedDict
 from dataclasses import dataclass, field
 
 import numpy as np
+
+log = logging.getLogger("tether.expert")
 
 
 @dataclass
@@ -80,6 +83,9 @@ class TargetHold:
             ep.estimates.append(np.asarray(target, np.float32).reshape(-1).copy())
             if len(ep.estimates) >= self.chunks:
                 ep.held = np.median(np.stack(ep.estimates), axis=0).astype(np.float32)
+                log.info("robot %s: target held at x %.3f y %.3f m (median of the episode's "
+                         "first %d) from step %d", robot, ep.held[0], ep.held[1], self.chunks,
+                         ep.step)
 
     def held(self, robot: str) -> np.ndarray | None:
         """`robot`'s held target, once fixed (diagnostics and tests)."""

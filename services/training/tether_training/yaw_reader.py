@@ -12,9 +12,9 @@ would centre it: the named object's (x, y) at the height objects rest at, projec
 scene's own camera calibration (`Camera.pixel`, the code the encoder serves with), plus a
 random offset of `jitter_px` (standard deviation, clipped at twice that) for the head's own
 position error. The target is the object's (cos 4 yaw, sin 4 yaw); the loss is their squared
-error, with brightness and colour offsets drawn per crop. The last `val_fraction` of the scenes are scored, not
-trained on: median and 90th-percentile yaw errors with the crop centred and jittered, every
-`eval_every` steps, to the log, `yaw_reader.json` and `yaw_reader.png`.
+error, with brightness and colour offsets drawn per crop. The last `val_fraction` of the
+scenes are scored, not trained on: median and 90th-percentile yaw errors with the crop centred
+and jittered, every `eval_every` steps, to the log, `yaw_reader.json` and `yaw_reader.png`.
 
 Output: a copy of the init checkpoint with the reader's weights (`yaw_reader.*`) added to
 `vlm.safetensors` and `vlm.yaw_reader` set in `config.json`. Nothing else changes; the served
@@ -125,7 +125,6 @@ class YawReaderTrainer:
         self.reader_cfg = YawReaderConfig(camera=camera.name, crop=cfg.crop,
                                           rest_height=rest_height, channels=cfg.channels)
         self.images, self.yaw = images, yaw.astype(np.float32)
-        self.camera = camera
         self.uv = np.stack([camera.pixel(np.array([x, y, rest_height])) for x, y in xy])
         n_scenes = int(scenes.max()) + 1
         first_val = n_scenes - max(1, int(round(n_scenes * cfg.val_fraction)))

@@ -250,7 +250,10 @@ impl Core {
             self.stopped = true;
         }
         let req = (want_requests && !self.stopping && self.sched.due(t, &self.store))
-            .then(|| RequestSpec { episode: self.reanchors, ..self.sched.make_request(t, &self.store) });
+            .then(|| {
+                let r = self.sched.make_request(t, &self.store);
+                RequestSpec { episode: self.reanchors, ..r }
+            });
         self.clock.advance();
         req
     }
