@@ -129,6 +129,18 @@ def save_checkpoint(directory: Path, policy: Policy) -> None:
     log.info("saved policy %s to %s", policy.cfg.model_id, d)
 
 
+def copy_checkpoint_files(src: Path, dst: Path) -> None:
+    """Every file of checkpoint directory `src` copied into `dst` (made if missing): the base
+    a stage that adds or replaces some weights (`tether train-target`, `train-yaw-reader`)
+    writes over, so everything it does not touch stays the init's, byte for byte."""
+    import shutil
+
+    dst.mkdir(parents=True, exist_ok=True)
+    for f in src.iterdir():
+        if f.is_file():
+            shutil.copy2(f, dst / f.name)
+
+
 def load_config(directory: Path) -> PolicyConfig:
     path = Path(directory) / "config.json"
     if not path.exists():

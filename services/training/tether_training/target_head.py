@@ -28,7 +28,6 @@ from __future__ import annotations
 import json
 import logging
 import math
-import shutil
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -260,11 +259,10 @@ class TargetHeadTrainer:
         """A copy of the init checkpoint with the new target weights, target.json, target.png."""
         from safetensors.torch import load_file, save_file
 
+        from tether_expert.checkpoint import copy_checkpoint_files
+
         out, init = Path(self.cfg.out), Path(self.cfg.init)
-        out.mkdir(parents=True, exist_ok=True)
-        for f in init.iterdir():
-            if f.is_file():
-                shutil.copy2(f, out / f.name)
+        copy_checkpoint_files(init, out)
         weights = load_file(str(init / "vlm.safetensors"))
         for k, v in self.module.state_dict().items():
             if f"target.{k}" not in weights:

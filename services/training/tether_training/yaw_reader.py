@@ -26,7 +26,6 @@ from __future__ import annotations
 import json
 import logging
 import math
-import shutil
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -208,11 +207,10 @@ class YawReaderTrainer:
 
         from tether_vlm.configs import to_dict
 
+        from tether_expert.checkpoint import copy_checkpoint_files
+
         out, init = Path(self.cfg.out), Path(self.cfg.init)
-        out.mkdir(parents=True, exist_ok=True)
-        for f in init.iterdir():
-            if f.is_file():
-                shutil.copy2(f, out / f.name)
+        copy_checkpoint_files(init, out)
         weights = {k: v for k, v in load_file(str(init / "vlm.safetensors")).items()
                    if not k.startswith("yaw_reader.")}
         for k, v in self.module.state_dict().items():
