@@ -222,7 +222,7 @@ class VlmEncoder(nn.Module):
         target = np.asarray(held, np.float32).reshape(-1)
         if target.shape != (4,) or not np.isfinite(target).all():
             raise HeldTargetError(f"held_target: expected 4 finite values (x, y, cos 4 yaw, "
-                             f"sin 4 yaw), got {np.asarray(held).tolist()}")
+                                  f"sin 4 yaw), got {np.asarray(held).tolist()}")
         norm = target.copy()
         norm[:2] = (target[:2] - np.array(units[:2], np.float32)) / np.array(units[2:],
                                                                              np.float32)
@@ -237,7 +237,7 @@ class VlmEncoder(nn.Module):
         """`cameras`: the current views' calibration, in their order (needed by a yaw
         reader only). `held_target` [4] (x, y m; cos, sin 4 yaw): served, and embedded as the
         target token, in place of the head's estimate (VlmEncodeRequest.held_target);
-        HeldTargetError when this encoder serves no target."""
+        HeldTargetError when this encoder cannot serve it (`_held`)."""
         cfg = self.cfg
         if not images:
             raise ValueError("at least one camera view is needed")
