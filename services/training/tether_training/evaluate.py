@@ -103,8 +103,7 @@ class EvalConfig:
         if self.action_mode not in (None, "joint", "ee"):
             raise ValueError(f"action_mode {self.action_mode!r}: expected joint or ee")
         if self.target_hold_chunks < 0:
-            raise ValueError(f"target_hold_chunks {self.target_hold_chunks}: must be >= 0 "
-                             f"(0 = off)")
+            raise ValueError(f"target_hold_chunks {self.target_hold_chunks}: must be >= 0 (0: off)")
         if self.noise_scale is not None:
             from tether_expert.sampling import valid_noise_scale
 

@@ -205,9 +205,8 @@ class YawReaderTrainer:
         """A copy of the init checkpoint with the reader's weights and config added."""
         from safetensors.torch import load_file, save_file
 
-        from tether_vlm.configs import to_dict
-
         from tether_expert.checkpoint import copy_checkpoint_files
+        from tether_vlm.configs import to_dict
 
         out, init = Path(self.cfg.out), Path(self.cfg.init)
         copy_checkpoint_files(init, out)
