@@ -37,8 +37,8 @@ import sys
 import time
 from pathlib import Path
 
-from tether_training.evaluate import (EpisodeResult, EvalConfig, EvalStack, LinkSpec,
-                                      wilson_interval)
+from tether_training.eval_table import wilson_interval
+from tether_training.evaluate import EpisodeResult, EvalConfig, EvalStack, LinkSpec
 
 ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_CHECKPOINT = ROOT / "checkpoints" / "tiny"

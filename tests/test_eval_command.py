@@ -32,6 +32,7 @@ def _ck(tmp_path) -> Path:
     ({"link_profile": "wifi-god"}, "no link profile 'wifi-god'.*did you mean 'wifi-good'"),
     ({"method": "rtc"}, "method 'rtc'"),
     ({"kinds": ("unseen",)}, "kinds \\['unseen'\\]"),
+    ({"flow_steps": 0}, "flow_steps 0: must be >= 1"),
 ])
 def test_config_refuses_what_it_cannot_run(kw, message, tmp_path) -> None:
     with pytest.raises(ValueError, match=message):
@@ -56,13 +57,16 @@ def test_one_episode_through_a_link_with_a_round_trip(tmp_path) -> None:
     logs = tmp_path / "logs"
     p = subprocess.run([str(REPO / "tether"), "eval", "--checkpoint", str(ck), "--task",
                         "pick_cube", "--episodes", "1", "--wordings", "original", "--timeout",
-                        "4", "--noise-scale", "0", "--link-rtt", "100", "--log-dir", str(logs)],
+                        "4", "--noise-scale", "0", "--link-rtt", "100", "--flow-steps", "2",
+                        "--log-dir", str(logs)],
                        cwd=REPO, capture_output=True, text=True, timeout=220)
     assert p.returncode == 0, f"exit {p.returncode}:\n{p.stdout[-2000:]}\n{p.stderr[-4000:]}"
     lines = p.stdout.strip().splitlines()
     assert "95% CI" in lines[0]                       # the human table first
     out = json.loads(lines[-1])
     assert (out["link"], out["link_rtt_ms"], out["noise_scale"]) == (None, 100.0, 0.0)
+    # --flow-steps reached the served expert, and the JSON says what it used
+    assert out["flow_steps"] == 2 and "2 steps" in (logs / "action_expert.log").read_text()
     (cell,) = out["results"]
     assert (cell["task"], cell["wording"], cell["episodes"]) == ("pick_cube", "original", 1)
     assert cell["limit_violations"] == 0

@@ -11,7 +11,7 @@ import time
 import numpy as np
 import pytest
 
-from tether_training.evaluate import wilson_interval
+from tether_training.eval_table import wilson_interval
 
 
 # -- statistics (no processes) -------------------------------------------------------------

@@ -303,6 +303,8 @@ def test_checkpoint_roundtrip_and_strict_config(tmp_path):
     assert cold.cfg.noise_scale == 0.0
     assert PolicyService(cold, ServiceConfig("tiny", "tiny")).noise_scale == 0.0
     assert PolicyService(cold, ServiceConfig("tiny", "tiny", noise_scale=0.5)).noise_scale == 0.5
+    with pytest.raises(ValueError, match="num_steps 0: must be >= 1"):
+        ServiceConfig("tiny", "tiny", num_steps=0)
     cfg = json.loads((tmp_path / "d" / "config.json").read_text())
     cfg["noise_scale"] = -1
     (tmp_path / "d" / "config.json").write_text(json.dumps(cfg))

@@ -38,6 +38,9 @@ def add_arguments(p) -> None:
                    help="the action expert's --target-hold-chunks: per episode, serve the "
                         "median of the VLM's first N target estimates for the rest of it "
                         "(0: every chunk gets the VLM's own estimate)")
+    p.add_argument("--flow-steps", type=int, default=None, metavar="N",
+                   help="the action expert's Euler steps per chunk (its --steps); default: "
+                        "the checkpoint's num_steps")
     p.add_argument("--traces", action="store_true",
                    help="per episode, the gripper path and object heights as LOG_DIR/"
                         "<task>-<wording>-<seed>.png (and -trace.json); for a policy with a "
@@ -59,7 +62,8 @@ def run(args) -> int:
                          method=args.method, model_id=args.model,
                          log_dir=Path(args.log_dir), traces=args.traces,
                          noise_scale=args.noise_scale, action_mode=args.action_mode,
-                         target_hold_chunks=args.target_hold_chunks)
+                         target_hold_chunks=args.target_hold_chunks,
+                         flow_steps=args.flow_steps)
         cells = evaluate(cfg)
     except (ValueError, FileNotFoundError, RuntimeError) as e:
         logging.getLogger("tether.training.eval").error("%s", e)
@@ -71,8 +75,10 @@ def run(args) -> int:
     # what the served expert used: the checkpoint's where not given
     noise = pc.noise_scale if args.noise_scale is None else args.noise_scale
     mode = args.action_mode or pc.action_mode
+    steps = args.flow_steps or pc.num_steps
     print(json.dumps({"checkpoint": args.checkpoint, "noise_scale": noise, "action_mode": mode,
-                      "target_hold_chunks": args.target_hold_chunks, "method": args.method,
+                      "target_hold_chunks": args.target_hold_chunks, "flow_steps": steps,
+                      "method": args.method,
                       "link": args.link or None,
                       "link_rtt_ms": args.link_rtt, "results": [c.summary() for c in cells],
                       "episodes": [vars(r) for c in cells for r in c.results]}))

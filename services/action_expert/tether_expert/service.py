@@ -64,6 +64,8 @@ class ServiceConfig:
             raise ValueError("hard_mask_jacobian must be vjp or identity")
         if self.noise_scale is not None and not valid_noise_scale(self.noise_scale):
             raise ValueError(f"noise_scale {self.noise_scale}: must be finite and >= 0")
+        if self.num_steps is not None and self.num_steps < 1:
+            raise ValueError(f"num_steps {self.num_steps}: must be >= 1 (Euler steps)")
         if self.target_hold_chunks < 0:
             raise ValueError(f"target_hold_chunks {self.target_hold_chunks}: must be >= 0 "
                              f"(0 = off)")

@@ -1,8 +1,26 @@
 """`tether eval`'s table: one row per cell (`evaluate.Cell.summary`), the columns
 docs/evaluation.md describes; the JSON after it carries the same numbers per cell and per
-episode."""
+episode. Also the rates' 95 % interval (`wilson_interval`), which `bench closed-loop` shares."""
 
 from __future__ import annotations
+
+import math
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
+    """95 % Wilson score interval for a binomial proportion (well-behaved at 0/n and n/n)."""
+    if n <= 0:
+        return 0.0, 1.0
+    if not 0 <= successes <= n:
+        raise ValueError(f"successes {successes} not in [0, {n}]")
+    p = successes / n
+    den = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / den
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
+    # At 0/n and n/n the bound is exactly 0 or 1 (rounding would leave 1e-16 off).
+    lo = 0.0 if successes == 0 else max(0.0, centre - half)
+    hi = 1.0 if successes == n else min(1.0, centre + half)
+    return lo, hi
 
 
 def format_table(cells) -> str:

@@ -33,6 +33,7 @@ from tether_expert.anchor import axes_yaw
 
 from tether_training.demos import embodiment_for
 from tether_training.eval_table import format_table  # noqa: F401 (the CLI's import)
+from tether_training.eval_table import wilson_interval
 from tether_training.host_cpu import OtherCpu
 from tether_training.paraphrase import held_out_wordings, training_wordings
 from tether_training.procs import Stack, loopback, smoother_binary
@@ -42,22 +43,6 @@ log = logging.getLogger("tether.training.eval")
 KINDS = ("original", "seen", "held_out")
 METHODS = ("sync", "naive", "hard", "rtc_vjp", "rtc_identity")
 ZENOH_CONFIG = "{ scouting: { multicast: { enabled: false }, gossip: { enabled: false } } }\n"
-
-
-def wilson_interval(successes: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
-    """95 % Wilson score interval for a binomial proportion (well-behaved at 0/n and n/n)."""
-    if n <= 0:
-        return 0.0, 1.0
-    if not 0 <= successes <= n:
-        raise ValueError(f"successes {successes} not in [0, {n}]")
-    p = successes / n
-    den = 1 + z * z / n
-    centre = (p + z * z / (2 * n)) / den
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
-    # At 0/n and n/n the bound is exactly 0 or 1 (rounding would leave 1e-16 off).
-    lo = 0.0 if successes == 0 else max(0.0, centre - half)
-    hi = 1.0 if successes == n else min(1.0, centre + half)
-    return lo, hi
 
 
 @dataclass(frozen=True)
@@ -82,6 +67,7 @@ class EvalConfig:
     noise_scale: float | None = None  # the action expert's --noise-scale (None: checkpoint's)
     action_mode: str | None = None    # the action expert's --action-mode (None: checkpoint's)
     target_hold_chunks: int = 3       # the action expert's --target-hold-chunks (0: off)
+    flow_steps: int | None = None     # the action expert's --steps (None: checkpoint's)
 
     def __post_init__(self) -> None:
         for t in self.tasks:
@@ -104,6 +90,8 @@ class EvalConfig:
             raise ValueError(f"action_mode {self.action_mode!r}: expected joint or ee")
         if self.target_hold_chunks < 0:
             raise ValueError(f"target_hold_chunks {self.target_hold_chunks}: must be >= 0 (0: off)")
+        if self.flow_steps is not None and self.flow_steps < 1:
+            raise ValueError(f"flow_steps {self.flow_steps}: must be >= 1 (Euler steps)")
         if self.noise_scale is not None:
             from tether_expert.sampling import valid_noise_scale
 
@@ -524,6 +512,7 @@ class EvalStack:
                        *(["--action-mode", cfg.action_mode] if cfg.action_mode else []),
                        *(["--target-log", str(self.target_log)] if self.target_log else []),
                        "--target-hold-chunks", str(cfg.target_hold_chunks),
+                       *(["--steps", str(cfg.flow_steps)] if cfg.flow_steps else []),
                        "--connect", vlm_ep, "--listen", self.policy_ep)
         self.stack.need(exp, "ready", 120)
 
