@@ -66,7 +66,8 @@ def test_one_episode_through_a_link_with_a_round_trip(tmp_path) -> None:
     out = json.loads(lines[-1])
     assert (out["link"], out["link_rtt_ms"], out["noise_scale"]) == (None, 100.0, 0.0)
     # --flow-steps reached the served expert, and the JSON says what it used
-    assert out["flow_steps"] == 2 and "2 steps" in (logs / "action_expert.log").read_text()
+    assert out["flow_steps"] == 2
+    assert ", 2 steps, noise scale" in (logs / "action_expert.log").read_text()
     (cell,) = out["results"]
     assert (cell["task"], cell["wording"], cell["episodes"]) == ("pick_cube", "original", 1)
     assert cell["limit_violations"] == 0
