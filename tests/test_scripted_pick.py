@@ -153,15 +153,14 @@ def test_ur5e_recentre_demonstration_succeeds(launch) -> None:
 
 
 def test_unsupported_fractions_are_refused_on_aloha(launch) -> None:
-    """ALOHA has no correcting or re-centring demonstrator: --correct-fraction and
-    --recentre-fraction exit 2 with a message, as does any fraction outside 0..1."""
+    """ALOHA has no re-centring demonstrator for the grasp: --recentre-fraction exits 2 with
+    a message, as does any fraction outside 0..1."""
     sim_ep = loopback_endpoint()
     sim = launch.python_module(
         "sim", "tether_sim", "--robot-id", ROBOT, "--embodiment", "aloha", "--task",
         "transfer_cube", "--no-cameras", "--listen", sim_ep)
     assert sim.wait_for_log("ready", 60), sim.log_text()
     for flag, frac, want in (("--miss-fraction", "1.5", "expected 0..1"),
-                             ("--correct-fraction", "0.5", "no correcting demonstrator"),
                              ("--correct-fraction", "-1", "expected 0..1"),
                              ("--recentre-fraction", "0.5", "no re-centring demonstrator"),
                              ("--recentre-fraction", "2", "expected 0..1"),
@@ -173,6 +172,23 @@ def test_unsupported_fractions_are_refused_on_aloha(launch) -> None:
         while src.alive() and time.monotonic() - t0 < 30:
             time.sleep(0.1)
         assert src.proc.returncode == 2 and want in src.log_text(), src.log_text()[-2000:]
+
+
+def test_aloha_correction_demonstration_succeeds(launch) -> None:
+    """`--correct-fraction 1` on ALOHA: the right arm's approach ends beside above the cube
+    and is corrected before the descent (the geometry: test_demonstrator_aloha_correction.py);
+    the transfer still succeeds within the limits with one grasp per arm, and only the leading
+    approach's chunks are marked as the perturbation."""
+    seed = 2
+    r = run_demo(launch, "aloha", "transfer_cube", seed,
+                 extra=("--correct-fraction", "1", "--handoff-recentre-fraction", "1"))
+    assert_demo_ok(r, seed)
+    line = r["lines"][0]
+    assert line["corrected"] and not line["missed"] and line["first_grasp"] == "done", line
+    # a correction excludes the hand-off re-centring, even at fraction 1
+    assert not line["handoff_recentred"], line
+    assert "grasp failed" not in r["log"], r["log"][-3000:]
+    assert_leading_perturbation(r["chunk_ids"])
 
 
 def test_aloha_transfer_succeeds_within_limits(launch) -> None:

@@ -427,6 +427,20 @@ def handoff_offset(rng: np.random.Generator) -> np.ndarray:
 # recording closed on nothing (`tests/test_scripted_pick.py` checks one through the stack).
 ALOHA_MISS_M = (0.045, 0.055)
 
+# m, an ALOHA correction demonstration's approach ends this far beside above the grasp point,
+# in any direction. The learned right arm (session 45 traces, seeds 1016-1063) held its hand
+# 1-5 cm beside the cube from the approach height (2 s before the close) down to the close and
+# never corrected it: 10 of its 15 failures closed 1.3-3.6 cm off, most along the fingers'
+# closing axis. UR5e's `correction_offset` draws shortfalls along the travel instead.
+ALOHA_CORRECT_M = (0.015, 0.045)
+
+
+def aloha_correction_offset(rng: np.random.Generator) -> np.ndarray:
+    """A horizontal approach offset [2] of ALOHA_CORRECT_M in a uniformly drawn direction."""
+    a = rng.uniform(-math.pi, math.pi)
+    return rng.uniform(*ALOHA_CORRECT_M) * np.array([math.cos(a), math.sin(a)])
+
+
 # gripper_link x points along the arm; the right arm faces -x (its base is turned by pi).
 ALOHA_LEFT, ALOHA_RIGHT = 0, 1
 ALOHA_ROT0 = {ALOHA_LEFT: rot_y(math.pi / 2),
@@ -464,8 +478,9 @@ def _aloha_left_part(desc: EmbodimentDescription, kin: Kinematics, cube: Obj, zo
 
 def _aloha_hand_off(desc: EmbodimentDescription, kin: Kinematics, cube: Obj, zone: Obj,
                     rng: np.random.Generator, kw: dict, place_off: np.ndarray | None = None,
-                    aim: Obj | None = None) -> list[Segment]:
-    """The right arm picks `cube` (aimed at `aim` if given) and sets it on the hand-off
+                    aim: Obj | None = None, off: np.ndarray | None = None) -> list[Segment]:
+    """The right arm picks `cube` (aimed at `aim` if given; its approach ending `off`
+    beside above the grasp point, then corrected, if given) and sets it on the hand-off
     point; the left arm picks it there into the zone."""
     handoff = Obj("handoff", np.array([*ALOHA_HANDOFF, 0.0]), 0.0,
                   np.array([cube.half[0] + 0.02, cube.half[1] + 0.02, 0.0]))
@@ -474,23 +489,29 @@ def _aloha_hand_off(desc: EmbodimentDescription, kin: Kinematics, cube: Obj, zon
     g = desc.joints[kin.arms[ALOHA_RIGHT].gripper]
     return [*pick_place_segments(cube if aim is None else aim, handoff, rng, arm=ALOHA_RIGHT,
                                  open_grip=g.max_position, closed_grip=g.min_position,
-                                 go_home=False, place_off=place_off, **kw),
+                                 go_home=False, place_off=place_off, off=off, **kw),
             *_aloha_left_part(desc, kin, placed, zone, rng, kw)]
 
 
 def plan_aloha_transfer(desc: EmbodimentDescription, kin: Kinematics, status: EpisodeStatus,
                         q_start: np.ndarray, rng: np.random.Generator, settle_s: float = 0.0,
                         handoff_recentre: np.random.Generator | None = None,
-                        miss: np.random.Generator | None = None) -> Plan:
+                        miss: np.random.Generator | None = None,
+                        correct: np.random.Generator | None = None) -> Plan:
     """ALOHA `transfer_cube` as a hand-off on the table: the right arm picks the cube and sets
     it down on the midline (the target zone is beyond its top-down reach), the left arm picks
     it there and places it in the target zone. Both grasp top-down (gripper x axis down).
     `handoff_recentre`: a generator that lowers the cube beside the hand-off point
     (`handoff_offset`); the right arm then moves it over, low, before the release. `miss`: a
     generator that aims the right arm's grasp off the cube (`miss_offset`) and ends the plan
-    at that close (`plan_aloha_retry` follows); not with `handoff_recentre`."""
+    at that close (`plan_aloha_retry` follows); not with `handoff_recentre`. `correct`: a
+    generator that ends the right arm's approach beside above the grasp point
+    (`aloha_correction_offset`), then corrects above it before the descent; with neither of
+    the others (each marks its own perturbation)."""
     if miss is not None and handoff_recentre is not None:
         raise DemoError("a deliberate miss cannot also re-centre the hand-off")
+    if correct is not None and (miss is not None or handoff_recentre is not None):
+        raise DemoError("a corrected approach cannot also miss or re-centre the hand-off")
     cube, zone = _aloha_objects(status)
     kw = _aloha_kw(kin, settle_s)
     if miss is not None:
@@ -499,6 +520,14 @@ def plan_aloha_transfer(desc: EmbodimentDescription, kin: Kinematics, status: Ep
         segs = _aloha_hand_off(desc, kin, cube, zone, rng, kw, aim=aim)
         return _aloha_planner(desc, kin).build(
             q_start, segs[:[s.name for s in segs].index("close") + 1])
+    if correct is not None:
+        segs = _aloha_hand_off(desc, kin, cube, zone, rng, kw,
+                               off=aloha_correction_offset(correct))
+        plan = _aloha_planner(desc, kin).build(q_start, segs)
+        # the right arm's approach to the off point is the perturbation (the first run of
+        # "approach"; the left arm's comes later); the correction and the rest the lesson
+        plan.perturbed_until = plan.names.index("correct")
+        return plan
     variety = rng.bit_generator.state
     for attempt in range(HANDOFF_TRIES if handoff_recentre is not None else 1):
         place_off = None if handoff_recentre is None else handoff_offset(handoff_recentre)
@@ -559,6 +588,8 @@ RETRY_PLANNERS = {("robot_ur5e", "pick"): plan_ur5e_retry,
 # These planners also take `correct=` (approaches that end off the grasp point, corrected)
 # and `recentre=` (descents that end beside it, re-centred low).
 CORRECTING = frozenset({("robot_ur5e", "pick")})
+# These take `correct=` only (ALOHA: the right arm's approach).
+APPROACH_CORRECTING = frozenset({("robot_aloha", "pick")})
 # These take `handoff_recentre=` (a hand-off's cube lowered beside the point, moved over).
 HANDOFF_RECENTRING = frozenset({("robot_aloha", "pick")})
 

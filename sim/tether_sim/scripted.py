@@ -61,9 +61,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                         "cube (UR5e 3.2-4.5 cm, ALOHA's right arm 4.5-5.5 cm), then reopen and "
                         "retry (demonstrations of the recovery)")
     p.add_argument("--correct-fraction", type=float, default=0.0, metavar="F",
-                   help="pick: in this fraction of episodes end the approach 2-9 cm short of "
-                        "the grasp point and up to 4 cm to a side, then correct above it "
-                        "before the descent (demonstrations of arriving before descending)")
+                   help="pick: in this fraction of episodes end the approach beside the "
+                        "grasp point (UR5e: 2-9 cm short of it and up to 4 cm to a side; "
+                        "ALOHA's right arm: 1.5-4.5 cm in any direction, no hand-off "
+                        "re-centring with it), then correct above it before the descent "
+                        "(demonstrations of arriving before descending)")
     p.add_argument("--recentre-fraction", type=float, default=0.0, metavar="F",
                    help="pick: in this fraction of episodes (not those with a deliberate "
                         "miss) end the descent 1.5-3 cm beside the grasp point, 0.5-2 cm "
@@ -245,7 +247,8 @@ def run_demonstrations(args: argparse.Namespace, src: Source, desc: EmbodimentDe
     if not 0.0 <= args.correct_fraction <= 1.0:
         log.error("--correct-fraction %s: expected 0..1", args.correct_fraction)
         return 2
-    if args.correct_fraction > 0 and (desc.platform, args.pattern) not in demo.CORRECTING:
+    if args.correct_fraction > 0 and (desc.platform, args.pattern) not in \
+            demo.CORRECTING | demo.APPROACH_CORRECTING:
         log.error("--correct-fraction: no correcting demonstrator for %s", desc.platform)
         return 2
     if not 0.0 <= args.recentre_fraction <= 1.0:
@@ -285,7 +288,12 @@ def run_demonstrations(args: argparse.Namespace, src: Source, desc: EmbodimentDe
         recentre = (recentre_rng if miss is None
                     and recentre_rng.random() < args.recentre_fraction else None)
         handoff_rng = np.random.default_rng([seed, 4])
-        handoff = (handoff_rng if miss is None
+        # ALOHA's corrected approach marks its own perturbation (the pick's start): not with a
+        # miss, nor a hand-off re-centring, whose perturbation would run past the correction.
+        alone = (desc.platform, args.pattern) in demo.APPROACH_CORRECTING
+        if alone and miss is not None:
+            correct = None
+        handoff = (handoff_rng if miss is None and (correct is None or not alone)
                    and handoff_rng.random() < args.handoff_recentre_fraction else None)
         extra = {**({} if miss is None else {"miss": miss}),
                  **({} if correct is None else {"correct": correct}),

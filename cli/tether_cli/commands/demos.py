@@ -26,9 +26,11 @@ def add_arguments(p) -> None:
                    help="pick: hold still at the grasp point S seconds (0..3) before each close, "
                         "so the close follows arrival (default 0: plans as before)")
     p.add_argument("--correct-fraction", type=float, default=0.0, metavar="F",
-                   help="pick (UR5e): end the approach of this fraction of episodes 2-9 cm "
-                        "short of the grasp point and up to 4 cm to a side, then correct above "
-                        "it before descending (teaches arriving before descending; default 0)")
+                   help="pick: end the approach of this fraction of episodes beside the "
+                        "grasp point (UR5e: 2-9 cm short of it and up to 4 cm to a side; ALOHA's "
+                        "right arm: 1.5-4.5 cm in any direction, not with a deliberate miss or "
+                        "a hand-off re-centring), then correct above it before descending "
+                        "(teaches arriving before descending; default 0)")
     p.add_argument("--recentre-fraction", type=float, default=0.0, metavar="F",
                    help="pick (UR5e): end the descent of this fraction of episodes (not those "
                         "with a deliberate miss) 1.5-3 cm beside the grasp point and 0.5-2 cm "
