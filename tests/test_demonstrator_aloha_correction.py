@@ -8,6 +8,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from test_anchor_receiver import _runs, _status, rig  # noqa: F401  (fixture)
+from test_demonstrator_handoff import plain_and_perturbed
 
 RIGHT = 1
 
@@ -20,13 +21,7 @@ def _tcp(kin, wps: np.ndarray) -> np.ndarray:
 def test_aloha_correction_arrives_above_the_cube_before_descending(rig, seed) -> None:  # noqa: F811
     from tether_sim import demonstrator as demo
 
-    cube_xy = (0.06 + 0.05 * seed, 0.45 + 0.04 * seed)
-    home = rig.scene.home.copy()
-    plain = demo.plan_aloha_transfer(rig.desc, rig.kin, _status(cube_xy), home,
-                                     np.random.default_rng(seed))
-    plan = demo.plan_aloha_transfer(rig.desc, rig.kin, _status(cube_xy), home,
-                                    np.random.default_rng(seed),
-                                    correct=np.random.default_rng([seed, 2]))
+    plain, plan = plain_and_perturbed(rig, seed, correct=np.random.default_rng([seed, 2]))
     assert "correct" not in plain.names and plain.perturbed_until == 0
     runs = _runs(plan.names)
     order = [r[0] for r in runs]

@@ -16,17 +16,23 @@ def _tcp(kin, arm: int, wps: np.ndarray) -> np.ndarray:
     return np.array([kin.fk(arm, q)[0] for q in wps])
 
 
-@pytest.mark.parametrize("seed", [0, 1, 2])
-def test_handoff_recentre_moves_the_cube_over_before_the_release(rig, seed) -> None:  # noqa: F811
+def plain_and_perturbed(rig, seed: int, **perturbation):
+    """One seeded scene's transfer plan without, then with, a perturbation's generator (the
+    same seeded variety otherwise)."""
     from tether_sim import demonstrator as demo
 
     cube_xy = (0.06 + 0.05 * seed, 0.45 + 0.04 * seed)
     home = rig.scene.home.copy()
-    plain = demo.plan_aloha_transfer(rig.desc, rig.kin, _status(cube_xy), home,
-                                     np.random.default_rng(seed))
-    plan = demo.plan_aloha_transfer(rig.desc, rig.kin, _status(cube_xy), home,
-                                    np.random.default_rng(seed),
-                                    handoff_recentre=np.random.default_rng([seed, 4]))
+    return [demo.plan_aloha_transfer(rig.desc, rig.kin, _status(cube_xy), home,
+                                     np.random.default_rng(seed), **kw)
+            for kw in ({}, perturbation)]
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_handoff_recentre_moves_the_cube_over_before_the_release(rig, seed) -> None:  # noqa: F811
+    from tether_sim import demonstrator as demo
+
+    plain, plan = plain_and_perturbed(rig, seed, handoff_recentre=np.random.default_rng([seed, 4]))
     assert plain.perturbed_until == 0 and "recentre_place" not in plain.names
     runs = _runs(plan.names)
     order = [r[0] for r in runs]
