@@ -63,9 +63,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--correct-fraction", type=float, default=0.0, metavar="F",
                    help="pick: in this fraction of episodes end the approach beside the "
                         "grasp point (UR5e: 2-9 cm short of it and up to 4 cm to a side; "
-                        "ALOHA's right arm: 1.5-4.5 cm in any direction, no hand-off "
-                        "re-centring with it), then correct above it before the descent "
-                        "(demonstrations of arriving before descending)")
+                        "ALOHA's right arm: 1.5-4.5 cm in any direction, no deliberate miss "
+                        "or hand-off re-centring with it), then correct above it before the "
+                        "descent (demonstrations of arriving before descending)")
     p.add_argument("--recentre-fraction", type=float, default=0.0, metavar="F",
                    help="pick: in this fraction of episodes (not those with a deliberate "
                         "miss) end the descent 1.5-3 cm beside the grasp point, 0.5-2 cm "
