@@ -430,7 +430,7 @@ ALOHA_MISS_M = (0.045, 0.055)
 # m, an ALOHA correction demonstration's approach ends this far beside above the grasp point,
 # in any direction. The learned right arm (session 44's expert, seeds 1016-1063) held its hand
 # 1-5 cm beside the cube from the approach height (2 s before the close) down to the close and
-# never corrected it: 10 of its 15 failures closed 1.3-3.6 cm off, most along the fingers'
+# never corrected it: 9 of its 10 unlifted reaches closed 1.3-3.6 cm off along the fingers'
 # closing axis. UR5e's `correction_offset` draws shortfalls along the travel instead.
 ALOHA_CORRECT_M = (0.015, 0.045)
 
