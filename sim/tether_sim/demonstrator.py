@@ -435,6 +435,19 @@ ALOHA_MISS_M = (0.045, 0.055)
 ALOHA_CORRECT_M = (0.015, 0.045)
 
 
+# s, a hand-off stall demonstration holds both arms home this long after the right arm has
+# gone home alone, before the left arm starts. The learned left arm stood at home while the
+# right arm went up (session 45's expert, seeds 1016-1063): in 6 of its 10 failed hand-offs
+# the right arm, at home with the cube on the midline, came back down and picked it again. No
+# plain demonstration holds that state: there the right arm goes home while the left comes.
+ALOHA_STALL_S = (0.2, 1.5)
+
+
+def aloha_stall_s(rng: np.random.Generator) -> float:
+    """How long a hand-off stall demonstration holds both arms home (ALOHA_STALL_S)."""
+    return float(rng.uniform(*ALOHA_STALL_S))
+
+
 def aloha_correction_offset(rng: np.random.Generator) -> np.ndarray:
     """A horizontal approach offset [2] of ALOHA_CORRECT_M in a uniformly drawn direction."""
     a = rng.uniform(-math.pi, math.pi)
@@ -478,10 +491,12 @@ def _aloha_left_part(desc: EmbodimentDescription, kin: Kinematics, cube: Obj, zo
 
 def _aloha_hand_off(desc: EmbodimentDescription, kin: Kinematics, cube: Obj, zone: Obj,
                     rng: np.random.Generator, kw: dict, place_off: np.ndarray | None = None,
-                    aim: Obj | None = None, off: np.ndarray | None = None) -> list[Segment]:
+                    aim: Obj | None = None, off: np.ndarray | None = None,
+                    stall_s: float | None = None) -> list[Segment]:
     """The right arm picks `cube` (aimed at `aim` if given; its approach ending `off`
     beside above the grasp point, then corrected, if given) and sets it on the hand-off
-    point; the left arm picks it there into the zone."""
+    point; the left arm picks it there into the zone. `stall_s`: the right arm goes home
+    alone after its retreat and both hold there this long before the left arm starts."""
     handoff = Obj("handoff", np.array([*ALOHA_HANDOFF, 0.0]), 0.0,
                   np.array([cube.half[0] + 0.02, cube.half[1] + 0.02, 0.0]))
     # Set down on the midline the cube's faces are square to the base (its grasp yaw -> 0).
@@ -490,14 +505,18 @@ def _aloha_hand_off(desc: EmbodimentDescription, kin: Kinematics, cube: Obj, zon
     return [*pick_place_segments(cube if aim is None else aim, handoff, rng, arm=ALOHA_RIGHT,
                                  open_grip=g.max_position, closed_grip=g.min_position,
                                  go_home=False, place_off=place_off, off=off, **kw),
-            *_aloha_left_part(desc, kin, placed, zone, rng, kw)]
+            *([] if stall_s is None else [Segment("stall_home", 2.0, joints=kw["home"]),
+                                          Segment("stall", stall_s)]),
+            *_aloha_left_part(desc, kin, placed, zone, rng, kw,
+                              home_arms=(ALOHA_RIGHT,) if stall_s is None else ())]
 
 
 def plan_aloha_transfer(desc: EmbodimentDescription, kin: Kinematics, status: EpisodeStatus,
                         q_start: np.ndarray, rng: np.random.Generator, settle_s: float = 0.0,
                         handoff_recentre: np.random.Generator | None = None,
                         miss: np.random.Generator | None = None,
-                        correct: np.random.Generator | None = None) -> Plan:
+                        correct: np.random.Generator | None = None,
+                        stall: np.random.Generator | None = None) -> Plan:
     """ALOHA `transfer_cube` as a hand-off on the table: the right arm picks the cube and sets
     it down on the midline (the target zone is beyond its top-down reach), the left arm picks
     it there and places it in the target zone. Both grasp top-down (gripper x axis down).
@@ -507,13 +526,25 @@ def plan_aloha_transfer(desc: EmbodimentDescription, kin: Kinematics, status: Ep
     at that close (`plan_aloha_retry` follows); not with `handoff_recentre`. `correct`: a
     generator that ends the right arm's approach beside above the grasp point
     (`aloha_correction_offset`), then corrects above it before the descent; with neither of
-    the others (each marks its own perturbation)."""
+    the others (each marks its own perturbation). `stall`: a generator that sends the right
+    arm home alone after the release and holds both arms there (`aloha_stall_s`) before the
+    left arm starts; with none of the others."""
     if miss is not None and handoff_recentre is not None:
         raise DemoError("a deliberate miss cannot also re-centre the hand-off")
     if correct is not None and (miss is not None or handoff_recentre is not None):
         raise DemoError("a corrected approach cannot also miss or re-centre the hand-off")
+    if stall is not None and (miss is not None or handoff_recentre is not None
+                              or correct is not None):
+        raise DemoError("a hand-off stall cannot also miss, correct or re-centre")
     cube, zone = _aloha_objects(status)
     kw = _aloha_kw(kin, settle_s)
+    if stall is not None:
+        segs = _aloha_hand_off(desc, kin, cube, zone, rng, kw, stall_s=aloha_stall_s(stall))
+        plan = _aloha_planner(desc, kin).build(q_start, segs)
+        # the pick, the hand-off, the right arm's lone way home and the stall are the
+        # perturbation; the left arm's pick from both arms at home the lesson
+        plan.perturbed_until = len(plan.names) - plan.names[::-1].index("stall")
+        return plan
     if miss is not None:
         off = miss_offset(miss, cube.yaw, closing_yaw=math.pi / 2, miss_m=ALOHA_MISS_M)
         aim = dataclasses.replace(cube, pos=cube.pos + off)
@@ -590,7 +621,8 @@ RETRY_PLANNERS = {("robot_ur5e", "pick"): plan_ur5e_retry,
 CORRECTING = frozenset({("robot_ur5e", "pick")})
 # These take `correct=` only (ALOHA: the right arm's approach).
 APPROACH_CORRECTING = frozenset({("robot_aloha", "pick")})
-# These take `handoff_recentre=` (a hand-off's cube lowered beside the point, moved over).
+# These take `handoff_recentre=` (a hand-off's cube lowered beside the point, moved over)
+# and `stall=` (the right arm home alone after the release, the left arm only then).
 HANDOFF_RECENTRING = frozenset({("robot_aloha", "pick")})
 
 

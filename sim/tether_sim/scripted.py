@@ -76,6 +76,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                         "deliberate miss) the right arm lowers the cube 1.5-4 cm beside the "
                         "hand-off point, then moves it over, low, before the release "
                         "(demonstrations of arriving before releasing)")
+    p.add_argument("--handoff-stall-fraction", type=float, default=0.0, metavar="F",
+                   help="pick, ALOHA: in this fraction of episodes (not those with a "
+                        "deliberate miss, a corrected approach or a hand-off re-centring) the "
+                        "right arm goes home alone after the release and both arms hold "
+                        "there 0.2-1.5 s before the left arm starts (demonstrations of the "
+                        "left arm going from there)")
     p.add_argument("--settle", type=float, default=0.0, metavar="S",
                    help="pick: hold still at the grasp point S seconds before each close "
                         "(0..%g; default 0)" % MAX_SETTLE_S)
@@ -266,6 +272,13 @@ def run_demonstrations(args: argparse.Namespace, src: Source, desc: EmbodimentDe
         log.error("--handoff-recentre-fraction: no hand-off demonstrator for %s",
                   desc.platform)
         return 2
+    if not 0.0 <= args.handoff_stall_fraction <= 1.0:
+        log.error("--handoff-stall-fraction %s: expected 0..1", args.handoff_stall_fraction)
+        return 2
+    if args.handoff_stall_fraction > 0 and \
+            (desc.platform, args.pattern) not in demo.HANDOFF_RECENTRING:
+        log.error("--handoff-stall-fraction: no hand-off demonstrator for %s", desc.platform)
+        return 2
     kin = Kinematics(desc)
     home = kin.scene.home
     for i in range(args.episodes):
@@ -293,9 +306,15 @@ def run_demonstrations(args: argparse.Namespace, src: Source, desc: EmbodimentDe
         alone = (desc.platform, args.pattern) in demo.APPROACH_CORRECTING
         if alone and miss is not None:
             correct = None
+        # A stall's perturbation runs past the others' lessons: drawn only without them.
+        stall_rng = np.random.default_rng([seed, 5])
+        stall = (stall_rng if miss is None and correct is None
+                 and stall_rng.random() < args.handoff_stall_fraction else None)
         handoff = (handoff_rng if miss is None and (correct is None or not alone)
+                   and stall is None
                    and handoff_rng.random() < args.handoff_recentre_fraction else None)
         extra = {**({} if miss is None else {"miss": miss}),
+                 **({} if stall is None else {"stall": stall}),
                  **({} if correct is None else {"correct": correct}),
                  **({} if recentre is None else {"recentre": recentre}),
                  **({} if handoff is None else {"handoff_recentre": handoff})}
@@ -338,6 +357,7 @@ def run_demonstrations(args: argparse.Namespace, src: Source, desc: EmbodimentDe
                           "missed": miss is not None, "corrected": correct is not None,
                           "recentred": recentre is not None,
                           "handoff_recentred": handoff is not None,
+                          "handoff_stalled": stall is not None,
                           "duration_s": round(time.monotonic() - t0, 2)}),
               flush=True)
         log.info("episode %d (seed %d): %s, success %s", i, seed, result, final.success)

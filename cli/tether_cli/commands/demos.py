@@ -41,6 +41,12 @@ def add_arguments(p) -> None:
                         "deliberate miss) the right arm lowers the cube 1.5-4 cm beside the "
                         "hand-off point, then moves it over, low, "
                         "before the release (teaches arriving before releasing; default 0)")
+    p.add_argument("--handoff-stall-fraction", type=float, default=0.0, metavar="F",
+                   help="pick (ALOHA): in this fraction of episodes (not those with a "
+                        "deliberate miss, a corrected approach or a hand-off re-centring) the "
+                        "right arm goes home alone after the release and both arms hold there "
+                        "0.2-1.5 s before the left arm starts (teaches the left arm to go "
+                        "from there; default 0)")
 
 
 def run(args) -> int:
@@ -60,7 +66,8 @@ def run(args) -> int:
                              miss_fraction=args.miss_fraction, settle_s=args.settle,
                              correct_fraction=args.correct_fraction,
                              recentre_fraction=args.recentre_fraction,
-                             handoff_recentre_fraction=args.handoff_recentre_fraction)
+                             handoff_recentre_fraction=args.handoff_recentre_fraction,
+                             handoff_stall_fraction=args.handoff_stall_fraction)
             path, eps = record_demos(cfg)
         except (ValueError, FileNotFoundError, RuntimeError) as e:
             log.error("%s: %s", task, e)

@@ -64,6 +64,8 @@ class DemoConfig:
     recentre_fraction: float = 0.0  # pick: episodes whose descent ends beside, then re-centres
     # pick, ALOHA: episodes whose hand-off lowers the cube beside the point, then moves it over
     handoff_recentre_fraction: float = 0.0
+    # pick, ALOHA: episodes whose right arm goes home alone after the release, the left after
+    handoff_stall_fraction: float = 0.0
 
     @property
     def timeout_s(self) -> float:
@@ -94,6 +96,13 @@ class DemoConfig:
         if self.handoff_recentre_fraction > 0 and (self.pattern != "pick"
                                                    or embodiment_for(self.task) != "aloha"):
             raise ValueError("handoff_recentre_fraction needs the pick demonstrator on an "
+                             "ALOHA task (a hand-off)")
+        if not 0.0 <= self.handoff_stall_fraction <= 1.0:
+            raise ValueError(f"handoff_stall_fraction {self.handoff_stall_fraction}: "
+                             f"expected 0..1")
+        if self.handoff_stall_fraction > 0 and (self.pattern != "pick"
+                                                or embodiment_for(self.task) != "aloha"):
+            raise ValueError("handoff_stall_fraction needs the pick demonstrator on an "
                              "ALOHA task (a hand-off)")
         from tether_sim.scripted import MAX_SETTLE_S   # the demonstrator's own bound
         if not 0.0 <= self.settle_s <= MAX_SETTLE_S:
@@ -171,6 +180,7 @@ def _run_pick(cfg: DemoConfig, stack: Stack, bus, sm_bin: Path, sim_ep: str, sm_
                        "--correct-fraction", str(cfg.correct_fraction),
                        "--recentre-fraction", str(cfg.recentre_fraction),
                        "--handoff-recentre-fraction", str(cfg.handoff_recentre_fraction),
+                       "--handoff-stall-fraction", str(cfg.handoff_stall_fraction),
                        "--connect", sim_ep,
                        "--connect", sm_ep)
     deadline = time.monotonic() + cfg.episodes * cfg.timeout_s + 30
