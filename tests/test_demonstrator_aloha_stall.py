@@ -73,3 +73,14 @@ def test_aloha_stall_durations_span_their_range() -> None:
     s = np.array([aloha_stall_s(rng) for _ in range(400)])
     assert s.min() >= ALOHA_STALL_S[0] and s.max() <= ALOHA_STALL_S[1]
     assert s.max() - s.min() > 0.8 * (ALOHA_STALL_S[1] - ALOHA_STALL_S[0])
+
+
+def test_handoff_stall_is_aloha_only() -> None:
+    from tether_training.demos import DemoConfig
+
+    with pytest.raises(ValueError, match="ALOHA task"):
+        DemoConfig(task="pick_red_cube", episodes=1, out="x", handoff_stall_fraction=0.5)
+    with pytest.raises(ValueError, match="expected 0..1"):
+        DemoConfig(task="transfer_cube", episodes=1, out="x", handoff_stall_fraction=1.5)
+    assert DemoConfig(task="transfer_cube", episodes=1, out="x",
+                      handoff_stall_fraction=0.5).handoff_stall_fraction == 0.5

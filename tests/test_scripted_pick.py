@@ -164,7 +164,8 @@ def test_unsupported_fractions_are_refused_on_aloha(launch) -> None:
                              ("--correct-fraction", "-1", "expected 0..1"),
                              ("--recentre-fraction", "0.5", "no re-centring demonstrator"),
                              ("--recentre-fraction", "2", "expected 0..1"),
-                             ("--handoff-recentre-fraction", "2", "expected 0..1")):
+                             ("--handoff-recentre-fraction", "2", "expected 0..1"),
+                             ("--handoff-stall-fraction", "-0.5", "expected 0..1")):
         src = launch.python_module(
             f"demo{flag}{frac}", "tether_sim.scripted", "--robot-id", ROBOT, "--pattern",
             "pick", flag, frac, "--connect", sim_ep)
@@ -189,6 +190,27 @@ def test_aloha_correction_demonstration_succeeds(launch) -> None:
     assert not line["handoff_recentred"], line
     assert "grasp failed" not in r["log"], r["log"][-3000:]
     assert_leading_perturbation(r["chunk_ids"])
+
+
+def test_aloha_stall_demonstration_succeeds(launch) -> None:
+    """`--handoff-stall-fraction 1` on ALOHA: after the release the right arm goes home alone,
+    both arms hold, and only then does the left arm pick the cube (the geometry:
+    test_demonstrator_aloha_stall.py); the transfer succeeds within the limits with one grasp
+    per arm, and the chunks up to the stall's end, the pick and hand-off included, are marked
+    as the perturbation."""
+    seed = 2
+    r = run_demo(launch, "aloha", "transfer_cube", seed,
+                 extra=("--handoff-stall-fraction", "1", "--handoff-recentre-fraction", "1"))
+    assert_demo_ok(r, seed)
+    line = r["lines"][0]
+    assert line["handoff_stalled"] and line["first_grasp"] == "done", line
+    # a stall excludes the hand-off re-centring, even at fraction 1
+    assert not line["handoff_recentred"] and not line["corrected"], line
+    assert_leading_perturbation(r["chunk_ids"])
+    from tether_sim.demonstrator import PERTURBATION_MODEL_ID
+    # the right arm's pick and hand-off (~9 s at 10 chunks/s) are inside the perturbation
+    assert r["chunk_ids"].count(PERTURBATION_MODEL_ID) > 60, len(r["chunk_ids"])
+    assert _closes(r, 0) == 1 and _closes(r, 1) == 1
 
 
 def test_aloha_transfer_succeeds_within_limits(launch) -> None:

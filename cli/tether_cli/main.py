@@ -9,6 +9,7 @@ import argparse
 import importlib
 import logging
 import os
+import signal
 import sys
 
 # (name, module in tether_cli.commands, one-line help)
@@ -54,6 +55,20 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _exit_on_sigterm() -> None:
+    """SIGTERM unwinds like Ctrl-C: `with` blocks and `finally` clauses run, so the child
+    processes of `tether eval`, `demos` and `bench` (each in its own session, which the signal
+    does not reach) are stopped instead of orphaned. Python's default would end the process
+    at once and leave the sim, smoother and policy running. A second SIGTERM while that
+    cleanup runs is ignored; the cleanup is bounded (SIGKILL 8 s after a child's SIGTERM).
+    Commands that handle signals themselves (`demo`, `up`, `view`) install their own."""
+    def on_term(signum: int, _frame) -> None:
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        logging.getLogger("tether").warning("SIGTERM: stopping")
+        raise SystemExit(128 + signum)
+    signal.signal(signal.SIGTERM, on_term)
+
+
 def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=os.environ.get("TETHER_LOG", "info").upper(),
                         format="%(asctime)s %(levelname).1s %(name)s: %(message)s",
@@ -66,6 +81,7 @@ def main(argv: list[str] | None = None) -> int:
     if rest and not getattr(args, "_passthrough", False):
         parser.error(f"unrecognized arguments: {' '.join(rest)}")
     args._rest = rest
+    _exit_on_sigterm()
     return int(args._run(args) or 0)
 
 
