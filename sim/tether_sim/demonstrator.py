@@ -440,6 +440,8 @@ ALOHA_CORRECT_M = (0.015, 0.045)
 # right arm went up (session 45's expert, seeds 1016-1063): in 6 of its 10 failed hand-offs
 # the right arm, at home with the cube on the midline, came back down and picked it again. No
 # plain demonstration holds that state: there the right arm goes home while the left comes.
+# A fine-tune with 61 such recordings added did not remove the re-picks (session 46,
+# docs/training-history.md): from both arms at home only the images tell the two apart.
 ALOHA_STALL_S = (0.2, 1.5)
 
 
