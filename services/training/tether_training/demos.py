@@ -78,32 +78,20 @@ class DemoConfig:
             raise ValueError(f"pattern {self.pattern!r}: expected one of {PATTERNS}")
         if self.episodes < 1 or not self.timeout_s > 0:   # NaN too
             raise ValueError("episodes >= 1 and episode_s > 0 required")
-        if not 0.0 <= self.miss_fraction <= 1.0:
-            raise ValueError(f"miss_fraction {self.miss_fraction}: expected 0..1")
-        if self.miss_fraction > 0 and self.pattern != "pick":
-            raise ValueError("miss_fraction needs the pick demonstrator")
-        if not 0.0 <= self.correct_fraction <= 1.0:
-            raise ValueError(f"correct_fraction {self.correct_fraction}: expected 0..1")
-        if self.correct_fraction > 0 and self.pattern != "pick":
-            raise ValueError("correct_fraction needs the pick demonstrator")
-        if not 0.0 <= self.recentre_fraction <= 1.0:
-            raise ValueError(f"recentre_fraction {self.recentre_fraction}: expected 0..1")
-        if self.recentre_fraction > 0 and self.pattern != "pick":
-            raise ValueError("recentre_fraction needs the pick demonstrator")
-        if not 0.0 <= self.handoff_recentre_fraction <= 1.0:
-            raise ValueError(f"handoff_recentre_fraction {self.handoff_recentre_fraction}: "
-                             f"expected 0..1")
-        if self.handoff_recentre_fraction > 0 and (self.pattern != "pick"
-                                                   or embodiment_for(self.task) != "aloha"):
-            raise ValueError("handoff_recentre_fraction needs the pick demonstrator on an "
-                             "ALOHA task (a hand-off)")
-        if not 0.0 <= self.handoff_stall_fraction <= 1.0:
-            raise ValueError(f"handoff_stall_fraction {self.handoff_stall_fraction}: "
-                             f"expected 0..1")
-        if self.handoff_stall_fraction > 0 and (self.pattern != "pick"
-                                                or embodiment_for(self.task) != "aloha"):
-            raise ValueError("handoff_stall_fraction needs the pick demonstrator on an "
-                             "ALOHA task (a hand-off)")
+        # each perturbation's share of episodes: the pick demonstrator's; hand-offs ALOHA's
+        for name, aloha_only in (("miss_fraction", False), ("correct_fraction", False),
+                                 ("recentre_fraction", False),
+                                 ("handoff_recentre_fraction", True),
+                                 ("handoff_stall_fraction", True)):
+            f = getattr(self, name)
+            if not 0.0 <= f <= 1.0:
+                raise ValueError(f"{name} {f}: expected 0..1")
+            if f > 0 and aloha_only and (self.pattern != "pick"
+                                         or embodiment_for(self.task) != "aloha"):
+                raise ValueError(f"{name} needs the pick demonstrator on an ALOHA task "
+                                 "(a hand-off)")
+            if f > 0 and self.pattern != "pick":
+                raise ValueError(f"{name} needs the pick demonstrator")
         from tether_sim.scripted import MAX_SETTLE_S   # the demonstrator's own bound
         if not 0.0 <= self.settle_s <= MAX_SETTLE_S:
             raise ValueError(f"settle_s {self.settle_s}: expected 0..{MAX_SETTLE_S:g} s")
