@@ -81,6 +81,10 @@ def add_arguments(p) -> None:
                         "turn left in every scene and the served yaw enters the chunk exactly; "
                         "with --anchor-carry a carrying arm's from the turn back to yaw 0 "
                         "(works with --init; see docs/training.md)")
+    p.add_argument("--drop-yaw-reader", action="store_true",
+                   help="start from the --init checkpoint without its yaw reader, which reads "
+                        "one platform's camera (checkpoints/aloha's reads ALOHA's 'top'): "
+                        "needed to train that checkpoint on another robot's recordings")
     p.add_argument("--target-noise", type=float, default=0.015, metavar="M",
                    help="std (metres) of the noise on the recorded location the expert reads "
                         "in training with --target-input, about the token's own error "
@@ -161,6 +165,7 @@ def run(args) -> int:
                           anchor_target=args.anchor_target,
                           anchor_carry=args.anchor_carry, anchor_height=args.anchor_height,
                           anchor_receiver=args.anchor_receiver, anchor_yaw=args.anchor_yaw,
+                          drop_yaw_reader=args.drop_yaw_reader,
                           target_noise=args.target_noise,
                           action_mode=args.action_mode,
                           word_noise=args.word_noise, successful_only=args.successful_only,

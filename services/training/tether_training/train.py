@@ -98,6 +98,9 @@ class TrainConfig:
     anchor_height: bool = False    # ExpertConfig.anchor_height
     anchor_receiver: str = ""      # ExpertConfig.anchor_receiver
     anchor_yaw: bool = False       # ExpertConfig.anchor_yaw
+    # start without the init checkpoint's yaw reader (VlmConfig.yaw_reader): it reads one
+    # platform's camera, so a run on another platform's recordings cannot keep it
+    drop_yaw_reader: bool = False
     target_noise: float = 0.015
     target_dropout: float = 0.15
     scene_views: tuple[str, ...] = ()  # scene_views.py files: localisation-only samples
@@ -288,14 +291,16 @@ def initial_policy(init: str, seed: int, image_size: int = 0, relative_joints: b
                    target_token: bool = False, action_mode: str = "joint",
                    target_input: bool = False, anchor_target: bool = False,
                    anchor_carry: bool = False, anchor_height: bool = False,
-                   anchor_receiver: str = "", anchor_yaw: bool = False):
+                   anchor_receiver: str = "", anchor_yaw: bool = False,
+                   drop_yaw_reader: bool = False):
     """A preset name builds an untrained policy from `seed` (at `image_size` when > 0, with
     relative joint targets if asked); a directory loads a checkpoint (whose image size, target
     parameterisation and action mode its weights fix). `target_token` on a text-first
     checkpoint without one adds a fresh one (`with_target_token`), and `target_input` on an
     expert without it a fresh input MLP (`with_target_input`); `anchor_target`,
     `anchor_carry`, `anchor_height`, `anchor_receiver` and `anchor_yaw` have no weights, so
-    they can be turned on for a loaded checkpoint."""
+    they can be turned on for a loaded checkpoint. `drop_yaw_reader` removes a loaded
+    checkpoint's yaw reader, weights and config."""
     from tether_expert.checkpoint import POLICY_PRESETS, build_policy, load_checkpoint, policy_preset
 
     if init in POLICY_PRESETS:
@@ -319,6 +324,10 @@ def initial_policy(init: str, seed: int, image_size: int = 0, relative_joints: b
         raise TrainError(f"--init {init!r}: neither a policy preset ({', '.join(POLICY_PRESETS)}) "
                          f"nor a checkpoint directory")
     pol = load_checkpoint(path, expert=True, vlm=True)
+    if drop_yaw_reader and pol.cfg.vlm.yaw_reader is not None:
+        vcfg = replace(pol.cfg.vlm, yaw_reader=None)
+        pol.vlm.yaw_reader, pol.vlm.cfg = None, vcfg   # None: out of the state dict too
+        pol.cfg = replace(pol.cfg, vlm=vcfg)
     if image_size and image_size != pol.cfg.vlm.image_size:
         raise TrainError(f"--image-size {image_size}: checkpoint {init} was trained at "
                          f"{pol.cfg.vlm.image_size} (its vision weights fix it)")
@@ -377,13 +386,20 @@ class Trainer:
                                      cfg.state_input, cfg.text_first, cfg.target_token,
                                      cfg.action_mode, cfg.target_input, cfg.anchor_target,
                                      cfg.anchor_carry, cfg.anchor_height, cfg.anchor_receiver,
-                                     cfg.anchor_yaw)
+                                     cfg.anchor_yaw, cfg.drop_yaw_reader)
         pc = self.policy.cfg
         self.ds = EpisodeDataset(list(cfg.episodes), DatasetConfig(
             chunk_len=pc.chunk_len, image_size=pc.vlm.image_size, stride=cfg.stride,
             context_chunks=pc.vlm.context_chunks, context_steps=pc.vlm.context_steps,
             successful_only=cfg.successful_only, drop_retry_rise=cfg.drop_retry_rise,
             action_mode=cfg.action_mode))
+        reader = pc.vlm.yaw_reader
+        lacking = sorted({e.platform for e in self.ds.episodes
+                          if reader is not None and reader.camera not in e.cameras})
+        if lacking:
+            raise TrainError(f"--init {cfg.init}: its yaw reader reads camera {reader.camera!r}, "
+                             f"which the {', '.join(lacking)} recordings do not have, so the "
+                             f"served encoder would refuse them; pass --drop-yaw-reader")
         platforms = self.ds.platforms
         stats = compute_stats(self.ds, platforms)
         for name, s in self.policy.stats.items():
