@@ -1,7 +1,7 @@
 """Closed-loop benchmark: success rate and time to success of a policy checkpoint through the
 full distributed stack, for sync / naive / RTC execution at injected round-trip delays.
 
-    ./tether bench closed-loop [--checkpoint checkpoints/tiny] [--task pick_cube]
+    ./tether bench closed-loop [--checkpoint checkpoints/ur5e] [--task pick_cube]
                                [--episodes 10] [--delays [direct,]0,200]
                                [--methods sync,naive,rtc]
                                [--rtc-method rtc_identity|rtc_vjp] [--seed 1000]
@@ -41,7 +41,8 @@ from tether_training.eval_table import wilson_interval
 from tether_training.evaluate import EpisodeResult, EvalConfig, EvalStack, LinkSpec
 
 ROOT = Path(__file__).resolve().parent.parent
-DEFAULT_CHECKPOINT = ROOT / "checkpoints" / "tiny"
+# pick_cube (the default task) is the UR5e's: its one-robot policy (checkpoints/ur5e/README.md)
+DEFAULT_CHECKPOINT = ROOT / "checkpoints" / "ur5e"
 METHODS = ("sync", "naive", "rtc")           # bench names
 RTC_METHODS = ("rtc_identity", "rtc_vjp")     # what `rtc` runs as in the smoother
 JITTER_FRAC = 0.1
@@ -74,7 +75,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="tether bench closed-loop",
                                  description=" ".join(__doc__.split("\n\n")[0].split()))
     ap.add_argument("--checkpoint", type=Path, default=None,
-                    help="policy checkpoint directory (default checkpoints/tiny)")
+                    help="policy checkpoint directory (default checkpoints/ur5e)")
     ap.add_argument("--task", action="append", default=None,
                     help="sim task, repeatable (default pick_cube)")
     ap.add_argument("--episodes", type=int, default=None,
@@ -143,7 +144,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         if not (a.checkpoint / "config.json").exists():
             ap.error(f"no checkpoint at {a.checkpoint}. Record demonstrations and train one:\n"
                      "  ./tether demos --task pick_cube --episodes 20 --out runs/demos\n"
-                     "  ./tether train --episodes 'runs/demos/*.mcap' --out checkpoints/tiny "
+                     "  ./tether train --episodes 'runs/demos/*.mcap' --out checkpoints/ur5e "
                      "--steps 800\nor pass --checkpoint DIR")
     elif not (a.checkpoint / "config.json").exists():
         ap.error(f"--checkpoint {a.checkpoint}: not a checkpoint directory (no config.json); "

@@ -196,7 +196,7 @@ def test_argument_errors(argv, message, tmp_path, capsys) -> None:
 
 
 def test_missing_checkpoint_says_how_to_train(tmp_path, monkeypatch, capsys) -> None:
-    monkeypatch.setattr(cl, "DEFAULT_CHECKPOINT", tmp_path / "checkpoints" / "tiny")
+    monkeypatch.setattr(cl, "DEFAULT_CHECKPOINT", tmp_path / "checkpoints" / "ur5e")
     with pytest.raises(SystemExit) as e:
         cl.parse_args([])
     err = capsys.readouterr().err

@@ -220,28 +220,39 @@ def test_noise_scale_zero_serves_one_deterministic_chunk(system, launch_module, 
     assert r.returncode == 2 and "noise_scale" in r.stderr, r.stderr
 
 
-def test_shipped_aloha_checkpoint_serves_the_same_chunk_twice_within_limits(launch_module):
-    """checkpoints/aloha (what `./tether demo` serves by default) is an ALOHA-only
-    ee policy under 20 MB that samples at noise scale 0, the scale it was evaluated at: both
-    services load it, and one ALOHA request gets the same chunk twice, inside the limits."""
+SHIPPED_ONE_ROBOT = [
+    ("aloha", "robot_aloha", aloha_description,
+     "transfer the red cube to the green square on the left side"),
+    ("ur5e", "robot_ur5e", ur5e_description, "pick up the green cube and put it in the bin"),
+]
+
+
+@pytest.mark.parametrize("name,platform,describe,instruction", SHIPPED_ONE_ROBOT,
+                         ids=[r[0] for r in SHIPPED_ONE_ROBOT])
+def test_shipped_one_robot_checkpoint_serves_the_same_chunk_twice_within_limits(
+        launch_module, name, platform, describe, instruction):
+    """checkpoints/aloha (what `./tether demo` serves by default) and checkpoints/ur5e (its
+    `--embodiment ur5e`) are one-robot ee policies under 20 MB that sample at noise scale 0,
+    the scale they were evaluated at: both services load each, and one request gets the same
+    chunk twice, inside the limits."""
     from tether_expert.checkpoint import load_checkpoint
 
-    ck = REPO / "checkpoints" / "aloha"
+    ck = REPO / "checkpoints" / name
     size = sum(f.stat().st_size for f in ck.rglob("*") if f.is_file())
     assert size < 20e6, f"{ck} is {size / 1e6:.1f} MB"
     pol = load_checkpoint(ck, expert=True, vlm=True)
-    assert pol.cfg.embodiments == ("robot_aloha",) and pol.cfg.action_mode == "ee"
+    assert pol.cfg.embodiments == (platform,) and pol.cfg.action_mode == "ee"
     assert pol.cfg.noise_scale == 0.0
-    s = pol.stats["robot_aloha"]
+    s = pol.stats[platform]
     assert np.all(s.q99 > s.q01) and not np.all(s.q01 == -1)
-    vlm, expert, ep = launch_services(launch_module, ck, "aloha", "-aloha")
+    vlm, expert, ep = launch_services(launch_module, ck, name, f"-{name}")
     bus = open_bus(ep)
     try:
-        desc = aloha_description()
+        desc = describe()
         req = make_request(desc, np.random.default_rng(5), step=7)
-        req.prompt.instruction = "transfer the red cube to the green square on the left side"
-        first = infer(bus, req, model="aloha")
-        again = infer(bus, req, model="aloha")
+        req.prompt.instruction = instruction
+        first = infer(bus, req, model=name)
+        again = infer(bus, req, model=name)
     finally:
         close_bus(bus)
         expert.stop(timeout_s=10)
@@ -252,7 +263,7 @@ def test_shipped_aloha_checkpoint_serves_the_same_chunk_twice_within_limits(laun
     lo = np.array([j.min_position for j in desc.joints])
     hi = np.array([j.max_position for j in desc.joints])
     assert (wp >= lo - 1e-9).all() and (wp <= hi + 1e-9).all()
-    assert first.model_id == "aloha" and first.step == 7
+    assert first.model_id == name and first.step == 7
 
 
 def test_vlm_down_gives_unavailable_and_sigterm_is_clean(system):

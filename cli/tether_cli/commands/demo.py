@@ -27,6 +27,8 @@ log = logging.getLogger("tether.demo")
 SHIPPED_CHECKPOINT = ROOT / "checkpoints" / "tiny"
 # the shipped ALOHA-only policy (checkpoints/aloha/README.md): the default robot's
 SHIPPED_ALOHA_CHECKPOINT = ROOT / "checkpoints" / "aloha"
+# the shipped UR5e-only policy (checkpoints/ur5e/README.md)
+SHIPPED_UR5E_CHECKPOINT = ROOT / "checkpoints" / "ur5e"
 # ALOHA's transfer is two grasps and a hand-off: its successes take 19-25 s, UR5e's pick 10-15 s
 DEFAULT_SECONDS = {"aloha": 35.0, "ur5e": 20.0}
 
@@ -48,8 +50,9 @@ def add_arguments(p) -> None:
                    choices=["sync", "naive", "hard", "rtc_vjp", "rtc_identity"])
     p.add_argument("--checkpoint", type=Path, default=None,
                    help=f"policy checkpoint (default: {SHIPPED_ALOHA_CHECKPOINT.relative_to(ROOT)}"
-                        f" for aloha, {SHIPPED_CHECKPOINT.relative_to(ROOT)} for ur5e; "
-                        "if neither is present, a freshly initialized untrained one)")
+                        f" for aloha, {SHIPPED_UR5E_CHECKPOINT.relative_to(ROOT)} for ur5e, "
+                        f"else the two-robot {SHIPPED_CHECKPOINT.relative_to(ROOT)}; if none "
+                        "is present, a freshly initialized untrained one)")
     p.add_argument("--out", type=Path, default=None,
                    help="output directory (default runs/demo/<time>)")
     p.add_argument("--no-view", action="store_true", help="skip writing the Rerun .rrd file")
@@ -64,12 +67,11 @@ def _free_port() -> int:
 def _checkpoint(args, out: Path) -> tuple[Path, bool]:
     if args.checkpoint:
         return args.checkpoint.resolve(), (args.checkpoint / "stats.json").exists()
-    # the ALOHA-only policy does ALOHA's transfer far better (checkpoints/aloha/README.md) than
-    # the two-robot policy does either task (UR5e 1/22, ALOHA 0/6): it is the default robot's,
-    # the two-robot one the UR5e's
-    shipped = [SHIPPED_CHECKPOINT]
-    if args.embodiment in (None, "aloha"):
-        shipped.insert(0, SHIPPED_ALOHA_CHECKPOINT)
+    # each one-robot policy does its task far better than the two-robot one does either
+    # (UR5e 1/22, ALOHA 0/6; checkpoints/*/README.md); ALOHA is the default robot, and the
+    # two-robot policy is the fallback
+    own = SHIPPED_UR5E_CHECKPOINT if args.embodiment == "ur5e" else SHIPPED_ALOHA_CHECKPOINT
+    shipped = [own, SHIPPED_CHECKPOINT]
     for ck in shipped:
         if (ck / "config.json").exists():
             return ck, True
