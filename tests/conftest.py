@@ -18,6 +18,8 @@ import pytest
 
 REPO = Path(__file__).resolve().parent.parent
 PYTHON = sys.executable
+SMOOTHER = Path(os.environ.get("CARGO_TARGET_DIR", "/root/.cache/tether/cargo-target")) / \
+    "release" / "tether-smoother"
 
 
 def find_free_port() -> int:
@@ -34,6 +36,20 @@ def untrained_checkpoint(out: Path, seed: int = 0) -> Path:
                     str(out), "--seed", str(seed)], check=True, cwd=REPO, capture_output=True,
                    env={**os.environ, "HF_HUB_OFFLINE": "1"}, timeout=120)
     return out
+
+
+def sinusoid_recording(out: Path, seconds: float = 5.0) -> Path:
+    """One UR5e `pick_red_cube` episode of the sinusoid source (seed 4), recorded through the
+    real gateway, smoother and recorder (`tether_training.demos`); skips without the built
+    smoother."""
+    if not SMOOTHER.exists():
+        pytest.skip(f"{SMOOTHER} not built")
+    from tether_training.demos import DemoConfig, record_demos
+
+    path, eps = record_demos(DemoConfig(task="pick_red_cube", episodes=1, out=out,
+                                        pattern="sinusoid", episode_s=seconds, seed=4))
+    assert path.exists() and len(eps) == 1
+    return path
 
 
 def render_scene_views(out: Path, scenes: int, seed: int, *extra: str) -> Path:

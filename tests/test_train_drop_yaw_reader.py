@@ -6,28 +6,17 @@ every other weight of the checkpoint and saves one without the reader, which loa
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import pytest
+from conftest import REPO, sinusoid_recording
 
-ROOT = Path(__file__).resolve().parents[1]
-ALOHA = ROOT / "checkpoints" / "aloha"
-SMOOTHER = Path(os.environ.get("CARGO_TARGET_DIR", "/root/.cache/tether/cargo-target")) / \
-    "release" / "tether-smoother"
+ALOHA = REPO / "checkpoints" / "aloha"
 
 
 @pytest.fixture(scope="module")
 def ur5e_recording(tmp_path_factory) -> Path:
-    if not SMOOTHER.exists():
-        pytest.skip(f"{SMOOTHER} not built")
-    from tether_training.demos import DemoConfig, record_demos
-
-    out = tmp_path_factory.mktemp("demos")
-    path, eps = record_demos(DemoConfig(task="pick_red_cube", episodes=1, out=out,
-                                        pattern="sinusoid", episode_s=4.0, seed=4))
-    assert path.exists() and len(eps) == 1
-    return path
+    return sinusoid_recording(tmp_path_factory.mktemp("demos"), seconds=4.0)
 
 
 def _cfg(recording: Path, out: Path, **kw):

@@ -8,31 +8,21 @@ evaluation's statistics and episode measures in test_eval_measures.py.
 from __future__ import annotations
 
 import json
-import os
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from conftest import sinusoid_recording
 from test_paraphrase import INSTRUCTIONS, _words
 
-SMOOTHER = Path(os.environ.get("CARGO_TARGET_DIR", "/root/.cache/tether/cargo-target")) / \
-    "release" / "tether-smoother"
 
 
 # -- on a real recording --------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def recording(tmp_path_factory) -> Path:
-    if not SMOOTHER.exists():
-        pytest.skip(f"{SMOOTHER} not built")
-    from tether_training.demos import DemoConfig, record_demos
-
-    out = tmp_path_factory.mktemp("demos")
-    path, eps = record_demos(DemoConfig(task="pick_red_cube", episodes=1, out=out,
-                                        pattern="sinusoid", episode_s=5.0, seed=4))
-    assert path.exists() and len(eps) == 1
-    return path
+    return sinusoid_recording(tmp_path_factory.mktemp("demos"))
 
 
 @pytest.fixture(scope="module")
