@@ -2,7 +2,9 @@
 rendered ALOHA scene views, it reads the cube's yaw from the pixels where a guess scores
 22.5 deg; the saved checkpoint serves that yaw through the real vlm_encoder process, in the
 target and the target token; requests without the camera's calibration are refused with a
-message and the process keeps serving."""
+message and the process keeps serving. A refining reader (`--refine-position`) learns where the
+cube is in the crop better than the crop's jittered placement, and the encoder serves that
+(x, y)."""
 
 from __future__ import annotations
 
@@ -63,6 +65,19 @@ def reader(views, plain, tmp_path_factory):
     return tr, out
 
 
+@pytest.fixture(scope="module")
+def refining(views, plain, tmp_path_factory):
+    """A reader that also reads the position, trained briefly: (trainer, checkpoint)."""
+    from tether_training.yaw_reader import YawReaderTrainConfig, train_yaw_reader
+
+    out = tmp_path_factory.mktemp("ckpt") / "refining"
+    tr = train_yaw_reader(YawReaderTrainConfig(
+        init=str(plain), scene_views=(str(views),), out=str(out), steps=400, batch=64,
+        crop=24, channels=16, jitter_px=3.0, eval_every=400, seed=0, refine_position=True,
+        progress=False))
+    return tr, out
+
+
 def test_the_reader_learns_the_yaw_that_a_guess_misses(reader) -> None:
     tr, out = reader
     first, last = tr.log[0], tr.log[-1]
@@ -82,7 +97,7 @@ def test_the_checkpoint_is_the_init_plus_the_reader(reader, plain) -> None:
     cfg = json.loads((out / "config.json").read_text())
     assert cfg["vlm"].pop("yaw_reader") == {"camera": "top", "crop": 24,
                                             "rest_height": pytest.approx(0.02, abs=1e-3),
-                                            "channels": 16}
+                                            "channels": 16, "refine_position": False}
     assert cfg == init_cfg
     assert (out / "expert.safetensors").read_bytes() == (plain / "expert.safetensors").read_bytes()
     old, new = load_file(str(plain / "vlm.safetensors")), load_file(str(out / "vlm.safetensors"))
@@ -276,3 +291,78 @@ def test_the_expert_sends_the_cameras_and_samples_with_the_readers_yaw(reader, s
     assert np.isfinite(from_tensor(reply.waypoints)).all()
     target = json.loads(served.read_text().splitlines()[-1])["target"]
     assert abs(np.hypot(target[2], target[3]) - 1.0) < 1e-3, target
+
+
+def test_a_refining_reader_finds_the_cube_in_its_crop(refining) -> None:
+    tr, out = refining
+    first, last = tr.log[0], tr.log[-1]
+    # the jittered crops' centres are the head's error the reader corrects (sd 3 px)
+    assert first["val_placed_cm"] == last["val_placed_cm"] > 1.0, last
+    assert last["val_read_cm"] < 0.6 * last["val_placed_cm"], last
+    assert last["val_read_cm"] < 0.8 * first["val_read_cm"], (first, last)
+    assert last["val_jittered_deg"] < 12.0, last
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["vlm"]["yaw_reader"]["refine_position"] is True
+
+
+def test_the_encoder_serves_a_refining_readers_position(refining, plain, scenes) -> None:
+    import torch
+    from tether_schemas.v1.robot_pb2 import Image, ImageEncoding
+    from tether_sim.embodiment import describe_scene
+    from tether_sim.gateway import build_scene
+    from tether_vlm.images import decode_image
+    from tether_vlm.model import load_encoder_weights, vlm_config_from_checkpoint
+    from tether_vlm.prompt import Prompt
+    from tether_vlm.yaw_reader import Camera, crop_at, refined_xy, unit_features
+
+    _, out = refining
+    desc = describe_scene(build_scene("aloha"), width=224, height=224, camera_rate_hz=30.0,
+                          control_rate_hz=500.0)
+    cams = [Camera.from_proto(c) for c in desc.cameras]
+    enc = load_encoder_weights(out, vlm_config_from_checkpoint(out))
+    rest = enc.cfg.yaw_reader.rest_height
+    without = load_encoder_weights(plain, vlm_config_from_checkpoint(plain))
+    prompt = Prompt(instruction="transfer the red cube to the green square on the left side "
+                                "of the table", embodiment="robot_aloha")
+    moved = []
+    for jpeg, truth in scenes[:4]:
+        images = [decode_image(Image(encoding=ImageEncoding.IMAGE_ENCODING_JPEG, data=b))
+                  for b in jpeg]
+        a, b = enc.encode(images, prompt, cameras=cams), without.encode(images, prompt)
+        # the crop is placed at the head's (x, y), then again where the reader saw the cube;
+        # the served (x, y) and yaw are the second read's
+        xy = b.target[:2]
+        for _ in range(2):
+            uv = cams[0].pixel(np.array([xy[0], xy[1], rest]))
+            with torch.no_grad():
+                raw = enc.yaw_reader(torch.from_numpy(crop_at(images[0], uv, 24)[None]))
+            xy = refined_xy(cams[0], uv, raw.numpy()[0, 2:], 24, rest)
+        np.testing.assert_allclose(a.target[:2], xy, atol=1e-4)
+        np.testing.assert_allclose(a.target[2:], unit_features(raw.numpy()[0, :2]), atol=1e-3)
+        moved.append(float(np.linalg.norm(a.target[:2] - b.target[:2])))
+        # at most half a crop from where it was placed (1.77 px/cm in ALOHA's top view)
+        assert moved[-1] < 12 / 1.77 / 100 + 0.01, moved
+    assert max(moved) > 1e-3, moved
+
+
+def test_ground_point_is_the_inverse_of_pixel_on_the_plane() -> None:
+    from tether_sim.embodiment import describe_scene
+    from tether_sim.gateway import build_scene
+    from tether_vlm.yaw_reader import Camera, YawReaderError, pose_matrix, refined_xy
+
+    for name in ("aloha", "ur5e"):
+        desc = describe_scene(build_scene(name), width=224, height=224, camera_rate_hz=30.0,
+                              control_rate_hz=500.0)
+        cam = Camera.from_proto(desc.cameras[0])
+        for p in ([0.0, 0.2, 0.02], [0.5, -0.1, 0.025], [0.45, 0.15, 0.0]):
+            uv = cam.pixel(np.array(p))
+            np.testing.assert_allclose(cam.ground_point(uv, p[2]), p[:2], atol=1e-9)
+        uv = cam.pixel(np.array([0.0, 0.2, 0.02]))
+        # a raw offset far outside the crop is clipped to its edge
+        far = refined_xy(cam, uv, np.array([100.0, 0.0]), 24, 0.02)
+        edge = refined_xy(cam, uv, np.array([12 / 4.0, 0.0]), 24, 0.02)
+        np.testing.assert_allclose(far, edge, atol=1e-9)
+    up = Camera(name="up", width=224, height=224, fx=200, fy=200, cx=112, cy=112,
+                t_base_cam=pose_matrix((1, 0, 0, 0), (0, 0, 1.0)))   # looks along +z
+    with pytest.raises(YawReaderError, match="does not see the plane"):
+        up.ground_point(np.array([0.5, 0.5]), 0.0)

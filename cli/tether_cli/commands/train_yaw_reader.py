@@ -33,6 +33,10 @@ def add_arguments(p) -> None:
                    help="the last scenes' share, scored and not trained on (default 0.1)")
     p.add_argument("--eval-every", type=int, default=250, metavar="N",
                    help="steps between held-out scores (default 250)")
+    p.add_argument("--refine-position", action="store_true",
+                   help="also read where the object is in the crop, and serve that (x, y) in "
+                        "place of the target head's (use a --jitter-px as large as the head's "
+                        "error in px)")
     p.add_argument("--seed", type=int, default=0, help="seed of the init and the draws")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -51,7 +55,8 @@ def run(args) -> int:
             init=args.init, scene_views=tuple(args.scene_views), out=args.out,
             steps=args.steps, batch=args.batch, lr=args.lr, crop=args.crop,
             jitter_px=args.jitter_px, val_fraction=args.val_fraction,
-            eval_every=args.eval_every, seed=args.seed, progress=not args.no_progress)
+            eval_every=args.eval_every, seed=args.seed,
+            refine_position=args.refine_position, progress=not args.no_progress)
         tr = train_yaw_reader(cfg)
     except YawReaderTrainError as e:
         logging.getLogger("tether.training").error("%s", e)
@@ -61,6 +66,10 @@ def run(args) -> int:
           f"{last['val_centred_deg']} deg median, {last['val_jittered_deg']} deg with the crop "
           f"jittered (90th percentile {last['val_jittered_p90_deg']}; {len(tr.val_rows)} rows; "
           f"a guess: 22.5 deg)")
+    if "val_read_cm" in last:
+        print(f"  held-out position {last['val_read_cm']} cm median (90th percentile "
+              f"{last['val_read_p90_cm']}) where the jittered crops were placed "
+              f"{last['val_placed_cm']} cm ({last['val_placed_p90_cm']})")
     s = tr.summary()
     s.pop("losses")
     s["scores"] = [first, last]

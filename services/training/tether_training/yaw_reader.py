@@ -19,6 +19,11 @@ and jittered, every `eval_every` steps, to the log, `yaw_reader.json` and `yaw_r
 Output: a copy of the init checkpoint with the reader's weights (`yaw_reader.*`) added to
 `vlm.safetensors` and `vlm.yaw_reader` set in `config.json`. Nothing else changes; the served
 target's yaw and the target token do.
+
+`refine_position` (session 48): the reader also learns the object's offset from the crop's
+centre (the jitter's own draw, in px), and serving moves the head's (x, y) to where the crop
+puts the object. The held-out score then has the position error too: of the jittered crop's
+centre (the head's error the jitter stands for) and of the reader's correction of it.
 """
 
 from __future__ import annotations
@@ -57,6 +62,7 @@ class YawReaderTrainConfig:
     val_fraction: float = 0.1
     eval_every: int = 250
     seed: int = 0
+    refine_position: bool = False   # also read, and serve, the object's position in the crop
     progress: bool = True
 
     def __post_init__(self) -> None:
@@ -122,7 +128,9 @@ class YawReaderTrainer:
 
         self.cfg = cfg
         self.reader_cfg = YawReaderConfig(camera=camera.name, crop=cfg.crop,
-                                          rest_height=rest_height, channels=cfg.channels)
+                                          rest_height=rest_height, channels=cfg.channels,
+                                          refine_position=cfg.refine_position)
+        self.camera, self.xy = camera, np.asarray(xy, np.float64)
         self.images, self.yaw = images, yaw.astype(np.float32)
         self.uv = np.stack([camera.pixel(np.array([x, y, rest_height])) for x, y in xy])
         n_scenes = int(scenes.max()) + 1
@@ -141,30 +149,40 @@ class YawReaderTrainer:
         self.losses: list[float] = []
         self.log: list[dict] = []
 
-    def crops(self, rows: np.ndarray, jitter: bool, rng: np.random.Generator) -> np.ndarray:
-        from tether_vlm.yaw_reader import crop_at
+    def crops(self, rows: np.ndarray, jitter: bool,
+              rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(crops [B, S, S, 3], their centres' normalised (u, v) [B, 2], the object's offset
+        from each crop's centre in the reader's raw units [B, 2])."""
+        from tether_vlm.yaw_reader import OFFSET_UNITS_PX, crop_at, crop_centre_px
 
         h, w = self.images.shape[1:3]
         out = np.empty((len(rows), self.cfg.crop, self.cfg.crop, 3), np.uint8)
+        centres = np.empty((len(rows), 2))
+        offsets = np.empty((len(rows), 2), np.float32)
         for k, r in enumerate(rows):
             uv = self.uv[r]
             if jitter and self.cfg.jitter_px > 0:
                 off = np.clip(rng.normal(0, self.cfg.jitter_px, 2), -2 * self.cfg.jitter_px,
                               2 * self.cfg.jitter_px)
                 uv = uv + off / (w, h)
-            out[k] = crop_at(self.images[r], uv, self.cfg.crop)
-        return out
+            out[k], centres[k] = crop_at(self.images[r], uv, self.cfg.crop), uv
+            offsets[k] = (self.uv[r] * (w, h) - crop_centre_px((h, w), uv)) / OFFSET_UNITS_PX
+        return out, centres, offsets
 
     def step(self) -> float:
         import torch
 
         self.module.train()
         rows = self.rng.choice(self.train_rows, self.cfg.batch)
-        x = torch.from_numpy(self.crops(rows, True, self.rng)).float()
+        crops, _, offsets = self.crops(rows, True, self.rng)
+        x = torch.from_numpy(crops).float()
         # colour jitter: brightness and per-channel offsets
         x = x * (1 + 0.2 * (torch.rand(len(rows), 1, 1, 1) - 0.5)) + \
             25.0 * (torch.rand(len(rows), 1, 1, 3) - 0.5)
-        loss = ((self.module(x.clamp(0, 255)) - torch.from_numpy(self.yaw[rows])) ** 2).mean()
+        want = self.yaw[rows]
+        if self.cfg.refine_position:
+            want = np.concatenate([want, offsets], 1)
+        loss = ((self.module(x.clamp(0, 255)) - torch.from_numpy(want)) ** 2).mean()
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         # a session-42 run at lr 2e-3 without it collapsed to one answer after its peak
@@ -177,28 +195,47 @@ class YawReaderTrainer:
         self.losses.append(v)
         return v
 
-    def errors(self, rows: np.ndarray, jitter: bool) -> np.ndarray:
-        """Yaw errors (deg, quarter-turn) of the reader on `rows`, crops centred or jittered
-        with a fixed draw (the same one at every score)."""
+    def errors(self, rows: np.ndarray, jitter: bool) -> dict[str, np.ndarray]:
+        """Of the reader on `rows`, crops centred or jittered with a fixed draw (the same one
+        at every score): "yaw" errors (deg, quarter-turn); with refine_position also the
+        position errors (cm) of the crops' centres ("placed") and of the reader's, as served
+        ("read")."""
         import torch
 
-        from tether_vlm.yaw_reader import unit_features
+        from tether_vlm.yaw_reader import read_at, unit_features
 
         self.module.eval()
         rng = np.random.default_rng(12345)
-        preds = []
+        yaw, placed, read = [], [], []
         for j in range(0, len(rows), 512):
+            part = rows[j:j + 512]
+            crops, centres, _ = self.crops(part, jitter, rng)
             with torch.no_grad():
-                raw = self.module(torch.from_numpy(self.crops(rows[j:j + 512], jitter, rng)))
-            preds.append(unit_features(raw.numpy()))
-        return yaw_error_deg(np.concatenate(preds), self.yaw[rows])
+                raw = self.module(torch.from_numpy(crops)).numpy()
+            yaw.append(unit_features(raw[:, :2]))
+            if self.cfg.refine_position:
+                z = self.reader_cfg.rest_height
+                for r, uv in zip(part, centres):   # as served: both passes
+                    placed.append(self.camera.ground_point(uv, z) - self.xy[r])
+                    seen, _ = read_at(self.module, self.images[r], self.camera, uv,
+                                      self.reader_cfg)
+                    read.append(seen - self.xy[r])
+        out = {"yaw": yaw_error_deg(np.concatenate(yaw), self.yaw[rows])}
+        if placed:
+            out["placed"] = 100 * np.linalg.norm(np.array(placed), axis=1)
+            out["read"] = 100 * np.linalg.norm(np.array(read), axis=1)
+        return out
 
     def score(self) -> dict:
         out = {"step": len(self.losses)}
         for name, jitter in (("centred", False), ("jittered", True)):
             e = self.errors(self.val_rows, jitter)
-            out[f"val_{name}_deg"] = round(float(np.median(e)), 2)
-            out[f"val_{name}_p90_deg"] = round(float(np.percentile(e, 90)), 2)
+            out[f"val_{name}_deg"] = round(float(np.median(e["yaw"])), 2)
+            out[f"val_{name}_p90_deg"] = round(float(np.percentile(e["yaw"], 90)), 2)
+            if jitter and "read" in e:
+                for k in ("placed", "read"):
+                    out[f"val_{k}_cm"] = round(float(np.median(e[k])), 2)
+                    out[f"val_{k}_p90_cm"] = round(float(np.percentile(e[k], 90)), 2)
         return out
 
     def save(self) -> Path:
@@ -234,22 +271,36 @@ class YawReaderTrainer:
 
 def write_yaw_reader_plot(scores: list[dict], path: Path) -> None:
     """Held-out yaw error (median and 90th percentile, centred and jittered crops) over the
-    steps, against a guess's 22.5 deg."""
+    steps, against a guess's 22.5 deg; beside it, for a refining reader, the position error
+    of the jittered crops' centres and of the reader's answer."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     steps = [s["step"] for s in scores]
-    fig, ax = plt.subplots(figsize=(6, 4))
+    refining = bool(scores) and "val_read_cm" in scores[-1]
+    fig, axes = plt.subplots(1, 2 if refining else 1, figsize=(11 if refining else 6, 4),
+                             squeeze=False)
+    ax = axes[0, 0]
     for name, style in (("centred", "-o"), ("jittered", "-s")):
         ax.plot(steps, [s[f"val_{name}_deg"] for s in scores], style, label=f"{name} median")
         ax.plot(steps, [s[f"val_{name}_p90_deg"] for s in scores], style, alpha=0.4,
                 label=f"{name} 90th pct")
     ax.axhline(22.5, color="grey", lw=0.8, ls=":", label="a guess (22.5)")
-    ax.set(xlabel="step", ylabel="deg", title="yaw reader: held-out scene views' yaw error")
+    ax.set(xlabel="step", ylabel="deg", title="held-out scene views: yaw error")
     ax.set_yscale("log")
-    ax.legend()
+    ax.legend(fontsize=8)
+    if refining:
+        ax = axes[0, 1]
+        for k, label, style in (("placed", "jittered crop's centre", "--"),
+                                ("read", "reader (served)", "-^")):
+            ax.plot(steps, [s[f"val_{k}_cm"] for s in scores], style, label=f"{label} median")
+            ax.plot(steps, [s[f"val_{k}_p90_cm"] for s in scores], style, alpha=0.4,
+                    label=f"{label} 90th pct")
+        ax.set(xlabel="step", ylabel="cm", title="held-out scene views: position error")
+        ax.set_ylim(bottom=0)
+        ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
@@ -322,3 +373,7 @@ def _log_score(s: dict) -> None:
     log.info("yaw reader step %d: held-out yaw %.2f deg median (90th pct %.2f), jittered "
              "crops %.2f (%.2f)", s["step"], s["val_centred_deg"], s["val_centred_p90_deg"],
              s["val_jittered_deg"], s["val_jittered_p90_deg"])
+    if "val_read_cm" in s:
+        log.info("yaw reader step %d: held-out position %.2f cm median (90th pct %.2f) where "
+                 "the jittered crops were placed %.2f (%.2f)", s["step"], s["val_read_cm"],
+                 s["val_read_p90_cm"], s["val_placed_cm"], s["val_placed_p90_cm"])

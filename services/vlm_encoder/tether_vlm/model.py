@@ -22,8 +22,7 @@ from tether_vlm.prompt import Prompt, prompt_text
 from tether_vlm.sequence import request_sequence
 from tether_vlm.target import TargetToken
 from tether_vlm.tokenizer import Tokenizer
-from tether_vlm.yaw_reader import Camera, YawReader, YawReaderError, crop_at, find_camera, \
-    unit_features
+from tether_vlm.yaw_reader import Camera, YawReader, YawReaderError, find_camera, read_at
 
 log = logging.getLogger("tether.vlm")
 
@@ -190,11 +189,12 @@ class VlmEncoder(nn.Module):
             a = np.concatenate([a, np.repeat(a[-1:], k - len(a), 0)], 0)
         return a
 
-    def read_yaw(self, images: list[np.ndarray], cameras: list[Camera] | None,
-                 xy: np.ndarray) -> np.ndarray:
-        """Unit (cos 4 yaw, sin 4 yaw) of the object at base-frame `xy` (m), read by the yaw
-        reader from the crop around it in its camera's view. YawReaderError when the request
-        did not say where that camera is."""
+    def read_target(self, images: list[np.ndarray], cameras: list[Camera] | None,
+                    xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(x, y) (m) and unit (cos 4 yaw, sin 4 yaw) of the object at base-frame `xy`, read
+        by the yaw reader from the crop around it in its camera's view; the (x, y) is `xy`
+        unless the reader refines it. YawReaderError when the request did not say where that
+        camera is."""
         r = self.cfg.yaw_reader
         if not cameras:
             raise YawReaderError(f"the checkpoint's yaw reader needs camera {r.camera!r}'s "
@@ -205,11 +205,8 @@ class VlmEncoder(nn.Module):
             raise YawReaderError(f"camera {r.camera!r} is cameras[{i}], and the request has "
                                  f"{len(images)} images")
         uv = cameras[i].pixel(np.array([xy[0], xy[1], r.rest_height]))
-        crop = crop_at(images[i], uv, r.crop)
-        device = next(self.parameters()).device
-        with torch.inference_mode():
-            raw = self.yaw_reader(torch.from_numpy(crop[None]).to(device))
-        return unit_features(raw.float().cpu().numpy())[0]
+        seen, yaw = read_at(self.yaw_reader, images[i], cameras[i], uv, r)
+        return np.asarray(xy if seen is None else seen, np.float32), yaw
 
     def _held(self, held: np.ndarray, prompt: Prompt) -> tuple[np.ndarray, torch.Tensor]:
         """A held target [4] in served units and its token [1, D]: the head's output space is
@@ -283,10 +280,12 @@ class VlmEncoder(nn.Module):
                 target[:2] = target[:2] * np.array(units[2:], np.float32) + \
                     np.array(units[:2], np.float32)
                 if self.yaw_reader is not None:
-                    # the yaw features are in the same (raw) units in both
-                    target[2:] = self.read_yaw(images, cameras, target[:2])
-                    pred = pred.clone()
-                    pred[0, 2:] = torch.from_numpy(target[2:]).to(pred)
+                    target[:2], target[2:] = self.read_target(images, cameras, target[:2])
+                    # the head's (x, y) is normalised by target_norms, its yaw raw
+                    norm = target.copy()
+                    norm[:2] = (target[:2] - np.array(units[:2], np.float32)) / \
+                        np.array(units[2:], np.float32)
+                    pred = torch.from_numpy(norm[None]).to(pred)
                     tok = self.target.token(pred)
             lang = torch.cat([lang, tok], 0)
         n_views = len(images)

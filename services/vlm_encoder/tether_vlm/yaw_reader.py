@@ -15,6 +15,11 @@ request carries (`VlmEncodeRequest.cameras`; the camera must be fixed in the bas
 height objects rest at, and the crop around that pixel gives (cos 4 yaw, sin 4 yaw). They
 replace the head's yaw features, in the served target and in the target token both. The crop
 follows the head's position, so the object read is the one the instruction names.
+
+With `refine_position` (session 48) the reader also reads where in the crop the object's centre
+is (px from the crop's centre), and the served (x, y) moves there: the point of the rest-height
+plane under that pixel. The head's tokens place the UR5e's cube a median 2.4 cm off, 3-4 px of
+its oblique `front` view, and the crop sees the cube's edges at the pixel.
 """
 
 from __future__ import annotations
@@ -39,6 +44,7 @@ class YawReaderConfig:
     crop: int = 24               # px: the square read around the object's pixel
     rest_height: float = 0.02    # m: the height (base frame) the object's centre rests at
     channels: int = 32
+    refine_position: bool = False   # also read the object's offset in the crop (px)
 
     def __post_init__(self) -> None:
         if not self.camera:
@@ -94,6 +100,20 @@ class Camera:
         return np.array([(self.fx * x / z + self.cx + 0.5) / self.width,
                          (self.fy * y / z + self.cy + 0.5) / self.height])
 
+    def ground_point(self, uv: np.ndarray, z: float) -> np.ndarray:
+        """Base-frame (x, y) of the point at height `z` that normalised (u, v) sees: the
+        inverse of `pixel` on that plane. YawReaderError when the ray misses it."""
+        if self.t_base_cam is None:
+            raise YawReaderError(f"camera {self.name!r} is not fixed in the robot base: the "
+                                 f"yaw reader cannot project from it")
+        r, t = self.t_base_cam[:3, :3], self.t_base_cam[:3, 3]
+        ray = r @ np.array([(uv[0] * self.width - 0.5 - self.cx) / self.fx,
+                            (uv[1] * self.height - 0.5 - self.cy) / self.fy, 1.0])
+        if abs(ray[2]) < 1e-9 or (z - t[2]) / ray[2] <= 0:
+            raise YawReaderError(f"camera {self.name!r}: pixel {np.round(uv, 3)} does not see "
+                                 f"the plane z={z:.3f} m")
+        return (t + ray * (z - t[2]) / ray[2])[:2]
+
 
 def pose_matrix(wxyz, xyz) -> np.ndarray:
     """4x4 from a (w, x, y, z) quaternion (normalised here) and a translation."""
@@ -115,7 +135,7 @@ def crop_at(image: np.ndarray, uv: np.ndarray, size: int) -> np.ndarray:
     lies outside the image is black (an object near the edge is still read)."""
     h, w = image.shape[:2]
     half = size // 2
-    cx, cy = int(round(uv[0] * w)), int(round(uv[1] * h))
+    cx, cy = (int(c) for c in crop_centre_px((h, w), uv))
     out = np.zeros((size, size, 3), np.uint8)
     x0, y0 = cx - half, cy - half
     sx0, sy0 = max(x0, 0), max(y0, 0)
@@ -131,10 +151,15 @@ def _conv(c_in: int, c_out: int, stride: int = 1) -> list[nn.Module]:
             nn.GELU()]
 
 
+OFFSET_UNITS_PX = 4.0   # the reader's raw offset outputs are px / this (about unit scale)
+
+
 class YawReader(nn.Module):
-    """Crops [B, S, S, 3] uint8 -> raw (cos 4 yaw, sin 4 yaw) [B, 2]. Stride-1 convolutions
-    first, so the cube's edges are seen at the pixel; two stride-2 stages; a flattened map
-    (not a pooled one: where in the crop the cube sits matters)."""
+    """Crops [B, S, S, 3] uint8 -> raw (cos 4 yaw, sin 4 yaw) [B, 2], and with refine_position
+    the object's centre's offset from the crop's centre, (du, dv) / OFFSET_UNITS_PX, after
+    them [B, 4]. Stride-1 convolutions first, so the cube's edges are seen at the pixel; two
+    stride-2 stages; a flattened map (not a pooled one: where in the crop the cube sits
+    matters)."""
 
     def __init__(self, cfg: YawReaderConfig) -> None:
         super().__init__()
@@ -143,11 +168,49 @@ class YawReader(nn.Module):
         self.net = nn.Sequential(
             *_conv(3, c), *_conv(c, c), *_conv(c, 2 * c, 2), *_conv(2 * c, 2 * c),
             *_conv(2 * c, c, 2),
-            nn.Flatten(), nn.Linear(c * side * side, 64), nn.GELU(), nn.Linear(64, 2))
+            nn.Flatten(), nn.Linear(c * side * side, 64), nn.GELU(),
+            nn.Linear(64, 4 if cfg.refine_position else 2))
 
     def forward(self, crops: torch.Tensor) -> torch.Tensor:
         x = crops.permute(0, 3, 1, 2).float() / 255.0 - 0.5
         return self.net(x)
+
+
+def crop_centre_px(image_hw: tuple[int, int], uv: np.ndarray) -> np.ndarray:
+    """Where `crop_at` centres its crop, in px of the image (u * W, v * H; the crop's centre
+    is a pixel corner)."""
+    h, w = image_hw
+    return np.array([round(uv[0] * w), round(uv[1] * h)], np.float64)
+
+
+def refined_xy(camera: Camera, uv: np.ndarray, raw_offset: np.ndarray, crop: int,
+               rest_height: float) -> np.ndarray:
+    """Base-frame (x, y) of the object a refining reader saw: its raw offset outputs [2] from
+    the centre of the crop placed at `uv`, clipped to the crop (the object it read is inside
+    it), on the plane the object rests on."""
+    off = np.clip(np.asarray(raw_offset, np.float64) * OFFSET_UNITS_PX, -crop / 2, crop / 2)
+    px = crop_centre_px((camera.height, camera.width), uv) + off
+    return camera.ground_point(px / (camera.width, camera.height), rest_height)
+
+
+REFINE_PASSES = 2   # a refining reader reads again where it first saw the object, centred
+
+
+def read_at(reader: "YawReader", image: np.ndarray, camera: Camera, uv: np.ndarray,
+            cfg: YawReaderConfig) -> tuple[np.ndarray | None, np.ndarray]:
+    """(base-frame (x, y) the reader saw the object at, or None when it does not refine; unit
+    (cos 4 yaw, sin 4 yaw)) from the crop of `image` placed at normalised `uv`. A refining
+    reader's second pass is centred on its first answer, where it was trained best."""
+    device = next(reader.parameters()).device
+    xy = None
+    for _ in range(REFINE_PASSES if cfg.refine_position else 1):
+        crop = crop_at(image, uv, cfg.crop)
+        with torch.inference_mode():
+            raw = reader(torch.from_numpy(crop[None]).to(device)).float().cpu().numpy()[0]
+        if cfg.refine_position:
+            xy = refined_xy(camera, uv, raw[2:], cfg.crop, cfg.rest_height)
+            uv = camera.pixel(np.array([xy[0], xy[1], cfg.rest_height]))
+    return xy, unit_features(raw[:2])
 
 
 def unit_features(raw: np.ndarray) -> np.ndarray:
