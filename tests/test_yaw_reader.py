@@ -106,29 +106,46 @@ def test_the_checkpoint_is_the_init_plus_the_reader(reader, plain) -> None:
     assert all(np.array_equal(old[k].numpy(), new[k].numpy()) for k in old)
 
 
-def test_the_encoder_serves_the_readers_yaw_in_target_and_token(reader, plain, scenes) -> None:
+def _describe(name: str):
     from tether_sim.embodiment import describe_scene
     from tether_sim.gateway import build_scene
-    from tether_training.served_target import yaw_error_deg
-    from tether_vlm.images import decode_image
+
+    return describe_scene(build_scene(name), width=224, height=224, camera_rate_hz=30.0,
+                          control_rate_hz=500.0)
+
+
+def _serving(out: Path, plain: Path):
+    """(ALOHA's cameras, the encoder of `out`, the reader-less one of `plain`, the prompt)."""
     from tether_vlm.model import load_encoder_weights, vlm_config_from_checkpoint
     from tether_vlm.prompt import Prompt
-    from tether_vlm.yaw_reader import Camera, YawReaderError, crop_at, unit_features
-    import torch
-    from tether_schemas.v1.robot_pb2 import Image, ImageEncoding
+    from tether_vlm.yaw_reader import Camera
 
-    _, out = reader
-    desc = describe_scene(build_scene("aloha"), width=224, height=224, camera_rate_hz=30.0,
-                          control_rate_hz=500.0)
-    cams = [Camera.from_proto(c) for c in desc.cameras]
-    with_reader = load_encoder_weights(out, vlm_config_from_checkpoint(out))
+    cams = [Camera.from_proto(c) for c in _describe("aloha").cameras]
+    enc = load_encoder_weights(out, vlm_config_from_checkpoint(out))
     without = load_encoder_weights(plain, vlm_config_from_checkpoint(plain))
     prompt = Prompt(instruction="transfer the red cube to the green square on the left side "
                                 "of the table", embodiment="robot_aloha")
+    return cams, enc, without, prompt
+
+
+def _decoded(jpeg: list[bytes]) -> list[np.ndarray]:
+    from tether_schemas.v1.robot_pb2 import Image, ImageEncoding
+    from tether_vlm.images import decode_image
+
+    return [decode_image(Image(encoding=ImageEncoding.IMAGE_ENCODING_JPEG, data=b))
+            for b in jpeg]
+
+
+def test_the_encoder_serves_the_readers_yaw_in_target_and_token(reader, plain, scenes) -> None:
+    import torch
+    from tether_training.served_target import yaw_error_deg
+    from tether_vlm.yaw_reader import YawReaderError, crop_at, unit_features
+
+    _, out = reader
+    cams, with_reader, without, prompt = _serving(out, plain)
     errs_reader, errs_head = [], []
     for jpeg, truth in scenes[:4]:
-        images = [decode_image(Image(encoding=ImageEncoding.IMAGE_ENCODING_JPEG, data=b))
-                  for b in jpeg]
+        images = _decoded(jpeg)
         a = with_reader.encode(images, prompt, cameras=cams)
         b = without.encode(images, prompt)
         # the position is the head's in both; the yaw is the reader's, unit-norm
@@ -158,12 +175,9 @@ def test_the_service_refuses_a_request_without_the_camera_and_keeps_serving(
     from tether_schemas.tensors import from_tensor
     from tether_schemas.v1.policy_pb2 import VlmEncodeRequest, VlmFeatures
     from tether_schemas.v1.robot_pb2 import Image, ImageEncoding
-    from tether_sim.embodiment import describe_scene
-    from tether_sim.gateway import build_scene
 
     _, out = reader
-    desc = describe_scene(build_scene("aloha"), width=224, height=224, camera_rate_hz=30.0,
-                          control_rate_hz=500.0)
+    desc = _describe("aloha")
     jpeg, _ = scenes[4]
     ep = f"tcp/127.0.0.1:{free_port}"
     proc = launch.python_module("vlm", "tether_vlm", "--model", "aloha", "--checkpoint",
@@ -307,27 +321,14 @@ def test_a_refining_reader_finds_the_cube_in_its_crop(refining) -> None:
 
 def test_the_encoder_serves_a_refining_readers_position(refining, plain, scenes) -> None:
     import torch
-    from tether_schemas.v1.robot_pb2 import Image, ImageEncoding
-    from tether_sim.embodiment import describe_scene
-    from tether_sim.gateway import build_scene
-    from tether_vlm.images import decode_image
-    from tether_vlm.model import load_encoder_weights, vlm_config_from_checkpoint
-    from tether_vlm.prompt import Prompt
-    from tether_vlm.yaw_reader import Camera, crop_at, refined_xy, unit_features
+    from tether_vlm.yaw_reader import crop_at, refined_xy, unit_features
 
     _, out = refining
-    desc = describe_scene(build_scene("aloha"), width=224, height=224, camera_rate_hz=30.0,
-                          control_rate_hz=500.0)
-    cams = [Camera.from_proto(c) for c in desc.cameras]
-    enc = load_encoder_weights(out, vlm_config_from_checkpoint(out))
+    cams, enc, without, prompt = _serving(out, plain)
     rest = enc.cfg.yaw_reader.rest_height
-    without = load_encoder_weights(plain, vlm_config_from_checkpoint(plain))
-    prompt = Prompt(instruction="transfer the red cube to the green square on the left side "
-                                "of the table", embodiment="robot_aloha")
     moved = []
     for jpeg, truth in scenes[:4]:
-        images = [decode_image(Image(encoding=ImageEncoding.IMAGE_ENCODING_JPEG, data=b))
-                  for b in jpeg]
+        images = _decoded(jpeg)
         a, b = enc.encode(images, prompt, cameras=cams), without.encode(images, prompt)
         # the crop is placed at the head's (x, y), then again where the reader saw the cube;
         # the served (x, y) and yaw are the second read's
@@ -346,13 +347,10 @@ def test_the_encoder_serves_a_refining_readers_position(refining, plain, scenes)
 
 
 def test_ground_point_is_the_inverse_of_pixel_on_the_plane() -> None:
-    from tether_sim.embodiment import describe_scene
-    from tether_sim.gateway import build_scene
     from tether_vlm.yaw_reader import Camera, YawReaderError, pose_matrix, refined_xy
 
     for name in ("aloha", "ur5e"):
-        desc = describe_scene(build_scene(name), width=224, height=224, camera_rate_hz=30.0,
-                              control_rate_hz=500.0)
+        desc = _describe(name)
         cam = Camera.from_proto(desc.cameras[0])
         for p in ([0.0, 0.2, 0.02], [0.5, -0.1, 0.025], [0.45, 0.15, 0.0]):
             uv = cam.pixel(np.array(p))
