@@ -18,7 +18,6 @@ from conftest import sinusoid_recording
 from test_paraphrase import INSTRUCTIONS, _words
 
 
-
 # -- on a real recording --------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def recording(tmp_path_factory) -> Path:

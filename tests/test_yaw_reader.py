@@ -327,7 +327,7 @@ def test_the_encoder_serves_a_refining_readers_position(refining, plain, scenes)
     cams, enc, without, prompt = _serving(out, plain)
     rest = enc.cfg.yaw_reader.rest_height
     moved = []
-    for jpeg, truth in scenes[:4]:
+    for jpeg, _ in scenes[:4]:
         images = _decoded(jpeg)
         a, b = enc.encode(images, prompt, cameras=cams), without.encode(images, prompt)
         # the crop is placed at the head's (x, y), then again where the reader saw the cube;

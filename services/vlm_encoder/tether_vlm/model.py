@@ -220,11 +220,16 @@ class VlmEncoder(nn.Module):
         if target.shape != (4,) or not np.isfinite(target).all():
             raise HeldTargetError(f"held_target: expected 4 finite values (x, y, cos 4 yaw, "
                                   f"sin 4 yaw), got {np.asarray(held).tolist()}")
+        return target, self._token_of(target, units)
+
+    def _token_of(self, target: np.ndarray, units) -> torch.Tensor:
+        """The target token [1, D] of a target [4] in served units: the head's output space is
+        the served one with (x, y) normalised by the platform's target_norms."""
         norm = target.copy()
         norm[:2] = (target[:2] - np.array(units[:2], np.float32)) / np.array(units[2:],
                                                                              np.float32)
         w = next(self.target.parameters())
-        return target, self.target.token(torch.from_numpy(norm[None]).to(w))
+        return self.target.token(torch.from_numpy(norm[None]).to(w))
 
     @torch.inference_mode()
     def encode(self, images: list[np.ndarray], prompt: Prompt,
@@ -281,12 +286,7 @@ class VlmEncoder(nn.Module):
                     np.array(units[:2], np.float32)
                 if self.yaw_reader is not None:
                     target[:2], target[2:] = self.read_target(images, cameras, target[:2])
-                    # the head's (x, y) is normalised by target_norms, its yaw raw
-                    norm = target.copy()
-                    norm[:2] = (target[:2] - np.array(units[:2], np.float32)) / \
-                        np.array(units[2:], np.float32)
-                    pred = torch.from_numpy(norm[None]).to(pred)
-                    tok = self.target.token(pred)
+                    tok = self._token_of(target, units)
             lang = torch.cat([lang, tok], 0)
         n_views = len(images)
         return VlmOutput(
